@@ -1,0 +1,404 @@
+"""Multi-element viscoelastic contact law: N Kelvin units in series with one Maxwell unit.
+
+Physics (Shimizu, Ito & Sadakane; ../shared/docs/creep-model.md). One force f passes through
+every unit and the displacements add up (eq. 13):
+
+    u = sum_i u_Ki + u_M,   f = k_Ki u_Ki + c_Ki du_Ki/dt  (1),   du_M/dt = (df/dt)/k_M + f/c_M  (10)
+
+Sign convention: ``u`` is the displacement imposed on the contact (normal: the overlap, > 0 when
+compressed; shear: the tangential displacement vector) and ``f`` is the force the element
+carries in the direction of ``u``. In the DEM the reaction on a particle is ``-f`` along the
+shear displacement (eq. 17 is eq. 16 written for that reaction); here everything is ``f``.
+
+Three schemes share one interface, ``state, f = step(coeffs, state, du)``:
+
+* ``"trapezoid"``: the paper's recurrence, eqs. (16) and (5), second order in dt. When
+  dt > 2 c_Ki/k_Ki the factor B_i/A_i is negative and the response rings from step to step
+  (see :func:`ringing_units`).
+* ``"exponential"``: exact integration of the (N+1)-dimensional linear ODE of the element for a
+  displacement that is linear within each step, through the eigen-decomposition of its state
+  matrix (similar to a symmetric negative semi-definite one). Exact at any dt, never rings.
+* ``"linear"``: a plain spring k parallel to a dashpot c (:class:`LinearParams`), the model of the
+  earlier pin-machine study, f = k u + c du/dt with du/dt = du/dt over the step.
+
+Units are SI throughout: k in N/m, c in N s/m, u in m, f in N, t and dt in s.
+
+Under ``jit``/``grad`` tracing the parameter checks of :func:`validate` cannot see values and are
+skipped: a traced non-positive stiffness gives NaN or a growing response, not an error. Validate
+concrete parameters at the boundary (config load, :func:`coefficients` called outside jit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SCHEMES = ("trapezoid", "exponential", "linear")
+
+
+def _as_array_if_seq(x):
+    return np.asarray(x, dtype=float) if isinstance(x, list | tuple) else x
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CreepParams:
+    """Parameters of one N-Kelvin + Maxwell element (a PyTree; leaves may carry a batch axis).
+
+    Attributes:
+      k_maxwell: Maxwell spring, N/m, shape ``(...)``.
+      c_maxwell: Maxwell dashpot, N s/m, shape ``(...)``.
+      k_kelvin: Kelvin springs, N/m, shape ``(..., N)``; N >= 1 is static (the last axis).
+      c_kelvin: Kelvin dashpots, N s/m, shape ``(..., N)``.
+    """
+
+    k_maxwell: jax.Array
+    c_maxwell: jax.Array
+    k_kelvin: jax.Array
+    c_kelvin: jax.Array
+
+    def __post_init__(self):
+        for name in ("k_kelvin", "c_kelvin"):
+            object.__setattr__(self, name, _as_array_if_seq(getattr(self, name)))
+
+    @property
+    def n_kelvin(self) -> int:
+        return int(np.shape(self.k_kelvin)[-1])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LinearParams:
+    """A linear spring (k, N/m) parallel to a dashpot (c, N s/m); leaves shape ``(...)``."""
+
+    k: jax.Array
+    c: jax.Array
+
+    n_kelvin = 1  # the state slot holds the total displacement
+
+
+class CreepState(NamedTuple):
+    """State of one element between steps.
+
+    f: force carried, N, shape ``()`` (normal) or ``(d,)`` (shear vector).
+    u_k: Kelvin displacements, m, shape ``(N,)`` or ``(N, d)``; for the linear scheme ``(1,)`` /
+      ``(1, d)`` holding the total displacement.
+    """
+
+    f: jax.Array
+    u_k: jax.Array
+
+
+class TrapezoidCoeffs(NamedTuple):
+    """Step coefficients of eqs. (16)/(5): f' = inv_c (du - sum g u_K - d f); u_K' = a u_K + h (f'+f).
+
+    inv_c = 1/C, d = D (shape ``(...)``); a = B/A, g = B/A - 1, h = dt/(2 c_K A) (shape ``(..., N)``).
+    """
+
+    inv_c: jax.Array
+    d: jax.Array
+    g: jax.Array
+    a: jax.Array
+    h: jax.Array
+
+
+class ExponentialCoeffs(NamedTuple):
+    """Exact one-step map x' = phi x + psi du of the state x = (f, u_K1..u_KN).
+
+    phi: shape ``(..., N+1, N+1)``; psi: shape ``(..., N+1)`` (N/m in row 0, dimensionless below).
+    """
+
+    phi: jax.Array
+    psi: jax.Array
+
+
+class LinearCoeffs(NamedTuple):
+    """f' = k u' + c_dt du with c_dt = c/dt (N/m)."""
+
+    k: jax.Array
+    c_dt: jax.Array
+
+
+Coeffs = TrapezoidCoeffs | ExponentialCoeffs | LinearCoeffs
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _concrete(x) -> np.ndarray | None:
+    if isinstance(x, jax.core.Tracer):
+        return None
+    return np.asarray(x, dtype=float)
+
+
+def validate(params: CreepParams | LinearParams, dt: float | None = None) -> None:
+    """Raise ``ValueError`` naming the parameter if a concrete value is non-physical.
+
+    Checks: every k and c finite and > 0, k_kelvin and c_kelvin of equal length N >= 1, dt > 0.
+    Traced values are skipped (see module docstring).
+    """
+    if dt is not None:
+        d = _concrete(dt)
+        if d is not None and not (np.all(np.isfinite(d)) and np.all(d > 0)):
+            raise ValueError(f"time step dt must be finite and > 0, got {dt!r}")
+    fields = dataclasses.fields(params)
+    for fld in fields:
+        v = _concrete(getattr(params, fld.name))
+        if v is None:
+            continue
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{fld.name} must be finite, got {v!r}")
+        if not np.all(v > 0):
+            raise ValueError(f"{fld.name} must be > 0 (SI units), got {v!r}")
+    if isinstance(params, CreepParams):
+        sk, sc = np.shape(params.k_kelvin), np.shape(params.c_kelvin)
+        if len(sk) == 0 or sk[-1] < 1:
+            raise ValueError(f"k_kelvin needs at least one Kelvin unit (a list), got shape {sk}")
+        if sk != sc:
+            raise ValueError(f"k_kelvin has shape {sk} but c_kelvin has shape {sc}; they must match")
+
+
+def ringing_units(params: CreepParams, dt: float) -> list[str]:
+    """Units whose trapezoid factor rings (changes sign each step) at this dt.
+
+    Kelvin unit i rings when B_i/A_i < 0, i.e. dt > 2 c_Ki/k_Ki; the force recurrence rings
+    under a held displacement when D > 0 (-D/C < 0). Concrete parameters only. Returns labels such
+    as ``"kelvin[1] (dt/tau = 25)"``; empty when the trapezoid is monotone.
+    """
+    out = []
+    kk = np.atleast_1d(np.asarray(params.k_kelvin, float))
+    ck = np.atleast_1d(np.asarray(params.c_kelvin, float))
+    ratio = dt * kk / ck
+    for i in range(kk.shape[-1]):
+        r = np.max(ratio[..., i])
+        if r > 2.0:
+            out.append(f"kelvin[{i}] (dt/tau = {r:.3g})")
+    c = trapezoid_coefficients(params, dt)
+    if np.any(np.asarray(c.d) > 0):
+        tau_m = np.max(dt * np.asarray(params.k_maxwell) / np.asarray(params.c_maxwell))
+        out.append(f"maxwell (dt/tau = {tau_m:.3g})")
+    return out
+
+
+# --------------------------------------------------------------------------- coefficients
+
+
+def trapezoid_coefficients(p: CreepParams, dt) -> TrapezoidCoeffs:
+    """Coefficients of eqs. (16)/(5) in a form that stays finite for dt/tau up to 1e6 and beyond."""
+    kk, ck = jnp.asarray(p.k_kelvin), jnp.asarray(p.c_kelvin)
+    km, cm = jnp.asarray(p.k_maxwell), jnp.asarray(p.c_maxwell)
+    denom = 2.0 * ck + dt * kk  # = 2 c A
+    h = dt / denom  # dt / (2 c A)
+    a = (2.0 * ck - dt * kk) / denom  # B / A
+    g = -2.0 * kk * h  # B / A - 1
+    s = jnp.sum(h, axis=-1)
+    c_big = s + 1.0 / km + 0.5 * dt / cm
+    d_big = s - 1.0 / km + 0.5 * dt / cm
+    return TrapezoidCoeffs(inv_c=1.0 / c_big, d=d_big, g=g, a=a, h=h)
+
+
+def _phi1(z):
+    """(e^z - 1)/z for z <= 0, finite and differentiable at z = 0."""
+    small = jnp.abs(z) < 1e-4
+    zs = jnp.where(small, -1.0, z)
+    return jnp.where(small, 1.0 + z / 2.0 + z * z / 6.0, jnp.expm1(zs) / zs)
+
+
+def exponential_coefficients(p: CreepParams, dt) -> ExponentialCoeffs:
+    """Exact step map of the element ODE dx/dt = M x + b v, v = du/dt constant in the step.
+
+    x = (f, u_K1..u_KN):  df/dt = k_M (v - f/c_M - sum_i (f - k_i u_i)/c_i),
+                          du_i/dt = (f - k_i u_i)/c_i.
+    With S = diag(1, 1/sqrt(k_M k_i)), S^-1 M S is symmetric; its eigenvalues (clamped to <= 0, the
+    physical sign, against round-off) give phi = exp(M dt) and psi = phi1(M dt) b dt / dt.
+    """
+    kk, ck = jnp.asarray(p.k_kelvin), jnp.asarray(p.c_kelvin)
+    km, cm = jnp.asarray(p.k_maxwell), jnp.asarray(p.c_maxwell)
+    return _exp_coeffs(km, cm, kk, ck, dt)
+
+
+def _exp_coeffs(km, cm, kk, ck, dt):
+    if km.ndim or cm.ndim or kk.ndim > 1:
+        batch = jnp.broadcast_shapes(km.shape, cm.shape, kk.shape[:-1], ck.shape[:-1])
+        n = kk.shape[-1]
+        args = (
+            jnp.broadcast_to(km, batch).reshape(-1),
+            jnp.broadcast_to(cm, batch).reshape(-1),
+            jnp.broadcast_to(kk, batch + (n,)).reshape(-1, n),
+            jnp.broadcast_to(ck, batch + (n,)).reshape(-1, n),
+        )
+        phi, psi = jax.vmap(lambda a, b, c, d: _exp_coeffs(a, b, c, d, dt))(*args)
+        return ExponentialCoeffs(phi.reshape(batch + phi.shape[1:]), psi.reshape(batch + (n + 1,)))
+    n = kk.shape[-1]
+    # symmetric, dimensionless generator Z = dt S^-1 M S
+    z00 = -dt * km * (1.0 / cm + jnp.sum(1.0 / ck))
+    z0i = dt * jnp.sqrt(km * kk) / ck
+    zii = -dt * kk / ck
+    z = jnp.zeros((n + 1, n + 1), dtype=z0i.dtype)
+    z = z.at[0, 0].set(z00).at[0, 1:].set(z0i).at[1:, 0].set(z0i)
+    z = z.at[jnp.arange(1, n + 1), jnp.arange(1, n + 1)].set(zii)
+    lam, v = jnp.linalg.eigh(z)
+    lam = jnp.minimum(lam, 0.0)
+    phi_sym = (v * jnp.exp(lam)) @ v.T
+    psi_sym = (v * _phi1(lam)) @ v[0]  # phi1(Z) e_0; b = k_M e_0 in the symmetric basis
+    s = jnp.concatenate([jnp.ones((1,), z0i.dtype), 1.0 / jnp.sqrt(km * kk)])
+    phi = s[:, None] * phi_sym / s[None, :]
+    psi = s * psi_sym * km  # S phi1(Z) S^-1 (k_M e_0), S^-1 e_0 = e_0
+    return ExponentialCoeffs(phi, psi)
+
+
+def linear_coefficients(p: LinearParams, dt) -> LinearCoeffs:
+    return LinearCoeffs(k=jnp.asarray(p.k), c_dt=jnp.asarray(p.c) / dt)
+
+
+def coefficients(params: CreepParams | LinearParams, dt, scheme: str = "trapezoid") -> Coeffs:
+    """Step coefficients for ``scheme``; compute once per (params, dt), reuse in every step.
+
+    Validates concrete parameters (see :func:`validate`).
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown contact scheme {scheme!r}; choose one of {SCHEMES}")
+    validate(params, dt)
+    if scheme == "linear":
+        if not isinstance(params, LinearParams):
+            raise TypeError("scheme 'linear' takes LinearParams(k, c)")
+        return linear_coefficients(params, dt)
+    if not isinstance(params, CreepParams):
+        raise TypeError(f"scheme {scheme!r} takes CreepParams")
+    if scheme == "trapezoid":
+        return trapezoid_coefficients(params, dt)
+    return exponential_coefficients(params, dt)
+
+
+def step_stiffness(coeffs: Coeffs) -> jax.Array:
+    """d f' / d du of one step (N/m): the stiffness the explicit integrator sees.
+
+    1/C for the trapezoid, psi_0 for the exponential scheme (both <= k_M), k + c/dt for linear.
+    """
+    if isinstance(coeffs, TrapezoidCoeffs):
+        return coeffs.inv_c
+    if isinstance(coeffs, ExponentialCoeffs):
+        return coeffs.psi[..., 0]
+    return coeffs.k + coeffs.c_dt
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def init_state(n_kelvin: int, dim: int | None = None, dtype=None) -> CreepState:
+    """Element at rest: zero force and zero Kelvin displacement. dim=None for a scalar direction."""
+    shape = () if dim is None else (dim,)
+    return CreepState(jnp.zeros(shape, dtype), jnp.zeros((n_kelvin,) + shape, dtype))
+
+
+def _per_unit(c, u_k):
+    """Broadcast a per-unit coefficient (N,) against u_k (N,) or (N, d)."""
+    return c.reshape(c.shape + (1,) * (u_k.ndim - 1))
+
+
+def step(coeffs: Coeffs, state: CreepState, du) -> tuple[CreepState, jax.Array]:
+    """Advance one element by one time step under the displacement increment ``du``.
+
+    Args:
+      coeffs: from :func:`coefficients` (unbatched: one contact; ``jax.vmap`` for many).
+      state: :class:`CreepState` at step t.
+      du: u^{t+1} - u^t, m, shape ``()`` or ``(d,)`` like ``state.f``.
+    Returns:
+      (state at t+1, force f^{t+1} in N).
+    """
+    f, u_k = state
+    if isinstance(coeffs, TrapezoidCoeffs):
+        rhs = du - jnp.sum(_per_unit(coeffs.g, u_k) * u_k, axis=0) - coeffs.d * f  # eq. (16)
+        f_new = coeffs.inv_c * rhs
+        u_new = _per_unit(coeffs.a, u_k) * u_k + _per_unit(coeffs.h, u_k) * (f_new + f)  # eq. (5)
+    elif isinstance(coeffs, ExponentialCoeffs):
+        x = jnp.concatenate([f[None], u_k], axis=0)  # (N+1,) or (N+1, d)
+        phi, psi = coeffs.phi, coeffs.psi
+        x_new = jnp.tensordot(phi, x, axes=1) + _per_unit(psi, x) * du
+        f_new, u_new = x_new[0], x_new[1:]
+    else:
+        u_new = u_k + du
+        f_new = coeffs.k * u_new[0] + coeffs.c_dt * du
+    return CreepState(f_new, u_new), f_new
+
+
+def force_history(params, u, dt, scheme: str = "trapezoid") -> jax.Array:
+    """Force carried under a displacement history, by ``lax.scan`` over :func:`step`.
+
+    Args:
+      params: :class:`CreepParams` (or :class:`LinearParams` for ``scheme="linear"``), unbatched.
+      u: displacement history, m, shape ``(T+1,)`` or ``(T+1, d)``; u[0] is the state at rest.
+      dt: step, s.
+    Returns:
+      f: N, same shape as ``u``, ``f[0] = 0``.
+    """
+    u = jnp.asarray(u)
+    coeffs = coefficients(params, dt, scheme)
+    n = 1 if scheme == "linear" else params.n_kelvin
+    state = init_state(n, None if u.ndim == 1 else u.shape[1], u.dtype)
+    du = jnp.diff(u, axis=0)
+
+    def body(s, d):
+        return step(coeffs, s, d)
+
+    _, f = jax.lax.scan(body, state, du)
+    return jnp.concatenate([jnp.zeros_like(u[:1]), f], axis=0)
+
+
+def displacement_history(params: CreepParams, f, dt, scheme: str = "trapezoid") -> jax.Array:
+    """Force-driven form: displacement under a force history f (N, shape ``(T+1,)``).
+
+    ``f[0]`` is applied at t = 0 with the instantaneous (Maxwell spring) response u[0] = f[0]/k_M,
+    so a constant ``f`` gives u(t) = f J(t) (a creep test). Between samples f is linear in time.
+    ``"trapezoid"`` uses eqs. (5) and (16) solved for du; ``"exponential"`` integrates each
+    Kelvin unit exactly and the Maxwell unit exactly (both linear in f).
+    """
+    validate(params, dt)
+    f = jnp.asarray(f)
+    kk, ck = jnp.asarray(params.k_kelvin), jnp.asarray(params.c_kelvin)
+    km, cm = jnp.asarray(params.k_maxwell), jnp.asarray(params.c_maxwell)
+    if scheme == "trapezoid":
+        c = trapezoid_coefficients(params, dt)
+        c_big = 1.0 / c.inv_c
+
+        def body(carry, ff):
+            u, uk = carry
+            f0, f1 = ff
+            u1 = u + jnp.sum(c.g * uk) + c_big * f1 + c.d * f0
+            return (u1, c.a * uk + c.h * (f1 + f0)), u1
+    elif scheme == "exponential":
+        z = dt * kk / ck
+        e = jnp.exp(-z)
+        p1 = _phi1(-z)  # (1 - e^-z)/z
+
+        def body(carry, ff):
+            u, uk = carry
+            f0, f1 = ff
+            uk1 = e * uk + (1.0 - e) / kk * f0 + (1.0 - p1) / kk * (f1 - f0)
+            um = u - jnp.sum(uk)
+            um1 = um + (f1 - f0) / km + 0.5 * dt * (f0 + f1) / cm
+            u1 = um1 + jnp.sum(uk1)
+            return (u1, uk1), u1
+    else:
+        raise ValueError(f"displacement_history supports 'trapezoid' and 'exponential', not {scheme!r}")
+    u0 = f[0] / km
+    _, u = jax.lax.scan(body, (u0, jnp.zeros_like(kk * f[0])), (f[:-1], f[1:]))
+    return jnp.concatenate([u0[None], u])
+
+
+def compliance(params: CreepParams | LinearParams, t) -> jax.Array:
+    """Analytic creep displacement per unit force held from t = 0, m/N (t >= 0, s).
+
+    J(t) = 1/k_M + t/c_M + sum_i (1 - exp(-t k_i/c_i))/k_i; for LinearParams (1 - exp(-t k/c))/k.
+    Broadcasts a batch of parameter sets against ``t`` when shapes allow.
+    """
+    t = jnp.asarray(t)
+    if isinstance(params, LinearParams):
+        return -jnp.expm1(-t * params.k / params.c) / params.k
+    kk, ck = jnp.asarray(params.k_kelvin), jnp.asarray(params.c_kelvin)
+    kelvin = -jnp.expm1(-t[..., None] * kk / ck) / kk
+    return 1.0 / params.k_maxwell + t / params.c_maxwell + jnp.sum(kelvin, axis=-1)

@@ -1,0 +1,1 @@
+"""Fitting Kelvin/Maxwell parameters to measured creep curves (closed form and through the DEM)."""
