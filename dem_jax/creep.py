@@ -3,7 +3,8 @@
 Physics (Shimizu, Ito & Sadakane; ../shared/docs/creep-model.md). One force f passes through
 every unit and the displacements add up (eq. 13):
 
-    u = sum_i u_Ki + u_M,   f = k_Ki u_Ki + c_Ki du_Ki/dt  (1),   du_M/dt = (df/dt)/k_M + f/c_M  (10)
+    u = sum_i u_Ki + u_M  (13),   f = k_Ki u_Ki + c_Ki du_Ki/dt  (1),
+    du_M/dt = (df/dt)/k_M + f/c_M  (10)
 
 Sign convention: ``u`` is the displacement imposed on the contact (normal: the overlap, > 0 when
 compressed; shear: the tangential displacement vector) and ``f`` is the force the element
@@ -94,9 +95,11 @@ class CreepState(NamedTuple):
 
 
 class TrapezoidCoeffs(NamedTuple):
-    """Step coefficients of eqs. (16)/(5): f' = inv_c (du - sum g u_K - d f); u_K' = a u_K + h (f'+f).
+    """Step coefficients of eqs. (16)/(5).
 
-    inv_c = 1/C, d = D (shape ``(...)``); a = B/A, g = B/A - 1, h = dt/(2 c_K A) (shape ``(..., N)``).
+    f' = inv_c (du - sum g u_K - d f);  u_K' = a u_K + h (f' + f).
+    inv_c = 1/C, d = D (shape ``(...)``); a = B/A, g = B/A - 1, h = dt/(2 c_K A)
+    (shape ``(..., N)``).
     """
 
     inv_c: jax.Array
@@ -159,28 +162,52 @@ def validate(params: CreepParams | LinearParams, dt: float | None = None) -> Non
         if len(sk) == 0 or sk[-1] < 1:
             raise ValueError(f"k_kelvin needs at least one Kelvin unit (a list), got shape {sk}")
         if sk != sc:
-            raise ValueError(f"k_kelvin has shape {sk} but c_kelvin has shape {sc}; they must match")
+            raise ValueError(
+                f"k_kelvin has shape {sk} but c_kelvin has shape {sc}; they must match"
+            )
 
 
 def ringing_units(params: CreepParams, dt: float) -> list[str]:
-    """Units whose trapezoid factor rings (changes sign each step) at this dt.
+    """Why the trapezoid rings (a mode changes sign each step) at this dt; empty if it does not.
 
-    Kelvin unit i rings when B_i/A_i < 0, i.e. dt > 2 c_Ki/k_Ki; the force recurrence rings
-    under a held displacement when D > 0 (-D/C < 0). Concrete parameters only. Returns labels such
-    as ``"kelvin[1] (dt/tau = 25)"``; empty when the trapezoid is monotone.
+    The recurrence (16)/(5) is the trapezoidal rule for the element ODE dx/dt = M x + b du/dt
+    (x = (f, u_K1..u_KN), see :func:`exponential_coefficients`). A mode of M with eigenvalue
+    -1/tau is multiplied each step by (1 - dt/(2 tau)) / (1 + dt/(2 tau)), negative exactly when
+    dt/tau > 2. So the trapezoid rings iff dt |lambda_min(M)| > 2, and the list is empty iff it
+    does not. The labels name the unit responsible where one alone suffices:
+
+    * ``"kelvin[i] (dt/tau = r)"``: r = dt k_Ki/c_Ki > 2, i.e. B_i/A_i < 0;
+    * ``"maxwell (dt/tau = r)"``: r = dt k_M (1/c_M + sum_i 1/(A_i c_Ki)) > 2, i.e. D > 0: the force
+      recurrence -D/C < 0 (the Maxwell spring discharging through all the dashpots);
+    * ``"element (dt/tau = r)"``: neither alone, but the coupled fastest mode rings,
+      r = dt |lambda_min(M)| > 2 (e.g. k_M = k_K = c_K = 1, c_M -> inf, 1 < dt <= 2).
+
+    Concrete parameters only (a batch reports its worst member).
     """
-    out = []
+    km = np.asarray(params.k_maxwell, float)
+    cm = np.asarray(params.c_maxwell, float)
     kk = np.atleast_1d(np.asarray(params.k_kelvin, float))
     ck = np.atleast_1d(np.asarray(params.c_kelvin, float))
+    out = []
     ratio = dt * kk / ck
     for i in range(kk.shape[-1]):
         r = np.max(ratio[..., i])
         if r > 2.0:
             out.append(f"kelvin[{i}] (dt/tau = {r:.3g})")
-    c = trapezoid_coefficients(params, dt)
-    if np.any(np.asarray(c.d) > 0):
-        tau_m = np.max(dt * np.asarray(params.k_maxwell) / np.asarray(params.c_maxwell))
-        out.append(f"maxwell (dt/tau = {tau_m:.3g})")
+    r_force = dt * km * (1.0 / cm + np.sum(1.0 / (ck + 0.5 * dt * kk), axis=-1))  # 2 D k_M + 2
+    if np.max(r_force) > 2.0:
+        out.append(f"maxwell (dt/tau = {np.max(r_force):.3g})")
+    if not out:
+        # Z = dt S^-1 M S, symmetric (as in _exp_coeffs); its eigenvalues are dt * eig(M).
+        n = kk.shape[-1]
+        batch = np.broadcast_shapes(km.shape, cm.shape, kk.shape[:-1], ck.shape[:-1])
+        z = np.zeros(batch + (n + 1, n + 1))
+        z[..., 0, 0] = -dt * km * (1.0 / cm + np.sum(1.0 / ck, axis=-1))
+        z[..., 0, 1:] = z[..., 1:, 0] = dt * np.sqrt(km[..., None] * kk) / ck
+        z[..., np.arange(1, n + 1), np.arange(1, n + 1)] = -dt * kk / ck
+        r_mode = float(np.max(-np.linalg.eigvalsh(z)[..., 0]))
+        if r_mode > 2.0:
+            out.append(f"element (dt/tau = {r_mode:.3g})")
     return out
 
 
@@ -336,10 +363,13 @@ def force_history(params, u, dt, scheme: str = "trapezoid") -> jax.Array:
     Returns:
       f: N, same shape as ``u``, ``f[0] = 0``.
     """
-    u = jnp.asarray(u)
     coeffs = coefficients(params, dt, scheme)
+    # the usual promotion of u with the parameters (float32 u and float64 params give float64);
+    # the scan carry must have the promoted dtype from the start
+    dtype = jnp.result_type(jnp.asarray(u).dtype, *jax.tree_util.tree_leaves(coeffs))
+    u = jnp.asarray(u, dtype)
     n = 1 if scheme == "linear" else params.n_kelvin
-    state = init_state(n, None if u.ndim == 1 else u.shape[1], u.dtype)
+    state = init_state(n, None if u.ndim == 1 else u.shape[1], dtype)
     du = jnp.diff(u, axis=0)
 
     def body(s, d):
@@ -384,7 +414,9 @@ def displacement_history(params: CreepParams, f, dt, scheme: str = "trapezoid") 
             u1 = um1 + jnp.sum(uk1)
             return (u1, uk1), u1
     else:
-        raise ValueError(f"displacement_history supports 'trapezoid' and 'exponential', not {scheme!r}")
+        raise ValueError(
+            f"displacement_history: scheme must be 'trapezoid' or 'exponential', got {scheme!r}"
+        )
     u0 = f[0] / km
     _, u = jax.lax.scan(body, (u0, jnp.zeros_like(kk * f[0])), (f[:-1], f[1:]))
     return jnp.concatenate([u0[None], u])
