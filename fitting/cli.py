@@ -1,0 +1,361 @@
+"""``dem-jax fit``: fit creep-element parameters to a creep curve, from a TOML config.
+
+    dem-jax fit [CONFIG.toml] [--data CURVE.csv] [--out FILE.h5] [--set key=value ...]
+
+Without CONFIG the embedded default (:data:`DEFAULT_CONFIG_TOML`, the same text as
+``configs/fit_bulk_peg1500.toml``) fits the shipped PEG 1500 curve. The config is dispatched
+on ``[fit] mode``: ``"bulk"`` (closed-form fit of J(t), :mod:`fitting.bulk`) is implemented;
+``"dem"`` (through DEM simulations) is planned and refused with a :class:`ConfigError` for now.
+A new mode registers a :class:`Mode` (its schema and its runner) in :data:`MODES`.
+
+Paths: ``fit.data`` relative to the config file's folder (to the working directory for the
+embedded default), or ``builtin:NAME`` for a shipped curve; ``--data`` relative to the working
+directory; the HDF5 file (``--out`` or ``output.path``) relative to the working directory, the
+PNG plot next to it (same name, ``.png``).
+
+Output: one JSON line on stdout (J0, J, tau, eta_N, rms_residual, n_kelvin, ...); progress on
+stderr only when stderr is a terminal; errors as ``dem-jax fit: error: ...`` on stderr, exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from dem_jax.config import ConfigError, Field, apply_overrides, load_toml, resolve
+
+DEFAULT_CONFIG_TOML = """\
+# dem-jax fit: closed-form ("bulk") fit of a creep compliance curve by N Kelvin units + one
+# Maxwell unit, J(t) = J0 + t/eta_N + sum_i J_i (1 - exp(-t/tau_i)).
+# Data: the six-element model curve of PEG 1500 (Purwar, Padhye & Lim 1984, J. Soc. Cosmet.
+# Chem. 35:115-129, Table II) shipped with the package -- a model curve from published fitted
+# parameters, not raw instrument data (fitting/data/README.md).
+# Run: dem-jax fit configs/fit_bulk_peg1500.toml   (the same as plain `dem-jax fit`)
+
+[fit]
+mode = "bulk"                # "bulk" (closed form); "dem" (through the DEM) is planned
+data = "builtin:peg1500"     # CSV path (relative to this file) or builtin:NAME
+kind = ""                    # "shear" | "compression"; "" = from the file's "# kind:" line
+n_kelvin = "auto"            # "auto" (chosen by `criterion`) or 1..4
+n_max = 4                    # largest N tried by "auto"
+criterion = "aicc"           # "aicc" | "bic" | "aic"
+weighting = "relative"       # "relative" (every time counts) | "absolute"
+starts = 4                   # starts per N (start 0 deterministic, others jittered by seed)
+seed = 0
+adam_steps = 50              # Adam warm-up in log-parameter space (0: none) ...
+learning_rate = 0.05         # ... with this step size
+max_iter = 500               # then L-BFGS (zoom line search) for at most this many iterations
+ftol = 1e-10                 # stop when no start improves its loss by more than this (relative)
+
+[output]
+path = "fit_bulk.h5"         # relative to the working directory; --out overrides
+plot = true                  # PNG next to the HDF5 file (needs matplotlib, extra "plot")
+plot_log_time = true         # log time axis (the t = 0 point is then left out of the plot)
+"""
+
+BUILTIN_PREFIX = "builtin:"
+
+COMMON_SCHEMA = {
+    "mode": Field(str, "bulk", choices=("bulk", "dem"), doc="which fit to run"),
+    "data": Field(str, "builtin:peg1500", doc="creep curve CSV or builtin:NAME"),
+    "kind": Field(str, "", choices=("", "shear", "compression")),
+    "stress_Pa": Field(float, None, positive=True, doc="stress of a time_s,strain curve"),
+    "n_kelvin": Field("any", "auto", doc='"auto" or 1..4'),
+}
+
+BULK_SCHEMA = {
+    "fit": {
+        **COMMON_SCHEMA,
+        "n_max": Field(int, 4, positive=True),
+        "criterion": Field(str, "aicc", choices=("aicc", "bic", "aic")),
+        "weighting": Field(str, "relative", choices=("relative", "absolute")),
+        "starts": Field(int, 4, positive=True),
+        "seed": Field(int, 0, nonneg=True),
+        "adam_steps": Field(int, 50, nonneg=True),
+        "learning_rate": Field(float, 0.05, positive=True),
+        "max_iter": Field(int, 500, positive=True),
+        "ftol": Field(float, 1e-10, positive=True),
+    },
+    "output": {
+        "path": Field(str, "fit_bulk.h5"),
+        "plot": Field(bool, True),
+        "plot_log_time": Field(bool, True),
+    },
+}
+
+
+class Mode(NamedTuple):
+    """A fit mode: its config schema and ``run(cfg, data_path, out_path, progress) -> dict``."""
+
+    schema: dict
+    run: Callable
+
+
+#: Modes known but not implemented yet, with the message given to the user.
+PLANNED = {
+    "dem": (
+        "fit.mode = 'dem' (fitting the contact parameters through DEM simulations of the "
+        "creep test) is not available yet; use mode = 'bulk' (closed-form fit of the bulk "
+        "creep curve)"
+    ),
+}
+
+
+def _n_kelvin(value, n_max: int):
+    if value == "auto":
+        return "auto"
+    if isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= 4:
+        if value > n_max:
+            raise ConfigError(f"fit.n_kelvin = {value} is larger than fit.n_max = {n_max}")
+        return value
+    raise ConfigError(f'fit.n_kelvin must be "auto" or an integer 1..4, got {value!r}')
+
+
+def resolve_config(raw: dict) -> dict:
+    """Validate a raw config (TOML dict) for its ``fit.mode``; fill in defaults.
+
+    Raises :class:`ConfigError` naming the key: unknown keys, wrong types, a planned mode.
+    """
+    fit = raw.get("fit", {})
+    if not isinstance(fit, dict):
+        raise ConfigError("fit must be a table")
+    mode_schema = {"mode": COMMON_SCHEMA["mode"]}
+    mode = resolve({"mode": fit.get("mode", "bulk")}, mode_schema, "fit.")["mode"]
+    if mode in PLANNED:
+        raise ConfigError(PLANNED[mode])
+    cfg = resolve(raw, MODES[mode].schema)
+    cfg["fit"]["n_kelvin"] = _n_kelvin(cfg["fit"]["n_kelvin"], cfg["fit"].get("n_max", 4))
+    return cfg
+
+
+def data_path(spec: str, base_dir: Path) -> Path:
+    """``builtin:NAME`` -> the shipped file; a relative path -> under ``base_dir``."""
+    from fitting.data import CurveError, builtin_path
+
+    if spec.startswith(BUILTIN_PREFIX):
+        try:
+            return builtin_path(spec[len(BUILTIN_PREFIX) :])
+        except CurveError as e:
+            raise ConfigError(f"fit.data = {spec!r}: {e}") from None
+    p = Path(spec).expanduser()
+    return p if p.is_absolute() else base_dir / p
+
+
+# --------------------------------------------------------------------------- bulk mode
+
+
+def run_bulk(cfg: dict, data: Path, out: Path, progress=None) -> dict:
+    """Load the curve, fit, write HDF5 (+ PNG); return the JSON summary."""
+    from fitting.bulk import fit_bulk
+    from fitting.data import load_curve
+
+    f = cfg["fit"]
+    curve = load_curve(data, kind=f["kind"] or None, stress_Pa=f["stress_Pa"])
+    res = fit_bulk(
+        curve,
+        f["n_kelvin"],
+        n_max=min(f["n_max"], 4),
+        criterion=f["criterion"],
+        starts=f["starts"],
+        max_iter=f["max_iter"],
+        adam_steps=f["adam_steps"],
+        learning_rate=f["learning_rate"],
+        seed=f["seed"],
+        weighting=f["weighting"],
+        ftol=f["ftol"],
+        progress=progress,
+    )
+    write_bulk_h5(out, res, curve, cfg)
+    summary = res.summary()
+    summary["material"] = curve.label
+    summary["out"] = str(out)
+    summary["plot"] = None
+    if cfg["output"]["plot"]:
+        png = out.with_suffix(".png")
+        if plot_bulk(png, res, curve, log_time=cfg["output"]["plot_log_time"]):
+            summary["plot"] = str(png)
+    return summary
+
+
+def write_bulk_h5(path: Path, res, curve, cfg: dict) -> None:
+    """HDF5 layout (SI units in the dataset names):
+
+    attrs: mode, n_kelvin, criterion, rms_residual, rms_relative, converged, kind, data_path,
+      config (resolved, JSON)
+    data/: time_s, compliance_per_Pa (attrs: kind, metadata and notes as JSON, path)
+    fit/: compliance_per_Pa, residual_per_Pa, residual_relative (at the data times),
+      curve_time_s, curve_compliance_per_Pa (dense), loss_history
+    parameters/: J0, J, tau, eta_N, se_J0, se_J, se_tau, se_eta_N, correlation
+      (attr names: its row order), cond
+    selection/: n_kelvin, aicc, bic, aic, rss, rms_relative (one entry per tried N)
+    element/: the bulk element k_maxwell, c_maxwell, k_kelvin, c_kelvin (fitting.bulk.bulk_element)
+    """
+    from dem_jax.output import atomic_h5, write_config
+
+    with atomic_h5(path) as fh:
+        write_config(fh, cfg)
+        fh.attrs["mode"] = "bulk"
+        fh.attrs["n_kelvin"] = res.n_kelvin
+        fh.attrs["criterion"] = res.criterion
+        fh.attrs["rms_residual"] = res.rms_residual
+        fh.attrs["rms_relative"] = res.rms_relative
+        fh.attrs["converged"] = res.converged
+        fh.attrs["kind"] = curve.kind
+        fh.attrs["data_path"] = str(curve.path) if curve.path else ""
+        d = fh.create_group("data")
+        d["time_s"] = curve.time
+        d["compliance_per_Pa"] = curve.compliance
+        d.attrs["kind"] = curve.kind
+        d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+        d.attrs["notes"] = json.dumps(list(curve.notes))
+        g = fh.create_group("fit")
+        g["compliance_per_Pa"] = res.fitted
+        g["residual_per_Pa"] = res.residual
+        g["residual_relative"] = res.residual_relative
+        ct, cj = res.curve()
+        g["curve_time_s"] = ct
+        g["curve_compliance_per_Pa"] = cj
+        g["loss_history"] = res.loss_history
+        p = fh.create_group("parameters")
+        p["J0"] = res.J0
+        p["J"] = np.asarray(res.J)
+        p["tau"] = np.asarray(res.tau)
+        p["eta_N"] = res.eta_N
+        p["se_J0"] = res.se_J0
+        p["se_J"] = np.asarray(res.se_J)
+        p["se_tau"] = np.asarray(res.se_tau)
+        p["se_eta_N"] = res.se_eta_N
+        p["correlation"] = res.correlation
+        p["correlation"].attrs["names"] = json.dumps(list(res.param_names))
+        p["cond"] = res.cond
+        s = fh.create_group("selection")
+        ns = sorted(res.selection)
+        s["n_kelvin"] = np.asarray(ns)
+        for key in ("aicc", "bic", "aic", "rss", "rms_relative"):
+            s[key] = np.asarray([res.selection[n][key] for n in ns])
+        e = fh.create_group("element")
+        el = res.to_creep_params()
+        e.attrs["doc"] = "bulk element: k_M = 1/J0, c_M = eta_N, k_i = 1/J_i, c_i = tau_i/J_i"
+        for name in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
+            e[name] = np.asarray(getattr(el, name))
+
+
+def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
+    """Data vs fit and the relative residual; False (with a note on stderr) without matplotlib."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        print(
+            "dem-jax fit: note: matplotlib is not installed (extra 'plot'); no plot written",
+            file=sys.stderr,
+        )
+        return False
+    fig = Figure(figsize=(6.4, 6.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax, axr = fig.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    t, keep = curve.time, np.ones(len(curve), bool)
+    ct, cj = res.curve()
+    ckeep = np.ones(ct.size, bool)
+    if log_time:
+        keep, ckeep = t > 0, ct > 0
+    sym = "D(t)" if curve.kind == "compression" else "J(t)"
+    ax.plot(t[keep], curve.compliance[keep], "o", ms=4, mfc="none", label="data")
+    ax.plot(ct[ckeep], cj[ckeep], "-", label=f"fit, N = {res.n_kelvin} Kelvin + Maxwell")
+    ax.set_ylabel(f"{sym}, 1/Pa")
+    ax.set_title(f"{curve.label}: rms relative residual {res.rms_relative:.2g}", fontsize=10)
+    ax.legend(loc="upper left")
+    axr.plot(t[keep], 100 * res.residual_relative[keep], ".-")
+    axr.axhline(0.0, color="0.5", lw=0.8)
+    axr.set_ylabel("residual, %")
+    axr.set_xlabel("time, s")
+    if log_time:
+        axr.set_xscale("log")
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    return True
+
+
+MODES: dict[str, Mode] = {"bulk": Mode(BULK_SCHEMA, run_bulk)}
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _tty_progress():
+    """Progress printer for a terminal on stderr (None otherwise), at most every 0.5 s."""
+    if not sys.stderr.isatty():
+        return None
+    last = [-1.0]
+
+    def show(info: dict):
+        if info["elapsed"] - last[0] < 0.5 and info["phase"] != "adam":
+            return
+        last[0] = info["elapsed"]
+        parts = "  ".join(
+            f"N={n} loss {v:.3e} |g| {info['grad_norm'][n]:.1e}" for n, v in info["loss"].items()
+        )
+        print(
+            f"[fit] {info['phase']:5s} iter {info['iter']:5d}  {parts}  {info['elapsed']:6.1f} s",
+            file=sys.stderr,
+        )
+
+    return show
+
+
+def _fit_main(args) -> int:
+    from fitting.bulk import FitError
+    from fitting.data import CurveError
+
+    t0 = time.perf_counter()
+    try:
+        if args.config:
+            cfg_path = Path(args.config)
+            raw = load_toml(cfg_path)
+            base = cfg_path.resolve().parent
+        else:
+            raw = tomllib.loads(DEFAULT_CONFIG_TOML)
+            base = Path.cwd()
+        raw = apply_overrides(raw, args.set)
+        if args.data:
+            fit = raw.setdefault("fit", {})
+            if not isinstance(fit, dict):
+                raise ConfigError("fit must be a table")
+            fit["data"] = str(Path(args.data).expanduser().resolve())
+        cfg = resolve_config(raw)
+        data = data_path(cfg["fit"]["data"], base)
+        out = Path(args.out) if args.out else Path(cfg["output"]["path"])
+        summary = MODES[cfg["fit"]["mode"]].run(cfg, data, out, _tty_progress())
+    except (ConfigError, CurveError, FitError) as e:
+        print(f"dem-jax fit: error: {e}", file=sys.stderr)
+        return 2
+    summary["wall_s"] = round(time.perf_counter() - t0, 3)
+    print(json.dumps(summary))
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register ``fit`` on an ``argparse`` sub-parser collection (``dem_jax.cli``)."""
+    p = subparsers.add_parser(
+        "fit",
+        help="fit creep-element parameters to a creep curve (default: shipped PEG 1500 curve)",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("config", nargs="?", help="fit config TOML (default: the embedded PEG fit)")
+    p.add_argument("--data", help="creep curve CSV (overrides fit.data; relative to the cwd)")
+    p.add_argument("--out", help="HDF5 output file (overrides output.path)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set fit.n_kelvin=2 (repeatable)",
+    )
+    p.set_defaults(func=_fit_main)
