@@ -150,23 +150,28 @@ def _runners(chunk: int, adam_steps: int, learning_rate: float):
         # would compile the chunk twice. Adding a strong zero makes them strong from the start.
         return jax.tree.map(lambda x: x + jnp.zeros((), x.dtype), lbfgs.init(theta))
 
-    def lbfgs_chunk(theta, state, mask, t, y, w):
+    def lbfgs_chunk(theta, state, best, best_loss, mask, t, y, w):
+        # ``best`` is the lowest-loss iterate seen: a line search that fails at the noise floor
+        # can throw the last iterate off, the best one stays.
         def body(carry, _):
-            th, st = carry
+            th, st, b, bl = carry
             v, g = value_and_grad(th, t, y, w, mask, state=st)
+            better = v < bl
+            b, bl = jnp.where(better, th, b), jnp.where(better, v, bl)
             u, st = lbfgs.update(
                 g, st, th, value=v, grad=g, value_fn=_loss, t=t, y=y, w=w, mask=mask
             )
-            return (optax.apply_updates(th, u), st), (v, jnp.linalg.norm(g))
+            return (optax.apply_updates(th, u), st, b, bl), (v, jnp.linalg.norm(g))
 
-        (theta, state), (vs, gs) = jax.lax.scan(body, (theta, state), None, chunk)
-        return theta, state, vs, gs
+        carry = (theta, state, best, best_loss)
+        (theta, state, best, best_loss), (vs, gs) = jax.lax.scan(body, carry, None, chunk)
+        return theta, state, best, best_loss, vs, gs
 
     shared = (None, None, None)
     return (
         jax.jit(jax.vmap(adam_run, in_axes=(0, 0, *shared))),
         jax.jit(jax.vmap(lbfgs_init)),
-        jax.jit(jax.vmap(lbfgs_chunk, in_axes=(0, 0, 0, *shared))),
+        jax.jit(jax.vmap(lbfgs_chunk, in_axes=(0, 0, 0, 0, 0, *shared))),
         jax.jit(jax.vmap(_loss, in_axes=(0, *shared, 0))),
     )
 
@@ -225,8 +230,8 @@ def _trim(theta: np.ndarray, n: int, k: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class _Run:
-    theta: np.ndarray  # (M, 2 + 2K)
-    loss: np.ndarray  # (M,) loss at the final theta (inf if not finite)
+    theta: np.ndarray  # (M, 2 + 2K) the best iterate of each member
+    loss: np.ndarray  # (M,) its loss (inf if not finite)
     history: np.ndarray  # (M, iters) loss before each update
     n_iter: int
     converged: np.ndarray  # (M,) bool: the loss stopped decreasing (by ftol) at some chunk
@@ -241,10 +246,11 @@ def _optimise(theta, mask, t, y, w, max_iter, adam_steps, learning_rate, ftol, c
         hist.append(np.asarray(vs))
         report("adam", adam_steps, np.asarray(vs)[:, -1], np.asarray(gs)[:, -1])
     state = init(theta)
+    best, best_loss = theta, jnp.full(theta.shape[0], jnp.inf, dtype=theta.dtype)
     it, prev = 0, None
     converged = np.zeros(theta.shape[0], bool)
     while it < max_iter:
-        theta, state, vs, gs = run(theta, state, mask, t, y, w)
+        theta, state, best, best_loss, vs, gs = run(theta, state, best, best_loss, mask, t, y, w)
         vs, gs = np.asarray(vs), np.asarray(gs)[:, -1]
         hist.append(vs)
         it += chunk
@@ -259,7 +265,11 @@ def _optimise(theta, mask, t, y, w, max_iter, adam_steps, learning_rate, ftol, c
         prev = last
     final = np.asarray(loss(theta, t, y, w, mask))
     final = np.where(np.isfinite(final), final, np.inf)
-    return _Run(np.asarray(theta), final, np.concatenate(hist, axis=1), it, converged)
+    best_loss = np.where(np.isfinite(best_loss), np.asarray(best_loss), np.inf)
+    use_last = final <= best_loss
+    theta = np.where(use_last[:, None], np.asarray(theta), np.asarray(best))
+    final = np.minimum(final, best_loss)
+    return _Run(theta, final, np.concatenate(hist, axis=1), it, converged)
 
 
 # --------------------------------------------------------------------------- result
@@ -489,7 +499,7 @@ def fit_bulk(
         )
 
     t_start = _time.perf_counter()
-    k = max(ns)
+    k = N_MAX  # every N padded to the same shape: one compilation per number of members
     thetas = [_pad(initial_guesses(t_np, y_np, n, starts, seed), n, k) for n in ns]
     masks = [np.tile((np.arange(k) < n).astype(float), (starts, 1)) for n in ns]
     member_n = np.repeat(ns, starts)

@@ -117,36 +117,40 @@ def _check_values(t, j, where, jname):
     """Physical checks shared by the loader and the dataclass; ``where(i)`` names point i."""
     if t.shape[0] < 2:
         raise CurveError(f"a creep curve needs at least 2 points, got {t.shape[0]}")
-    for arr, name in ((t, "time_s"), (j, jname)):
+
+    def at(i, name):
+        return f"{where(i)}, column {name!r}"
+
+    for arr, name in ((t, _TIME), (j, jname)):
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
             i = int(bad[0])
-            raise CurveError(f"{where(i)}: {name} = {arr[i]!r} is not finite")
+            raise CurveError(f"{at(i, name)}: {float(arr[i])!r} is not finite")
     bad = np.flatnonzero(t < 0)
     if bad.size:
         i = int(bad[0])
-        raise CurveError(f"{where(i)}: time_s = {t[i]!r} is negative (time runs from the load)")
+        raise CurveError(f"{at(i, _TIME)}: {float(t[i])!r} is negative (time runs from the load)")
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
         raise CurveError(
-            f"{where(i)}: time_s = {t[i]!r} is not greater than the previous {t[i - 1]!r}; "
-            "times must be strictly increasing (sort the rows, drop duplicates)"
+            f"{at(i, _TIME)}: {float(t[i])!r} is not greater than the previous "
+            f"{float(t[i - 1])!r}; times must be strictly increasing (sort, drop duplicates)"
         )
     bad = np.flatnonzero(j <= 0)
     if bad.size:
         i = int(bad[0])
         raise CurveError(
-            f"{where(i)}: {jname} = {j[i]!r} must be > 0 (a creep compliance includes the "
+            f"{at(i, jname)}: {float(j[i])!r} must be > 0 (a creep compliance includes the "
             "instantaneous part J0 > 0; drop a zero reading taken before the load)"
         )
     q = max(1, t.shape[0] // 4)
     head, tail = float(np.mean(j[:q])), float(np.mean(j[-q:]))
     if tail < head:
         raise CurveError(
-            f"{jname} decreases overall (mean of the first {q} points {head:.4g}, of the last "
-            f"{q} {tail:.4g}): a creep compliance grows with time. Is this a relaxation "
-            "modulus (Pa) or a stress instead of a compliance (1/Pa)?"
+            f"column {jname!r} decreases overall (mean of the first {q} points {head:.4g}, of "
+            f"the last {q} {tail:.4g}): a creep compliance grows with time. Is this a "
+            "relaxation modulus (Pa) or a stress instead of a compliance (1/Pa)?"
         )
 
 
@@ -288,7 +292,7 @@ def load_curve(
             if bad.size:
                 i = int(bad[0])
                 raise CurveError(
-                    f"{where(i)}, column 'stress_Pa': {stress[i]!r} must be finite and > 0 (Pa)"
+                    f"{where(i)}, column 'stress_Pa': {float(stress[i])!r} must be finite and > 0"
                 )
         elif meta_stress is None:
             raise CurveError(
