@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from fitting.cli import add_parser as add_fit_parser
+
 
 def _creep_demo(args) -> int:
     import numpy as np
@@ -38,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--t-end", type=float, default=2.0)
     d.add_argument("--steps", type=int, default=2000)
     d.set_defaults(func=_creep_demo)
+    add_fit_parser(sub)
     return ap
 
 
