@@ -16,7 +16,9 @@ Method.
   (J(t_k) - J_k)/max J instead. The loss is mean(r^2).
 * Optimiser (optax): an optional Adam warm-up (``adam_steps``, ``learning_rate``), then L-BFGS
   with a zoom line search until the loss stops decreasing or ``max_iter`` is reached. All
-  starts run together (``jax.vmap``); the best final loss wins.
+  starts of all N run as one ``jax.vmap`` batch (every member padded to 4 Kelvin units, the
+  unused ones masked off), so one compilation serves every N; each member keeps its
+  lowest-loss iterate, and per N the best start wins.
 * Starts: start 0 is deterministic -- J0 from the first point, eta_N from the slope of the
   last quarter of the curve, the remaining creep split evenly over the Kelvin units, tau_i
   log-spaced over the measured time range; the other starts jitter this (fixed ``seed``).
@@ -31,8 +33,8 @@ Method.
   parametrisations. When Jr^T Jr is singular (an over-parametrised N) the standard errors are
   ``inf`` and the correlation ``nan``.
 
-Precision: the fit runs in float64 inside a ``with jax.enable_x64(True):`` block (a context
-manager of jax >= 0.4.3x; in jax 0.10 it is ``jax.enable_x64``, not in ``jax.experimental``).
+Precision: the fit runs in float64 inside a ``with jax.enable_x64(True):`` block (in jax 0.10
+the context manager is ``jax.enable_x64``; there is no ``jax.experimental.enable_x64``).
 Importing this module does not change JAX's global ``jax_enable_x64`` flag; results are
 returned as NumPy float64 / Python floats.
 

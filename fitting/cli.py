@@ -346,7 +346,11 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "fit",
         help="fit creep-element parameters to a creep curve (default: shipped PEG 1500 curve)",
-        description=__doc__.split("\n\n")[0],
+        description=(
+            "Fit creep-element parameters to a creep curve from a TOML config (default: the "
+            "closed-form bulk fit of the shipped PEG 1500 curve). Prints one JSON line; writes "
+            "HDF5 and a PNG plot."
+        ),
     )
     p.add_argument("config", nargs="?", help="fit config TOML (default: the embedded PEG fit)")
     p.add_argument("--data", help="creep curve CSV (overrides fit.data; relative to the cwd)")
