@@ -1,4 +1,4 @@
-"""Command line: ``dem-jax SUBCOMMAND ...``."""
+"""Command line: ``dem-jax SUBCOMMAND ...`` (run, bench, creep-demo, fit)."""
 
 from __future__ import annotations
 
@@ -9,24 +9,55 @@ import sys
 from fitting.cli import add_parser as add_fit_parser
 
 
+def _set_dtype(dtype: str) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+def _run(args) -> int:
+    _set_dtype(args.dtype)
+    from dem_jax import scenes
+    from dem_jax.driver import run_config
+
+    cfg = scenes.load_config(args.config, args.set)
+    res = run_config(cfg, out=args.out)
+    summary = {"config": args.config, "out": args.out, "seconds": res["seconds"]}
+    creep = res["groups"].get("creep")
+    if creep is not None:
+        summary["compliance_final_per_Pa"] = float(creep["compliance"][-1])
+        if "analytic_compliance" in creep:
+            summary["analytic_compliance_final_per_Pa"] = float(creep["analytic_compliance"][-1])
+    print(json.dumps(summary))
+    return 0
+
+
+def _bench(args) -> int:
+    _set_dtype(args.dtype)
+    from dem_jax.bench import bench_config, run_bench
+
+    cfg = bench_config(args.n, args.steps, args.scheme, args.set)
+    print(json.dumps(run_bench(cfg, args.dtype)))
+    return 0
+
+
 def _creep_demo(args) -> int:
     import numpy as np
 
+    _set_dtype("float64")
     from dem_jax.creep import CreepParams, compliance, displacement_history
 
     p = CreepParams(
-        k_maxwell=args.k_maxwell,
-        c_maxwell=args.c_maxwell,
-        k_kelvin=[2e3, 5e3],
-        c_kelvin=[20.0, 500.0],
+        k_maxwell=args.k_maxwell, c_maxwell=args.c_maxwell, k_kelvin=[2e3, 5e3], c_kelvin=[20.0, 500.0]
     )
     t = np.linspace(0.0, args.t_end, args.steps + 1)
     dt = float(t[1] - t[0])
-    out = {"time_s": t[:: max(1, args.steps // 10)].tolist()}
-    out["analytic_m_per_N"] = np.asarray(compliance(p, t))[:: max(1, args.steps // 10)].tolist()
+    every = max(1, args.steps // 10)
+    out = {"time_s": t[::every].tolist()}
+    out["analytic_m_per_N"] = np.asarray(compliance(p, t))[::every].tolist()
     for scheme in ("trapezoid", "exponential"):
         u = np.asarray(displacement_history(p, np.ones_like(t), dt, scheme))
-        out[f"{scheme}_m_per_N"] = u[:: max(1, args.steps // 10)].tolist()
+        out[f"{scheme}_m_per_N"] = u[::every].tolist()
     print(json.dumps(out))
     return 0
 
@@ -34,6 +65,24 @@ def _creep_demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dem-jax", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run a scene config and write HDF5")
+    r.add_argument("config", help="scene TOML (see configs/)")
+    r.add_argument("--out", default=None, help="output HDF5 file")
+    r.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
+                   help="override a config value (TOML syntax), repeatable")
+    r.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    r.set_defaults(func=_run)
+
+    b = sub.add_parser("bench", help="benchmark scene throughput (one JSON line)")
+    b.add_argument("scene", choices=("lattice",))
+    b.add_argument("--n", type=int, default=20, help="n x n x n spheres")
+    b.add_argument("--steps", type=int, default=1000)
+    b.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    b.add_argument("--scheme", choices=("trapezoid", "exponential"), default="trapezoid")
+    b.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE")
+    b.set_defaults(func=_bench)
+
     d = sub.add_parser("creep-demo", help="creep curve of one contact under a held unit force")
     d.add_argument("--k-maxwell", type=float, default=1e3)
     d.add_argument("--c-maxwell", type=float, default=1e3)
@@ -46,7 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError) as e:  # config / input errors: a clear message, no traceback
+        from dem_jax.config import ConfigError
+
+        if isinstance(e, ConfigError) or args.command in ("run", "bench"):
+            print(f"dem-jax {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

@@ -1,0 +1,110 @@
+"""``dem-jax bench lattice``: throughput of the benchmark lattice scene, one JSON line."""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import scenes
+from dem_jax.rollout import make_rollout
+
+# The benchmark scene of issue 3 (also shipped as configs/lattice_bench.toml; a test checks
+# that the two agree).
+BENCH_TOML = """
+[scene]
+kind = "lattice_bench"
+dim = 3
+seed = 0
+[particles]
+radius = 1e-3
+density = 1000.0
+[lattice]
+n = 20
+spacing = 0.99
+velocity = 1e-3
+[time]
+dt = 1e-5
+steps = 1000
+record_every = 100
+[contact]
+scheme = "trapezoid"
+rotation = true
+friction = 0.5
+[contact.normal]
+k_maxwell = 1e3
+c_maxwell = 1e3
+k_kelvin = [2e3, 5e3]
+c_kelvin = [20.0, 500.0]
+[contact.shear]
+k_maxwell = 5e2
+c_maxwell = 5e2
+k_kelvin = [1e3, 2.5e3]
+c_kelvin = [10.0, 250.0]
+[neighbors]
+capacity = 8
+skin = 0.1
+[output]
+frames = false
+"""
+
+
+def bench_config(n=20, steps=1000, scheme="trapezoid", overrides=None) -> dict:
+    from dem_jax.config import apply_overrides
+
+    raw = tomllib.loads(BENCH_TOML)
+    raw["lattice"]["n"] = n
+    raw["time"]["steps"] = steps
+    raw["time"]["record_every"] = steps
+    raw["contact"]["scheme"] = scheme
+    return scenes.resolve_config(apply_overrides(raw, overrides))
+
+
+def run_bench(cfg: dict, dtype: str = "float64") -> dict:
+    """Compile once, run once; time both. Returns the JSON record of issue 3."""
+    dt = np.float64 if dtype == "float64" else np.float32
+    setup = scenes.build(cfg, dtype=dt)
+    steps = setup.steps
+
+    def measure(mat, s):
+        act = s.contacts.delta > 0
+        fn = jnp.where(act, jnp.maximum(s.contacts.normal.f, 0.0), 0.0)
+        return {
+            "mean_normal_force": jnp.sum(fn) / jnp.maximum(jnp.sum(act), 1),
+            "contacts": jnp.sum(act),
+            "overflow": s.nbrs.overflow,
+        }
+
+    fn = jax.jit(make_rollout(setup.sim, measure, steps, 1))
+    t0 = time.perf_counter()
+    compiled = fn.lower(setup.material, setup.system).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    system, rec = compiled(setup.material, setup.system)
+    jax.block_until_ready(system.pos)
+    seconds = time.perf_counter() - t0
+    if bool(rec["overflow"][-1]):
+        raise RuntimeError("neighbour overflow in the benchmark; raise neighbors.capacity")
+    p = setup.sim.scene.n
+    pairs = float(rec["contacts"][-1]) / 2.0
+    return {
+        "particles": p,
+        "steps": steps,
+        "dtype": dtype,
+        "scheme": cfg["contact"]["scheme"],
+        "contacts_mean": float(rec["contacts"][-1]) / p,
+        "seconds": seconds,
+        "compile_seconds": t_compile,
+        "particle_steps_per_s": p * steps / seconds,
+        "contact_updates_per_s": pairs * steps / seconds,
+        "mean_normal_force_final": float(rec["mean_normal_force"][-1]),
+        "backend": jax.default_backend(),
+    }
+
+
+def config_path() -> Path:
+    return Path(__file__).resolve().parent.parent / "configs" / "lattice_bench.toml"

@@ -1,0 +1,131 @@
+"""Rollouts: ``lax.scan`` over steps with records every k steps, and the host driver that runs
+them in chunks (bounded memory, progress, neighbour-capacity overflow recovery)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax.simulate import Material, Simulation, System, make_simulation, prepare, remap_contacts
+
+
+class CapacityError(RuntimeError):
+    """The neighbour buffer overflowed and the driver was told not to grow it."""
+
+
+def make_rollout(
+    sim: Simulation,
+    measure: Callable,
+    record_every: int,
+    n_records: int,
+    checkpoint: bool = False,
+):
+    """``rollout(material, system) -> (system, records)``: n_records * record_every steps.
+
+    measure(material, system) -> PyTree of arrays, evaluated after every ``record_every`` steps;
+    records stack them on a leading axis (n_records, ...). With ``checkpoint`` each block of
+    ``record_every`` steps is rematerialised in the backward pass (``jax.checkpoint``): reverse-
+    mode memory then holds one system per record plus one block, instead of one per step.
+    """
+
+    def rollout(material: Material, system: System):
+        prep = prepare(sim.scene, material)
+
+        def inner(s, _):
+            return sim.step(prep, s), None
+
+        def block(s, _):
+            s, _ = jax.lax.scan(inner, s, None, length=record_every)
+            return s, measure(material, s)
+
+        body = jax.checkpoint(block) if checkpoint else block
+        return jax.lax.scan(body, system, None, length=n_records)
+
+    return rollout
+
+
+def grow(sim: Simulation, system: System, capacity: int) -> tuple[Simulation, System]:
+    """A simulation with ``capacity`` slots and the system moved onto it, history kept."""
+    new_sim = make_simulation(sim.scene.replace(capacity=capacity))
+    rad = jnp.asarray(sim.scene.radius, system.pos.dtype)
+    nbrs = new_sim.neighbor_fns.allocate(system.pos, rad)
+    cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, sim.scene.n)
+    return new_sim, system._replace(nbrs=nbrs, contacts=cs)
+
+
+class Progress:
+    """steps, steps/s and ETA on stderr when it is a terminal; silent otherwise."""
+
+    def __init__(self, total: int, enabled: bool | None = None):
+        self.total, self.t0 = total, time.perf_counter()
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+
+    def update(self, done: int):
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        rate = done / el if el > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else float("nan")
+        frac = done / self.total
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\r[{bar:<30}] {done}/{self.total} steps  {rate:,.0f} steps/s  ETA {eta:,.0f} s ")
+        sys.stderr.flush()
+        if done >= self.total:
+            sys.stderr.write("\n")
+
+
+def run(
+    sim: Simulation,
+    material: Material,
+    system: System,
+    n_steps: int,
+    record_every: int,
+    measure: Callable,
+    chunk_records: int | None = None,
+    on_overflow: str = "grow",
+    progress: bool | None = None,
+    max_grow: int = 6,
+):
+    """Run ``n_steps`` in jit-compiled chunks of ``chunk_records`` records.
+
+    After each chunk the host checks the neighbour overflow flag. ``on_overflow="grow"`` doubles
+    the capacity (or sizes it from the largest candidate count seen), moves the chunk's starting
+    state onto the larger buffer and repeats the chunk; ``"error"`` raises :class:`CapacityError`
+    naming the config key to raise. Returns (final system, records as NumPy arrays, simulation —
+    a new one if the capacity grew).
+    """
+    if n_steps % record_every:
+        raise ValueError(f"steps ({n_steps}) must be a multiple of record_every ({record_every})")
+    n_records = n_steps // record_every
+    chunk = min(n_records, chunk_records or max(1, min(n_records, 200)))
+    bar = Progress(n_steps, progress)
+    compiled: dict = {}
+    out: list = []
+    done, grown = 0, 0
+    while done < n_records:
+        length = min(chunk, n_records - done)
+        key = (id(sim), length)
+        if key not in compiled:
+            compiled[key] = jax.jit(make_rollout(sim, measure, record_every, length))
+        new_system, rec = compiled[key](material, system)
+        if bool(new_system.nbrs.overflow):
+            cap = sim.scene.capacity
+            if on_overflow != "grow" or grown >= max_grow:
+                raise CapacityError(
+                    f"neighbour buffer overflow: a particle has more candidate neighbours than "
+                    f"neighbors.capacity = {cap}; raise neighbors.capacity (or enable growth)"
+                )
+            seen = int(getattr(new_system.nbrs, "max_count", 0))
+            sim, system = grow(sim, system, max(2 * cap, seen + 2))
+            grown += 1
+            continue
+        system, done = new_system, done + length
+        out.append(jax.tree_util.tree_map(np.asarray, rec))
+        bar.update(done * record_every)
+    records = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=0), *out)
+    return system, records, sim

@@ -1,0 +1,162 @@
+"""Config schema shared by every scene, and the pieces that turn it into Scene + Material."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from dem_jax import creep
+from dem_jax.config import ConfigError, Field, Optional
+from dem_jax.simulate import Material
+
+CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
+LINEAR_KEYS = ("k", "c")
+
+
+def _law_schema():
+    return {
+        "k_maxwell": Field(float, None, positive=True, doc="Maxwell spring, N/m"),
+        "c_maxwell": Field(float, None, positive=True, doc="Maxwell dashpot, N s/m"),
+        "k_kelvin": Field("floats", None, positive=True, doc="Kelvin springs, N/m"),
+        "c_kelvin": Field("floats", None, positive=True, doc="Kelvin dashpots, N s/m"),
+        "k": Field(float, None, positive=True, doc="linear spring, N/m (scheme = 'linear')"),
+        "c": Field(float, None, positive=True, doc="linear dashpot, N s/m (scheme = 'linear')"),
+    }
+
+
+def base_schema() -> dict:
+    """Tables every scene has; scenes add their own."""
+    return {
+        "scene": {
+            "kind": Field(str, doc="scene kind"),
+            "dim": Field(int, 3, choices=None),
+            "seed": Field(int, 0, nonneg=True),
+            "description": Field(str, ""),
+        },
+        "particles": {
+            "radius": Field(float, 1e-3, positive=True, doc="m"),
+            "density": Field(float, 1000.0, positive=True, doc="kg/m^3"),
+            "thickness": Field(float, 0.0, nonneg=True, doc="2D only: disc thickness, m (0: 2R)"),
+        },
+        "time": {
+            "dt": Field(float, positive=True, doc="time step, s"),
+            "duration": Field(float, 0.0, nonneg=True, doc="s (0: use steps)"),
+            "steps": Field(int, 0, nonneg=True),
+            "record_every": Field(int, 100, positive=True),
+            "mass_scaling": Field(float, 1.0, positive=True),
+            "allow_unstable_dt": Field(bool, False),
+        },
+        "contact": {
+            "scheme": Field(str, "trapezoid", choices=creep.SCHEMES),
+            "rotation": Field(bool, True, doc="particle spin (used only with a shear law)"),
+            "friction": Field(float, None, nonneg=True, doc="Coulomb coefficient; absent: no cap"),
+            "normal": _law_schema(),
+            "shear": Optional(_law_schema()),  # absent: a normal-only scene
+            "wall": Optional(
+                {
+                    "normal": Optional(_law_schema()),
+                    "shear": Optional(_law_schema()),
+                    "friction": Field(float, None, nonneg=True),
+                }
+            ),
+        },
+        "neighbors": {
+            "capacity": Field(int, 12, positive=True, doc="slots per particle"),
+            "skin": Field(float, 0.1, nonneg=True, doc="Verlet skin as a fraction of the radius"),
+            "method": Field(str, "cell", choices=("cell", "all_pairs")),
+            "cell_capacity": Field(int, 0, nonneg=True, doc="0: sized from the data"),
+            "on_overflow": Field(str, "grow", choices=("grow", "error")),
+        },
+        "output": {
+            "chunk_records": Field(int, 100, positive=True),
+            "frames": Field(bool, True, doc="write positions/velocities every record"),
+        },
+    }
+
+
+def law_from_cfg(tab: dict, scheme: str, where: str):
+    """CreepParams / LinearParams from a ``[contact.*]`` table, naming missing or stray keys."""
+    want, other = (LINEAR_KEYS, CREEP_KEYS) if scheme == "linear" else (CREEP_KEYS, LINEAR_KEYS)
+    stray = [k for k in other if tab.get(k) is not None]
+    if stray:
+        raise ConfigError(
+            f"{where}.{stray[0]} does not apply to scheme {scheme!r}; that scheme takes "
+            f"{', '.join(where + '.' + k for k in want)}"
+        )
+    missing = [k for k in want if tab.get(k) is None]
+    if missing:
+        raise ConfigError(f"missing config key {where}.{missing[0]} (scheme {scheme!r})")
+    if scheme == "linear":
+        return creep.LinearParams(k=tab["k"], c=tab["c"])
+    if len(tab["k_kelvin"]) != len(tab["c_kelvin"]):
+        raise ConfigError(
+            f"{where}.k_kelvin has {len(tab['k_kelvin'])} entries but {where}.c_kelvin has "
+            f"{len(tab['c_kelvin'])}; give one (k, c) pair per Kelvin unit"
+        )
+    return creep.CreepParams(
+        k_maxwell=tab["k_maxwell"],
+        c_maxwell=tab["c_maxwell"],
+        k_kelvin=list(tab["k_kelvin"]),
+        c_kelvin=list(tab["c_kelvin"]),
+    )
+
+
+def material_from_cfg(cfg: dict, walls: bool) -> Material:
+    """The contact parameters of a resolved config. A scene has shear contacts when it has a
+    ``[contact.shear]`` table; wall laws default to the particle laws."""
+    c = cfg["contact"]
+    scheme = c["scheme"]
+    normal = law_from_cfg(c["normal"], scheme, "contact.normal")
+    shear = None if c["shear"] is None else law_from_cfg(c["shear"], scheme, "contact.shear")
+    mat = Material(normal=normal, shear=shear, mu=c["friction"])
+    if walls:
+        w = c["wall"] or {"normal": None, "shear": None, "friction": None}
+        wn = normal if w["normal"] is None else law_from_cfg(w["normal"], scheme, "contact.wall.normal")
+        ws = None
+        if shear is not None:
+            ws = shear if w["shear"] is None else law_from_cfg(w["shear"], scheme, "contact.wall.shear")
+        wmu = w["friction"] if w["friction"] is not None else c["friction"]
+        mat = mat._replace(wall_normal=wn, wall_shear=ws, wall_mu=wmu)
+    return mat
+
+
+class Bodies(NamedTuple):
+    radius: np.ndarray
+    mass: np.ndarray
+    inertia: np.ndarray
+    thickness: float  # 2D disc thickness (m); nan in 3D
+
+
+def bodies(radius: np.ndarray, cfg: dict) -> Bodies:
+    """Masses (scaled by time.mass_scaling) and moments of inertia of spheres / discs.
+
+    3D: m = rho 4/3 pi R^3, I = 2/5 m R^2. 2D: discs of thickness t (particles.thickness, 0
+    meaning 2 R_mean), m = rho pi R^2 t, I = 1/2 m R^2; stresses in 2D are force / (length t).
+    """
+    dim = cfg["scene"]["dim"]
+    rho = cfg["particles"]["density"] * cfg["time"]["mass_scaling"]
+    if dim == 3:
+        m = rho * 4.0 / 3.0 * math.pi * radius**3
+        return Bodies(radius, m, 0.4 * m * radius**2, float("nan"))
+    t = cfg["particles"]["thickness"] or 2.0 * float(np.mean(radius))
+    m = rho * math.pi * radius**2 * t
+    return Bodies(radius, m, 0.5 * m * radius**2, t)
+
+
+def check_dim(cfg: dict) -> int:
+    d = cfg["scene"]["dim"]
+    if d not in (2, 3):
+        raise ConfigError(f"scene.dim must be 2 or 3, got {d}")
+    return d
+
+
+def n_steps(cfg: dict) -> int:
+    """time.steps, or time.duration / time.dt rounded up to a multiple of time.record_every."""
+    t = cfg["time"]
+    k = t["record_every"]
+    steps = t["steps"] or math.ceil(t["duration"] / t["dt"])
+    if steps <= 0:
+        raise ConfigError("set time.duration (s) or time.steps")
+    return int(math.ceil(steps / k) * k)

@@ -1,0 +1,209 @@
+"""Simple-cubic (square in 2D) lattice scenes.
+
+``lattice_creep``: columns of spheres between a fixed bottom wall and a top platen carrying a
+prescribed stress, periodic sideways, no lateral contacts (lateral gap). Every column is
+``n_z + 1`` contacts in series — two wall contacts and ``n_z - 1`` particle contacts — carrying
+the column force F_c = sigma A_c (A_c = a^2 in 3D, a t in 2D, a the lateral spacing). For a
+quasi-static load history F_c r(t) (r ramps 0 -> 1 over ``load.ramp`` s, a smoothstep), linear
+viscoelasticity (Boltzmann superposition) gives the platen displacement
+
+    w(t) = F_c [ (n_z - 1) U_c(t) + 2 U_w(t) ],   U(t) = int_0^t J(t - s) r'(s) ds,
+
+with J the single-contact compliance (:func:`dem_jax.creep.compliance`), so the bulk creep
+compliance of the lattice (strain / final stress; strain = w / H0, H0 = 2 R n_z) is
+
+    D(t) = A_c [ (n_z - 1) U_c(t) + 2 U_w(t) ] / H0,
+
+which tends to A_c [ (n_z - 1) J_c(t - t_r/2) + 2 J_w(t - t_r/2) ] / H0 once t >> t_r. It is
+stored as ``/creep/analytic_compliance``. The particles' inertia makes the simulated curve
+oscillate about it during and shortly after the ramp (the "initial transient").
+
+``lattice_bench``: the benchmark scene (n^3 spheres, spacing 0.99 * 2R, periodic, random
+initial velocities, normal and shear creep, Coulomb friction).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dem_jax import creep
+from dem_jax.config import ConfigError, Field
+from dem_jax.scenes.common import base_schema, bodies, check_dim, material_from_cfg, n_steps
+from dem_jax.scenes.setup import Setup
+from dem_jax.simulate import Scene, check_dt, check_material, energies, make_simulation
+from dem_jax.walls import PlaneWall
+
+
+def creep_schema() -> dict:
+    s = base_schema()
+    s["lattice"] = {
+        "counts": Field("ints", positive=True, doc="particles per axis, the last is the column"),
+        "gap": Field(float, 0.01, positive=True, doc="lateral gap, fraction of the diameter"),
+    }
+    s["load"] = {
+        "stress": Field(float, positive=True, doc="applied compressive stress, Pa"),
+        "ramp": Field(float, 0.02, nonneg=True, doc="s, smoothstep ramp of the load"),
+        "platen_mass": Field(float, 0.0, nonneg=True, doc="kg (0: the mass of one layer)"),
+    }
+    return s
+
+
+def bench_schema() -> dict:
+    s = base_schema()
+    s["lattice"] = {
+        "n": Field(int, 20, positive=True, doc="n x n x n spheres"),
+        "spacing": Field(float, 0.99, positive=True, doc="lattice spacing / diameter"),
+        "velocity": Field(float, 1e-3, nonneg=True, doc="initial velocity components in +-v, m/s"),
+    }
+    return s
+
+
+def _load_integral(params, t, ramp):
+    """U(t) = int_0^t J(t - s) r'(s) ds for the smoothstep ramp r (Gauss-Legendre, 64 points).
+
+    t: (T,) s. Returns (T,) m/N.
+    """
+    t = np.asarray(t, float)
+    if ramp <= 0:
+        return np.asarray(creep.compliance(params, t))
+    x, w = np.polynomial.legendre.leggauss(64)
+    upper = np.minimum(t, ramp)  # (T,)
+    s = 0.5 * upper[:, None] * (x[None] + 1.0)  # (T, 64)
+    ws = 0.5 * upper[:, None] * w[None]
+    xi = s / ramp
+    dr = 6.0 * xi * (1.0 - xi) / ramp
+    jv = np.asarray(creep.compliance(params, np.maximum(t[:, None] - s, 0.0)))
+    return np.sum(ws * dr * jv, axis=1)
+
+
+def analytic_compliance(material, n_z, area, height, t, ramp):
+    """D(t) of the lattice column, 1/Pa (see module docstring)."""
+    uc = _load_integral(material.normal, t, ramp)
+    uw = _load_integral(material.wall_normal, t, ramp)
+    return area * ((n_z - 1) * uc + 2.0 * uw) / height
+
+
+def build_creep(cfg: dict) -> Setup:
+    dim = check_dim(cfg)
+    counts = cfg["lattice"]["counts"]
+    if len(counts) != dim:
+        raise ConfigError(f"lattice.counts needs {dim} entries for scene.dim = {dim}, got {counts}")
+    r = cfg["particles"]["radius"]
+    a = 2.0 * r * (1.0 + cfg["lattice"]["gap"])
+    n_z = counts[-1]
+    grids = [(np.arange(c) + 0.5) * a for c in counts[:-1]] + [r + 2.0 * r * np.arange(n_z)]
+    pos = np.stack([g.ravel() for g in np.meshgrid(*grids, indexing="ij")], axis=-1)
+    radius = np.full(len(pos), r)
+    b = bodies(radius, cfg)
+    height = 2.0 * r * n_z
+    lateral = [c * a for c in counts[:-1]]
+    box = tuple(lateral) + (height * 1.5 + 4 * r,)
+    area_col = a ** (dim - 1) if dim == 3 else a * b.thickness
+    area = area_col * int(np.prod(counts[:-1]))
+    sigma = cfg["load"]["stress"]
+    ez = np.eye(dim)[-1]
+    platen_mass = cfg["load"]["platen_mass"] or float(np.sum(b.mass) / n_z)
+    walls = (
+        PlaneWall(normal=tuple(ez), origin=(0.0,) * dim),
+        PlaneWall(
+            normal=tuple(-ez),
+            origin=tuple(height * ez),
+            controlled=tuple(bool(v) for v in ez),
+            load=tuple(-sigma * area * ez),
+            mass=platen_mass,
+        ),
+    )
+    material = material_from_cfg(cfg, walls=True)
+    scene = _scene(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material)
+    check_material(scene, material)
+    check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
+    sim = make_simulation(scene)
+    system = sim.init(pos, np.zeros_like(pos), material)
+    ramp = cfg["load"]["ramp"]
+
+    def measure(mat, s):
+        e = energies(scene, mat, s)
+        gap = s.walls.origin[1, -1] - s.walls.origin[0, -1]
+        return {
+            "time": s.time,
+            "height": gap,
+            "platen_force": s.wall_force[1, -1],
+            "kinetic_energy": e["kinetic"],
+            "elastic_energy": e["elastic"],
+        }
+
+    def post(rec):
+        t = rec["time"]
+        strain = (height - rec["height"]) / height
+        from dem_jax.walls import ramp_factor
+
+        stress = sigma * np.asarray(ramp_factor(t / ramp)) if ramp > 0 else np.full_like(t, sigma)
+        return {
+            "creep": {
+                "time": t,
+                "strain": strain,
+                "stress": stress,
+                "compliance": strain / sigma,
+                "analytic_compliance": analytic_compliance(material, n_z, area_col, height, t, ramp),
+                "measured_stress": rec["platen_force"] / area,
+            }
+        }
+
+    return Setup(sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg)
+
+
+def _scene(cfg, dim, box, periodic, b, walls, material) -> Scene:
+    nb = cfg["neighbors"]
+    shear = material.shear is not None
+    return Scene(
+        dim=dim,
+        box=tuple(float(x) for x in box),
+        periodic=tuple(periodic),
+        radius=b.radius,
+        mass=b.mass,
+        inertia=b.inertia,
+        dt=cfg["time"]["dt"],
+        scheme=cfg["contact"]["scheme"],
+        rotation=bool(cfg["contact"]["rotation"] and shear),
+        shear=shear,
+        friction=shear and material.mu is not None,
+        wall_friction=shear and bool(walls) and material.wall_mu is not None,
+        walls=walls,
+        load_ramp=cfg.get("load", {}).get("ramp", 0.0),
+        capacity=nb["capacity"],
+        skin=nb["skin"] * float(np.mean(b.radius)),
+        neighbor_method=nb["method"],
+        cell_capacity=nb["cell_capacity"] or None,
+    )
+
+
+def build_bench(cfg: dict, dtype=np.float64) -> Setup:
+    if cfg["scene"]["dim"] != 3:
+        raise ConfigError("lattice_bench is a 3D scene (scene.dim = 3)")
+    n = cfg["lattice"]["n"]
+    r = cfg["particles"]["radius"]
+    s = cfg["lattice"]["spacing"] * 2.0 * r
+    g = (np.arange(n) + 0.5) * s
+    pos = np.stack([x.ravel() for x in np.meshgrid(g, g, g, indexing="ij")], axis=-1)
+    v0 = cfg["lattice"]["velocity"]
+    vel = np.random.default_rng(cfg["scene"]["seed"]).uniform(-v0, v0, size=pos.shape)
+    b = bodies(np.full(len(pos), r), cfg)
+    material = material_from_cfg(cfg, walls=False)
+    scene = _scene(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material)
+    check_material(scene, material)
+    check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
+    sim = make_simulation(scene)
+    system = sim.init(pos.astype(dtype), vel.astype(dtype), material)
+
+    def measure(mat, st):
+        f = st.contacts.normal.f
+        act = st.contacts.delta > 0
+        n_c = np.float64(0) + act.sum()
+        return {
+            "time": st.time,
+            "mean_normal_force": (act * np.float64(1) * f.clip(0)).sum() / act.sum().clip(1),
+            "contacts": n_c,
+        }
+
+    return Setup(sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure,
+                 lambda rec: {}, cfg)

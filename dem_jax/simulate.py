@@ -1,0 +1,440 @@
+"""The DEM step and its ``lax.scan`` rollout.
+
+:class:`Scene` is the static description (shapes, features, geometry, dt): what it says fixes the
+compiled program, so a feature a scene does not use allocates no array and does no work.
+:class:`Material` holds the contact parameters as array leaves: they are differentiated and
+changed without recompiling. :class:`System` is the dynamic state (a PyTree).
+
+Time integration is velocity Verlet in kick-drift-kick form, for translation and rotation:
+v^{n+1/2} = v^n + dt/2 a^n; x^{n+1} = x^n + dt v^{n+1/2}; forces at (x^{n+1}, v^{n+1/2});
+v^{n+1} = v^{n+1/2} + dt/2 a^{n+1}. The contacts' displacement increments are those of the
+drift: du_n = overlap^{n+1} - overlap^n, du_t = v_t^{n+1/2} dt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import contacts as ct
+from dem_jax import creep
+from dem_jax import walls as wl
+from dem_jax.neighbors import NeighborList, neighbor_list
+from dem_jax.space import displacement_fn, wrap_fn
+
+
+class Material(NamedTuple):
+    """Contact parameters (differentiable leaves).
+
+    normal, shear: :class:`creep.CreepParams` (or :class:`creep.LinearParams` for the linear
+      scheme); unbatched for uniform contacts, or with a leading particle axis (P,) for
+      per-particle fields, mixed per contact by the harmonic mean of the two particles' values
+      (two half-contacts in series: exact for springs, and for a Kelvin unit when both
+      particles share its time constant). ``shear`` is None in a normal-only scene.
+    wall_normal, wall_shear: parameters of particle–wall contacts (always uniform).
+    mu, wall_mu: Coulomb coefficients, scalars (None: no cap).
+    """
+
+    normal: object
+    shear: object = None
+    wall_normal: object = None
+    wall_shear: object = None
+    mu: object = None
+    wall_mu: object = None
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Static scene description. Arrays are NumPy (host) values, shapes with P particles.
+
+    dim: 2 or 3. box: (dim,) m, the periodic cell / neighbour grid extent.
+    periodic: per axis. radius, mass: (P,) m, kg (mass already scaled). inertia: (P,) kg m^2.
+    dt: s. scheme: "trapezoid" | "exponential" | "linear". rotation, shear: features.
+    friction: a Coulomb cap on particle contacts (mu in :class:`Material`).
+    wall_friction: likewise for wall contacts.
+    gravity: (dim,) m/s^2 or None. walls: plane walls. load_ramp: s, the loads ramp over it.
+    capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
+    parameters. neighbor_method: "cell" | "all_pairs".
+    """
+
+    dim: int
+    box: tuple
+    periodic: tuple
+    radius: np.ndarray
+    mass: np.ndarray
+    inertia: np.ndarray
+    dt: float
+    scheme: str = "trapezoid"
+    rotation: bool = True
+    shear: bool = True
+    friction: bool = False
+    wall_friction: bool = False
+    gravity: tuple | None = None
+    walls: tuple = ()
+    load_ramp: float = 0.0
+    capacity: int = 8
+    skin: float = 0.0
+    heterogeneous: bool = False
+    neighbor_method: str = "cell"
+    cell_capacity: int | None = None
+
+    @property
+    def n(self) -> int:
+        return int(len(self.radius))
+
+    def replace(self, **kw) -> Scene:
+        return dataclasses.replace(self, **kw)
+
+
+class System(NamedTuple):
+    """Dynamic state. pos, vel, force (P, dim); omega, torque (P, 3) in 3D, (P,) in 2D (None
+    without rotation); contacts over (P, capacity); wall_contacts over (P, W) (None without
+    walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push."""
+
+    pos: jax.Array
+    vel: jax.Array
+    force: jax.Array
+    omega: jax.Array | None
+    torque: jax.Array | None
+    contacts: ct.ContactState
+    wall_contacts: ct.ContactState | None
+    walls: wl.WallState | None
+    wall_force: jax.Array | None
+    nbrs: NeighborList
+    time: jax.Array
+
+
+class Prepared(NamedTuple):
+    """Per-rollout constants derived from a :class:`Material`: step coefficients (uniform) or
+    per-particle parameters (heterogeneous) and the Coulomb coefficients."""
+
+    normal: object
+    shear: object
+    wall_normal: object
+    wall_shear: object
+    mu: object
+    wall_mu: object
+
+
+def _n_units(params) -> int:
+    return 1 if isinstance(params, creep.LinearParams) else params.n_kelvin
+
+
+def _harmonic(a, b):
+    return 2.0 * a * b / (a + b)
+
+
+def check_material(scene: Scene, material: Material) -> None:
+    """Clear errors for a material that does not fit the scene (concrete values only)."""
+    want = creep.LinearParams if scene.scheme == "linear" else creep.CreepParams
+    pairs = [("normal", True), ("shear", scene.shear)]
+    if scene.walls:
+        pairs += [("wall_normal", True), ("wall_shear", scene.shear)]
+    for name, needed in pairs:
+        p = getattr(material, name)
+        if needed and p is None:
+            raise ValueError(f"material.{name} is required by this scene")
+        if needed and not isinstance(p, want):
+            raise TypeError(f"material.{name} must be {want.__name__} for scheme {scene.scheme!r}")
+        if needed:
+            creep.validate(p, scene.dt)
+    if scene.friction and material.mu is None:
+        raise ValueError("scene uses friction: set material.mu (Coulomb coefficient)")
+    if scene.walls and scene.wall_friction and material.wall_mu is None:
+        raise ValueError("scene uses wall friction: set material.wall_mu")
+    for name in ("mu", "wall_mu"):
+        v = getattr(material, name)
+        if v is not None and not isinstance(v, jax.core.Tracer) and not float(v) >= 0:
+            raise ValueError(f"material.{name} must be >= 0, got {v}")
+
+
+def prepare(scene: Scene, material: Material) -> Prepared:
+    """Step coefficients, computed once per rollout (differentiable in the material)."""
+
+    def coeffs(p, uniform=True):
+        if p is None:
+            return None
+        if scene.heterogeneous and not uniform:
+            return p  # mixed per contact inside the step
+        return creep.coefficients(p, scene.dt, scene.scheme)
+
+    return Prepared(
+        coeffs(material.normal, False),
+        coeffs(material.shear, False) if scene.shear else None,
+        coeffs(material.wall_normal) if scene.walls else None,
+        coeffs(material.wall_shear) if scene.walls and scene.shear else None,
+        material.mu if scene.friction else None,
+        material.wall_mu if scene.walls and scene.wall_friction else None,
+    )
+
+
+# --------------------------------------------------------------------------- stability
+
+
+def stable_dt(scene: Scene, material: Material) -> float:
+    """Upper bound of the explicit step (s), from the contacts' step stiffness and the smallest
+    mass and moment of inertia (Gershgorin bound over at most capacity + walls contacts).
+
+    omega_max^2 <= Z (2 k_n + 4 k_t) / m_min + Z 4 k_t r^2 / I_min,   dt_max = 2 / omega_max,
+    with k the step stiffness (1/C for the trapezoid, psi_0 exponential; <= k_maxwell) and, for
+    the linear scheme, the damping reduction (sqrt(1 + zeta^2) - zeta).
+    """
+
+    def k_and_c(p):
+        if p is None:
+            return 0.0, 0.0
+        if isinstance(p, creep.LinearParams):
+            return float(np.max(p.k)), float(np.max(p.c))
+        c = creep.coefficients(p, scene.dt, scene.scheme)
+        return float(np.max(creep.step_stiffness(c))), 0.0
+
+    kn, cn = k_and_c(material.normal)
+    kt, ctt = k_and_c(material.shear if scene.shear else None)
+    if scene.walls:
+        kwn, cwn = k_and_c(material.wall_normal)
+        kwt, cwt = k_and_c(material.wall_shear if scene.shear else None)
+        kn, cn, kt, ctt = max(kn, kwn), max(cn, cwn), max(kt, kwt), max(ctt, cwt)
+    z = scene.capacity + len(scene.walls)
+    m = float(np.min(scene.mass))
+    w2 = z * (2.0 * kn + 4.0 * kt) / m
+    if scene.rotation and kt > 0:
+        w2 += z * 4.0 * kt * float(np.max(scene.radius**2 / scene.inertia))
+    w = math.sqrt(w2)
+    zeta = z * (cn + ctt) / (m * w)
+    return 2.0 / w * (math.sqrt(1.0 + zeta**2) - zeta)
+
+
+def check_dt(scene: Scene, material: Material, allow_unstable: bool = False) -> float:
+    """Reject a dt above :func:`stable_dt` (unless ``allow_unstable``) and warn about trapezoid
+    ringing (dt > 2 tau of a unit). Returns the stable limit."""
+    limit = stable_dt(scene, material)
+    if scene.dt > limit and not allow_unstable:
+        raise ValueError(
+            f"time.dt = {scene.dt:.4g} s is above the stable explicit step {limit:.4g} s for this "
+            "scene (contact stiffness and smallest particle mass); lower time.dt, raise the "
+            "density / mass scaling, or set time.allow_unstable_dt = true for a study"
+        )
+    if scene.scheme == "trapezoid":
+        for name in ("normal", "shear", "wall_normal", "wall_shear"):
+            p = getattr(material, name)
+            if p is None or (name.endswith("shear") and not scene.shear):
+                continue
+            units = creep.ringing_units(p, scene.dt)
+            if units:
+                warnings.warn(
+                    f"contact.{name.replace('_', '.')}: the trapezoid scheme rings for "
+                    f"{', '.join(units)} at dt = {scene.dt:.3g} s; use contact.scheme = "
+                    "'exponential' or a dt below 2 c/k of that unit",
+                    stacklevel=2,
+                )
+    return limit
+
+
+# --------------------------------------------------------------------------- the step
+
+
+class Simulation(NamedTuple):
+    """Pure functions of one scene: ``init(pos, vel, omega=None) -> System``;
+    ``step(prepared, system) -> system``; ``forces(prepared, system) -> dict`` of per-contact
+    diagnostics at the current state (no state change)."""
+
+    scene: Scene
+    init: object
+    step: object
+    neighbor_fns: object
+
+
+def remap_contacts(old_idx, new_idx, cs, sentinel: int):
+    """Carry each contact's state from its slot in ``old_idx`` (P, S_old) to the slot of the same
+    partner in ``new_idx`` (P, S_new); new partners start at rest. Widths may differ."""
+    eq = (old_idx[:, :, None] == new_idx[:, None, :]) & (new_idx < sentinel)[:, None, :]
+    found = jnp.any(eq, axis=1)
+    src = jnp.argmax(eq, axis=1)
+
+    def take(x):
+        s = src.reshape(src.shape + (1,) * (x.ndim - 2))
+        f = found.reshape(found.shape + (1,) * (x.ndim - 2))
+        return jnp.where(f, jnp.take_along_axis(x, s, axis=1), 0.0)
+
+    return jax.tree_util.tree_map(take, cs)
+
+
+def make_simulation(scene: Scene) -> Simulation:
+    """Build the pure step of ``scene`` (a factory: everything static is closed over)."""
+    dim, dt, p_count = scene.dim, scene.dt, scene.n
+    radius = jnp.asarray(scene.radius)
+    disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
+    wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
+    r_max = float(np.max(scene.radius))
+    nfns = neighbor_list(
+        jnp.asarray(scene.box),
+        scene.periodic,
+        scene.capacity,
+        scene.skin,
+        r_max,
+        method=scene.neighbor_method,
+        cell_capacity=scene.cell_capacity,
+    )
+    gravity = None if scene.gravity is None else jnp.asarray(scene.gravity)
+    walls = scene.walls
+
+    def init(pos, vel, material: Material, omega=None) -> System:
+        """System at rest contact-wise: every contact present at t = 0 starts from zero."""
+        dtype = jnp.asarray(pos).dtype
+        pos = wrap(jnp.asarray(pos, dtype))
+        vel = jnp.asarray(vel, dtype)
+        nbrs = nfns.allocate(pos, radius.astype(dtype))
+        n_t = _n_units(material.shear) if scene.shear else None
+        cs = ct.init_contacts((p_count, scene.capacity), _n_units(material.normal), n_t, dim, dtype)
+        omega_v, torque = None, None
+        if scene.rotation:
+            rot_shape = (p_count, 3) if dim == 3 else (p_count,)
+            omega_v = jnp.zeros(rot_shape, dtype) if omega is None else jnp.asarray(omega, dtype)
+            torque = jnp.zeros(rot_shape, dtype)
+        wcs, wst, wf = None, None, None
+        if walls:
+            wt = _n_units(material.wall_shear) if scene.shear else None
+            wcs = ct.init_contacts(
+                (p_count, len(walls)), _n_units(material.wall_normal), wt, dim, dtype
+            )
+            wst = wl.init_walls(walls, dtype)
+            wf = jnp.zeros((len(walls), dim), dtype)
+        zero = jnp.zeros((), dtype)
+        return System(pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero)
+
+    def maybe_rebuild(pos, nbrs, cs):
+        d = disp(nbrs.ref_pos, pos)
+        moved = jnp.max(jnp.sum(d * d, axis=-1))
+        need = moved > (0.5 * scene.skin) ** 2
+
+        def rebuild(args):
+            nb, c = args
+            new = nfns.build(pos, radius.astype(pos.dtype), nb)
+            return new, remap_contacts(nb.idx, new.idx, c, p_count)
+
+        return jax.lax.cond(need, rebuild, lambda a: a, (nbrs, cs))
+
+    def slot_coeffs(params, j):
+        mixed = jax.tree_util.tree_map(lambda a: _harmonic(a[:, None], a[j]), params)
+        return creep.coefficients(mixed, dt, scene.scheme)
+
+    def step(prep: Prepared, sys: System) -> System:
+        dtype = sys.pos.dtype
+        rad = radius.astype(dtype)
+        mass = jnp.asarray(scene.mass, dtype)
+        inv_m = 1.0 / mass[:, None]
+        acc = sys.force * inv_m + (0.0 if gravity is None else gravity.astype(dtype))
+        v_half = sys.vel + 0.5 * dt * acc
+        pos = wrap(sys.pos + dt * v_half)
+        w_half = None
+        if scene.rotation:
+            inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
+            inv_i = inv_i[:, None] if dim == 3 else inv_i
+            w_half = sys.omega + 0.5 * dt * sys.torque * inv_i
+        t_new = sys.time + dt
+
+        nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
+        idx = nbrs.idx
+        valid = idx < p_count
+        j = jnp.where(valid, idx, 0)
+        d = disp(pos[:, None, :], pos[j])
+        dist2 = jnp.sum(d * d, axis=-1)
+        ok = valid & (dist2 > 0)
+        dist = jnp.sqrt(jnp.where(ok, dist2, 1.0))
+        n = d / dist[..., None]
+        r_i, r_j = rad[:, None], rad[j]
+        overlap = jnp.where(ok, r_i + r_j - dist, 0.0)
+        active = ok & (overlap > 0)
+        v_rel = v_half[j] - v_half[:, None, :]
+        if scene.rotation:
+            # contact point at the middle of the overlap: lever arms sum to the distance, so the
+            # tangential forces conserve angular momentum (orbital + spin)
+            arm_i = (r_i - 0.5 * overlap)[..., None] * n
+            arm_j = (r_j - 0.5 * overlap)[..., None] * n
+            v_rel = v_rel - ct.spin_cross(w_half[:, None], arm_i) - ct.spin_cross(w_half[j], arm_j)
+        if scene.heterogeneous:
+            cn = slot_coeffs(prep.normal, j)
+            ctt = slot_coeffs(prep.shear, j) if scene.shear else None
+        else:
+            cn, ctt = prep.normal, prep.shear
+        res = ct.pair_law(
+            cn, ctt, cs, n, overlap, v_rel, active, dt, prep.mu, per_contact=scene.heterogeneous
+        )
+        force = jnp.sum(res.force, axis=1)
+        torque = None
+        if scene.rotation:
+            torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=1)
+
+        wcs, wst, wf = None, None, None
+        if walls:
+            wst = wl.advance(walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp)
+            ov, nw, vw = wl.geometry(walls, wst, pos, rad)
+            v_rel_w = vw - v_half[:, None, :]
+            if scene.rotation:
+                arm_w = (rad[:, None] - 0.5 * ov)[..., None] * nw
+                v_rel_w = v_rel_w - ct.spin_cross(w_half[:, None], arm_w)
+            rw = ct.pair_law(
+                prep.wall_normal, prep.wall_shear, sys.wall_contacts, nw, ov, v_rel_w, ov > 0,
+                dt, prep.wall_mu,
+            )
+            force = force + jnp.sum(rw.force, axis=1)
+            if scene.rotation:
+                torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=1)
+            wcs, wf = rw.state, -jnp.sum(rw.force, axis=0)
+
+        acc = force * inv_m + (0.0 if gravity is None else gravity.astype(dtype))
+        vel = v_half + 0.5 * dt * acc
+        omega = None
+        if scene.rotation:
+            omega = w_half + 0.5 * dt * torque * inv_i
+        return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new)
+
+    return Simulation(scene, init, step, nfns)
+
+
+# --------------------------------------------------------------------------- diagnostics
+
+
+def contact_forces(sim: Simulation, prep: Prepared, sys: System) -> dict:
+    """Per-slot applied normal force (P, S) N from the stored state (the last step's value)."""
+    f = sys.contacts.normal.f
+    return {"f_n": jnp.where(sys.contacts.delta > 0, jnp.maximum(f, 0.0), 0.0)}
+
+
+def _spring_energy(params, state: creep.CreepState, vector: bool):
+    """Energy stored in the springs of a batch of elements (J): f^2/(2 k_M) + sum k_i u_i^2/2
+    (linear scheme: k u^2/2)."""
+    if vector:  # sum the components first
+        f2, uk2 = jnp.sum(state.f**2, axis=-1), jnp.sum(state.u_k**2, axis=-1)
+    else:
+        f2, uk2 = state.f**2, state.u_k**2
+    if isinstance(params, creep.LinearParams):
+        return jnp.sum(0.5 * params.k * uk2[..., 0])
+    e = f2 / (2.0 * params.k_maxwell) + 0.5 * jnp.sum(params.k_kelvin * uk2, axis=-1)
+    return jnp.sum(e)
+
+
+def energies(scene: Scene, material: Material, sys: System) -> dict:
+    """Kinetic (translation + rotation) and elastic (spring) energy, J. Particle pairs are stored
+    from both sides, so their spring energy is halved. Uniform materials only."""
+    mass = jnp.asarray(scene.mass, sys.pos.dtype)
+    ke = 0.5 * jnp.sum(mass[:, None] * sys.vel**2)
+    if scene.rotation:
+        inertia = jnp.asarray(scene.inertia, sys.pos.dtype)
+        w2 = jnp.sum(sys.omega**2, axis=-1) if scene.dim == 3 else sys.omega**2
+        ke = ke + 0.5 * jnp.sum(inertia * w2)
+    pe = 0.5 * _spring_energy(material.normal, sys.contacts.normal, False)
+    if scene.shear:
+        pe = pe + 0.5 * _spring_energy(material.shear, sys.contacts.shear, True)
+    if scene.walls:
+        pe = pe + _spring_energy(material.wall_normal, sys.wall_contacts.normal, False)
+        if scene.shear:
+            pe = pe + _spring_energy(material.wall_shear, sys.wall_contacts.shear, True)
+    return {"kinetic": ke, "elastic": pe}

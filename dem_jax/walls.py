@@ -1,0 +1,105 @@
+"""Plane walls: fixed, moving at a prescribed velocity, or platens driven by a prescribed load.
+
+A plane wall w is the set {x : (x - origin_w) . normal_w = 0}; ``normal`` points into the
+granular domain. Each velocity component of a wall is either prescribed (kept at its initial
+value) or force-controlled: m_w dv/dt = load(t) - (force the particles exert on the wall), with
+load(t) = load_target * ramp_factor(t / ramp), a smoothstep
+(3x^2 - 2x^3) that reaches the target at t = ramp with zero slope, so the load excites little
+elastic ringing. A wall is, for the contact law, a body of zero radius
+and zero spin; wall contacts keep their creep history like particle contacts (one slot per
+particle and wall). Curved walls (cylinders, pins) slot in with the same ``geometry`` contract:
+(overlap, unit normal from particle to wall, wall surface velocity) per particle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PlaneWall:
+    """Static description of one plane wall.
+
+    normal: unit vector into the domain, length dim.
+    origin: a point of the plane at t = 0, m.
+    velocity: initial (and, for prescribed components, permanent) velocity, m/s.
+    controlled: per component, True when the velocity follows the load instead.
+    load: target load on the controlled components, N (applied to the wall, into the domain
+      for a positive normal component).
+    mass: kg, used for controlled components only.
+    """
+
+    normal: tuple
+    origin: tuple
+    velocity: tuple = ()
+    controlled: tuple = ()
+    load: tuple = ()
+    mass: float = 1.0
+
+    def __post_init__(self):
+        d = len(self.normal)
+        n = np.asarray(self.normal, float)
+        if not np.isclose(np.linalg.norm(n), 1.0):
+            raise ValueError(f"wall normal {self.normal} must be a unit vector")
+        for name in ("velocity", "controlled", "load"):
+            v = getattr(self, name)
+            if v == ():
+                object.__setattr__(self, name, (False,) * d if name == "controlled" else (0.0,) * d)
+            elif len(v) != d:
+                raise ValueError(f"wall {name} must have {d} components, got {v}")
+        if any(self.controlled) and not self.mass > 0:
+            raise ValueError(f"a load-controlled wall needs mass > 0, got {self.mass}")
+
+
+class WallState(NamedTuple):
+    """origin (W, dim) m, velocity (W, dim) m/s."""
+
+    origin: jax.Array
+    velocity: jax.Array
+
+
+def init_walls(walls: tuple[PlaneWall, ...], dtype) -> WallState:
+    return WallState(
+        jnp.asarray([w.origin for w in walls], dtype).reshape(len(walls), -1),
+        jnp.asarray([w.velocity for w in walls], dtype).reshape(len(walls), -1),
+    )
+
+
+def geometry(walls: tuple[PlaneWall, ...], state: WallState, pos, radius):
+    """Per particle and wall: overlap (P, W) m, normal from particle to wall (P, W, dim), wall
+    velocity (P, W, dim) m/s."""
+    normals = jnp.asarray([w.normal for w in walls], pos.dtype)  # (W, dim)
+    s = jnp.einsum("pwd,wd->pw", pos[:, None, :] - state.origin[None], normals)
+    overlap = radius[:, None] - s
+    n = jnp.broadcast_to(-normals[None], overlap.shape + (pos.shape[-1],))
+    v = jnp.broadcast_to(state.velocity[None], n.shape)
+    return overlap, n, v
+
+
+def ramp_factor(x):
+    """Smoothstep: 0 for x <= 0, 3x^2 - 2x^3 on [0, 1], 1 beyond (works on NumPy and JAX)."""
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def advance(walls: tuple[PlaneWall, ...], state: WallState, force_on_walls, t, dt, ramp):
+    """One step of the walls: positions by their velocity, controlled components by the load.
+
+    force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
+    velocity is updated first, then the position), consistent with the particles' leapfrog.
+    """
+    ctrl = jnp.asarray([w.controlled for w in walls])
+    if bool(np.any([w.controlled for w in walls])):
+        load = jnp.asarray([w.load for w in walls], state.velocity.dtype)
+        mass = jnp.asarray([w.mass for w in walls], state.velocity.dtype)[:, None]
+        factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
+        acc = (load * factor + force_on_walls) / mass
+        vel = jnp.where(ctrl, state.velocity + dt * acc, state.velocity)
+    else:
+        vel = state.velocity
+    return WallState(state.origin + dt * vel, vel)
