@@ -327,6 +327,20 @@ def _per_unit(c, u_k):
     return c.reshape(c.shape + (1,) * (u_k.ndim - 1))
 
 
+def _sum_units(terms):
+    """Sum of a short Python list of arrays, written out term by term.
+
+    The unit count N is static and small (1..3 in practice). Written as ``jnp.sum`` over the unit
+    axis or as ``tensordot``, the vmapped step compiles on XLA:CPU to a reduction or a tiny matrix
+    product per contact, 1.3x to 10x slower than these fused multiply-adds (measured with
+    benchmarks/bench_creep.py, 1e5 contacts, N = 2; float32 with shared coefficients was the worst).
+    """
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
 def step(coeffs: Coeffs, state: CreepState, du) -> tuple[CreepState, jax.Array]:
     """Advance one element by one time step under the displacement increment ``du``.
 
@@ -338,14 +352,18 @@ def step(coeffs: Coeffs, state: CreepState, du) -> tuple[CreepState, jax.Array]:
       (state at t+1, force f^{t+1} in N).
     """
     f, u_k = state
+    n = u_k.shape[0]
     if isinstance(coeffs, TrapezoidCoeffs):
-        rhs = du - jnp.sum(_per_unit(coeffs.g, u_k) * u_k, axis=0) - coeffs.d * f  # eq. (16)
+        # eq. (16): f' = (du - sum_i (B_i/A_i - 1) u_Ki - D f) / C
+        rhs = _sum_units([du - coeffs.d * f] + [-coeffs.g[i] * u_k[i] for i in range(n)])
         f_new = coeffs.inv_c * rhs
         u_new = _per_unit(coeffs.a, u_k) * u_k + _per_unit(coeffs.h, u_k) * (f_new + f)  # eq. (5)
     elif isinstance(coeffs, ExponentialCoeffs):
         x = jnp.concatenate([f[None], u_k], axis=0)  # (N+1,) or (N+1, d)
         phi, psi = coeffs.phi, coeffs.psi
-        x_new = jnp.tensordot(phi, x, axes=1) + _per_unit(psi, x) * du
+        # x' = phi x + psi du, the matrix-vector product written out over the N+1 columns
+        cols = [_per_unit(phi[:, j], x) * x[j] for j in range(n + 1)]
+        x_new = _sum_units([_per_unit(psi, x) * du] + cols)
         f_new, u_new = x_new[0], x_new[1:]
     else:
         u_new = u_k + du
