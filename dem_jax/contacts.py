@@ -24,6 +24,13 @@ Rules the source paper leaves open, decided here:
 Sign convention: ``n`` points from body i to body j; the force on i is
 ``-f_n n + f_t`` where ``f_t`` is the shear element force for the displacement of j relative
 to i (eq. 17's reaction on j is ``-f_t``).
+
+Layout (structure of arrays): a batch of contacts has shape ``B`` (``(S, P)``: slot-major
+particle slots, or ``(W, P)``: walls); vectors carry their component axis first,
+``(dim,) + B``, and Kelvin states their unit axis first, ``(N,) + B`` / ``(N, dim) + B``. Dot
+products, norms and sums over units are written out component by component: on XLA:CPU a
+reduction over a small trailing axis compiles to a slow loop, while these stay fused
+elementwise arithmetic (measured in benchmarks/results/engine_profile.md).
 """
 
 from __future__ import annotations
@@ -37,11 +44,11 @@ from dem_jax import creep
 
 
 class ContactState(NamedTuple):
-    """Creep history of a batch of contacts, shapes ``B = (P, S)`` or ``(P, W)``.
+    """Creep history of a batch of contacts (batch shape ``B``).
 
     delta: previous overlap, m, shape B.
-    normal: :class:`creep.CreepState` with f B, u_k B + (N,).
-    shear: :class:`creep.CreepState` with f B + (dim,), u_k B + (N, dim); ``None`` without shear.
+    normal: :class:`creep.CreepState` with f B, u_k (N,) + B.
+    shear: :class:`creep.CreepState` with f (dim,) + B, u_k (N, dim) + B; ``None`` without shear.
     """
 
     delta: jax.Array
@@ -52,55 +59,67 @@ class ContactState(NamedTuple):
 def init_contacts(batch: tuple, n_normal: int, n_shear: int | None, dim: int, dtype) -> ContactState:
     """All contacts at rest. ``n_shear=None`` allocates no shear state."""
     z = jnp.zeros(batch, dtype)
-    normal = creep.CreepState(z, jnp.zeros(batch + (n_normal,), dtype))
+    normal = creep.CreepState(z, jnp.zeros((n_normal,) + batch, dtype))
     shear = None
     if n_shear is not None:
         shear = creep.CreepState(
-            jnp.zeros(batch + (dim,), dtype), jnp.zeros(batch + (n_shear, dim), dtype)
+            jnp.zeros((dim,) + batch, dtype), jnp.zeros((n_shear, dim) + batch, dtype)
         )
     return ContactState(z, normal, shear)
 
 
 def reset(state: ContactState, keep) -> ContactState:
-    """Zero every contact where ``keep`` (shape B) is False."""
-
-    def f(x):
-        k = keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim))
-        return jnp.where(k, x, 0.0)
-
-    return jax.tree_util.tree_map(f, state)
+    """Zero every contact where ``keep`` (shape B, the trailing axes of every leaf) is False."""
+    return jax.tree_util.tree_map(lambda x: jnp.where(keep, x, 0.0), state)
 
 
-def batched_step(coeffs, state: creep.CreepState, du, batch_ndim: int, per_contact: bool):
-    """:func:`creep.step` over the first ``batch_ndim`` axes (the contacts) of ``state`` and ``du``.
+_UNIT_AXES = creep.CreepState(0, 1)  # batch axis of f and of u_k (behind the unit axis)
 
-    Coefficients are shared (``per_contact=False``) or carry the same batch axes.
+
+def scalar_step(coeffs, state: creep.CreepState, du, per_contact: bool, lead: int = 0):
+    """:func:`creep.step` as a scalar law over every element of ``du``.
+
+    ``du`` has ``lead`` component axes (0 normal, 1 shear) before the contact batch axes B.
+    Shared coefficients broadcast directly; per-contact ones (leaves with leading axes B) are
+    mapped with ``jax.vmap`` over B, and shared across the components.
     """
+    if not per_contact:
+        return creep.step(coeffs, state, du)
     fn = creep.step
-    for _ in range(batch_ndim):
-        fn = jax.vmap(fn, in_axes=(0 if per_contact else None, 0, 0))
+    for _ in range(du.ndim - lead):
+        fn = jax.vmap(fn, in_axes=(0, _UNIT_AXES, 0), out_axes=(_UNIT_AXES, 0))
+    for _ in range(lead):
+        fn = jax.vmap(fn, in_axes=(None, _UNIT_AXES, 0), out_axes=(_UNIT_AXES, 0))
     return fn(coeffs, state, du)
 
 
-def _safe_norm(v, axis=-1, keepdims=False):
-    sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+def dot(a, b):
+    """Sum over the leading component axis, written out: (dim,) + X, (dim,) + X -> X."""
+    out = a[0] * b[0]
+    for c in range(1, a.shape[0]):
+        out = out + a[c] * b[c]
+    return out
 
 
 def _to_plane(x, n):
-    """Project vectors x (B + (..., d)) onto the plane normal to n (B + (d,)), keeping |x|."""
-    extra = x.ndim - n.ndim
-    nn = n.reshape(n.shape[:-1] + (1,) * extra + n.shape[-1:])
-    p = x - jnp.sum(x * nn, axis=-1, keepdims=True) * nn
-    old, new = _safe_norm(x, keepdims=True), _safe_norm(p, keepdims=True)
-    scale = jnp.where(new > 0, old / jnp.where(new > 0, new, 1.0), 0.0)
-    return p * scale
+    """Project vectors x ((dim,) + B, or (N, dim) + B) onto the plane normal to n ((dim,) + B),
+    keeping their length (the history turns with the contact)."""
+    if x.ndim == n.ndim:
+        comps = [x[c] for c in range(n.shape[0])]
+    else:
+        comps = [x[:, c] for c in range(n.shape[0])]
+    along = sum(xc * nc for xc, nc in zip(comps, n))
+    proj = [xc - along * nc for xc, nc in zip(comps, n)]
+    old2 = sum(xc * xc for xc in comps)
+    new2 = sum(pc * pc for pc in proj)
+    ok = (new2 > 0) & (old2 > 0)
+    scale = jnp.where(ok, jnp.sqrt(jnp.where(ok, old2 / jnp.where(ok, new2, 1.0), 1.0)), 0.0)
+    return jnp.stack([pc * scale for pc in proj], axis=0 if x.ndim == n.ndim else 1)
 
 
 class PairResult(NamedTuple):
-    force: jax.Array  # B + (dim,), N, on body i
-    f_t: jax.Array | None  # B + (dim,), N, shear part of ``force``
+    force: jax.Array  # (dim,) + B, N, on body i
+    f_t: jax.Array | None  # (dim,) + B, N, shear part of ``force``
     f_n: jax.Array  # B, N, applied normal force (>= 0)
     state: ContactState
 
@@ -122,9 +141,9 @@ def pair_law(
     Args:
       coeffs_n, coeffs_t: creep step coefficients (normal, shear; ``coeffs_t`` None: no shear).
       state: :class:`ContactState` at the previous step.
-      n: unit normal from i to j, B + (dim,).
+      n: unit normal from i to j, (dim,) + B.
       overlap: r_i + r_j - distance, m, B.
-      v_rel: velocity of j's surface relative to i's at the contact point, m/s, B + (dim,).
+      v_rel: velocity of j's surface relative to i's at the contact point, m/s, (dim,) + B.
       active: bool B, the contact exists (overlap > 0 and slot filled).
       dt: time step, s.
       mu: Coulomb coefficient (scalar) or None for no cap.
@@ -132,35 +151,37 @@ def pair_law(
     """
     state = reset(state, active)
     du_n = jnp.where(active, overlap - state.delta, 0.0)
-    normal, f_n = batched_step(coeffs_n, state.normal, du_n, overlap.ndim, per_contact)
+    normal, f_n = scalar_step(coeffs_n, state.normal, du_n, per_contact)
     f_applied = jnp.where(active, jnp.maximum(f_n, 0.0), 0.0)
-    force = -f_applied[..., None] * n
+    force = -f_applied * n
     shear, f_t = None, None
     if coeffs_t is not None:
-        v_t = v_rel - jnp.sum(v_rel * n, axis=-1, keepdims=True) * n
+        v_t = v_rel - dot(v_rel, n) * n
         old = creep.CreepState(_to_plane(state.shear.f, n), _to_plane(state.shear.u_k, n))
-        shear, f_t = batched_step(coeffs_t, old, v_t * dt, overlap.ndim, per_contact)
+        shear, f_t = scalar_step(coeffs_t, old, v_t * dt, per_contact, lead=1)
         if mu is not None:
             cap = mu * f_applied
-            mag = _safe_norm(f_t)
-            scale = jnp.where(mag > cap, cap / jnp.where(mag > 0, mag, 1.0), 1.0)
-            f_t = f_t * scale[..., None]
+            mag2 = dot(f_t, f_t)
+            slip = mag2 > cap * cap
+            f_t = f_t * jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0)
             shear = creep.CreepState(f_t, shear.u_k)
-        f_t = jnp.where(active[..., None], f_t, 0.0)
+        f_t = jnp.where(active, f_t, 0.0)
         force = force + f_t
     new = reset(ContactState(jnp.where(active, overlap, 0.0), normal, shear), active)
     return PairResult(force, f_t, f_applied, new)
 
 
 def cross(a, b):
-    """a x b for 3-vectors; in 2D (a, b of shape (..., 2)) the scalar z-component."""
-    if a.shape[-1] == 3:
-        return jnp.cross(a, b)
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    """a x b over the leading component axis: 3D (3,) + X -> (3,) + X; 2D (2,) + X -> X (z)."""
+    if a.shape[0] == 3:
+        return jnp.stack(
+            [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        )
+    return a[0] * b[1] - a[1] * b[0]
 
 
 def spin_cross(w, r):
-    """w x r for an angular velocity w (3D: (..., 3); 2D: (...,) about z) and a vector r."""
-    if r.shape[-1] == 3:
-        return jnp.cross(w, r)
-    return jnp.stack([-w * r[..., 1], w * r[..., 0]], axis=-1)
+    """w x r for an angular velocity w ((3,) + X in 3D; X about z in 2D) and r ((dim,) + X)."""
+    if r.shape[0] == 3:
+        return cross(w, r)
+    return jnp.stack([-w * r[1], w * r[0]])

@@ -95,7 +95,8 @@ class Scene:
 
 class System(NamedTuple):
     """Dynamic state. pos, vel, force (P, dim); omega, torque (P, 3) in 3D, (P,) in 2D (None
-    without rotation); contacts over (P, capacity); wall_contacts over (P, W) (None without
+    without rotation); contacts over slot-major (capacity, P) (layout: :mod:`dem_jax.contacts`);
+    wall_contacts over (W, P) (None without
     walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push."""
 
     pos: jax.Array
@@ -253,15 +254,15 @@ class Simulation(NamedTuple):
 
 def remap_contacts(old_idx, new_idx, cs, sentinel: int):
     """Carry each contact's state from its slot in ``old_idx`` (P, S_old) to the slot of the same
-    partner in ``new_idx`` (P, S_new); new partners start at rest. Widths may differ."""
+    partner in ``new_idx`` (P, S_new); new partners start at rest. Widths may differ. State
+    leaves are slot-major, ``lead + (S, P)``."""
     eq = (old_idx[:, :, None] == new_idx[:, None, :]) & (new_idx < sentinel)[:, None, :]
-    found = jnp.any(eq, axis=1)
-    src = jnp.argmax(eq, axis=1)
+    found = jnp.any(eq, axis=1).T  # (S_new, P)
+    src = jnp.argmax(eq, axis=1).T
 
     def take(x):
-        s = src.reshape(src.shape + (1,) * (x.ndim - 2))
-        f = found.reshape(found.shape + (1,) * (x.ndim - 2))
-        return jnp.where(f, jnp.take_along_axis(x, s, axis=1), 0.0)
+        idx = jnp.broadcast_to(src, x.shape[:-2] + src.shape)
+        return jnp.where(found, jnp.take_along_axis(x, idx, axis=-2), 0.0)
 
     return jax.tree_util.tree_map(take, cs)
 
@@ -292,7 +293,7 @@ def make_simulation(scene: Scene) -> Simulation:
         vel = jnp.asarray(vel, dtype)
         nbrs = nfns.allocate(pos, radius.astype(dtype))
         n_t = _n_units(material.shear) if scene.shear else None
-        cs = ct.init_contacts((p_count, scene.capacity), _n_units(material.normal), n_t, dim, dtype)
+        cs = ct.init_contacts((scene.capacity, p_count), _n_units(material.normal), n_t, dim, dtype)
         omega_v, torque = None, None
         if scene.rotation:
             rot_shape = (p_count, 3) if dim == 3 else (p_count,)
@@ -302,7 +303,7 @@ def make_simulation(scene: Scene) -> Simulation:
         if walls:
             wt = _n_units(material.wall_shear) if scene.shear else None
             wcs = ct.init_contacts(
-                (p_count, len(walls)), _n_units(material.wall_normal), wt, dim, dtype
+                (len(walls), p_count), _n_units(material.wall_normal), wt, dim, dtype
             )
             wst = wl.init_walls(walls, dtype)
             wf = jnp.zeros((len(walls), dim), dtype)
@@ -322,16 +323,28 @@ def make_simulation(scene: Scene) -> Simulation:
         return jax.lax.cond(need, rebuild, lambda a: a, (nbrs, cs))
 
     def slot_coeffs(params, j):
-        mixed = jax.tree_util.tree_map(lambda a: _harmonic(a[:, None], a[j]), params)
+        mixed = jax.tree_util.tree_map(lambda a: _harmonic(a[None, :], a[j]), params)
         return creep.coefficients(mixed, dt, scene.scheme)
+
+    box = np.asarray(scene.box, float)
+
+    def min_image(d):
+        """Minimum image per periodic component of d (dim,) + X."""
+        comps = []
+        for c in range(dim):
+            dc = d[c]
+            if scene.periodic[c]:
+                dc = dc - box[c] * jnp.round(dc * (1.0 / box[c]))
+            comps.append(dc)
+        return comps
 
     def step(prep: Prepared, sys: System) -> System:
         dtype = sys.pos.dtype
         rad = radius.astype(dtype)
         mass = jnp.asarray(scene.mass, dtype)
         inv_m = 1.0 / mass[:, None]
-        acc = sys.force * inv_m + (0.0 if gravity is None else gravity.astype(dtype))
-        v_half = sys.vel + 0.5 * dt * acc
+        g = 0.0 if gravity is None else gravity.astype(dtype)
+        v_half = sys.vel + 0.5 * dt * (sys.force * inv_m + g)
         pos = wrap(sys.pos + dt * v_half)
         w_half = None
         if scene.rotation:
@@ -341,24 +354,29 @@ def make_simulation(scene: Scene) -> Simulation:
         t_new = sys.time + dt
 
         nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
-        idx = nbrs.idx
-        valid = idx < p_count
-        j = jnp.where(valid, idx, 0)
-        d = disp(pos[:, None, :], pos[j])
-        dist2 = jnp.sum(d * d, axis=-1)
+        # structure of arrays: components first, slots before particles
+        jt = nbrs.idx.T  # (S, P)
+        valid = jt < p_count
+        j = jnp.where(valid, jt, 0)
+        pos_t, vel_t = pos.T, v_half.T  # (dim, P)
+        d = min_image(pos_t[:, j] - pos_t[:, None, :])
+        dist2 = sum(dc * dc for dc in d)
         ok = valid & (dist2 > 0)
-        dist = jnp.sqrt(jnp.where(ok, dist2, 1.0))
-        n = d / dist[..., None]
-        r_i, r_j = rad[:, None], rad[j]
-        overlap = jnp.where(ok, r_i + r_j - dist, 0.0)
+        inv_dist = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
+        n = jnp.stack([dc * inv_dist for dc in d])  # (dim, S, P)
+        r_i, r_j = rad[None, :], rad[j]
+        overlap = jnp.where(ok, r_i + r_j - dist2 * inv_dist, 0.0)
         active = ok & (overlap > 0)
-        v_rel = v_half[j] - v_half[:, None, :]
+        v_rel = vel_t[:, j] - vel_t[:, None, :]
         if scene.rotation:
             # contact point at the middle of the overlap: lever arms sum to the distance, so the
             # tangential forces conserve angular momentum (orbital + spin)
-            arm_i = (r_i - 0.5 * overlap)[..., None] * n
-            arm_j = (r_j - 0.5 * overlap)[..., None] * n
-            v_rel = v_rel - ct.spin_cross(w_half[:, None], arm_i) - ct.spin_cross(w_half[j], arm_j)
+            w_t = w_half.T if dim == 3 else w_half
+            w_j = w_t[:, j] if dim == 3 else w_t[j]
+            w_i = w_t[:, None, :] if dim == 3 else w_t[None, :]
+            arm_i = (r_i - 0.5 * overlap) * n
+            arm_j = (r_j - 0.5 * overlap) * n
+            v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j)
             ctt = slot_coeffs(prep.shear, j) if scene.shear else None
@@ -367,32 +385,33 @@ def make_simulation(scene: Scene) -> Simulation:
         res = ct.pair_law(
             cn, ctt, cs, n, overlap, v_rel, active, dt, prep.mu, per_contact=scene.heterogeneous
         )
-        force = jnp.sum(res.force, axis=1)
+        force = jnp.sum(res.force, axis=1)  # (dim, P)
         torque = None
         if scene.rotation:
-            torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=1)
+            torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
 
         wcs, wst, wf = None, None, None
         if walls:
             wst = wl.advance(walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp)
-            ov, nw, vw = wl.geometry(walls, wst, pos, rad)
-            v_rel_w = vw - v_half[:, None, :]
+            ov, nw, vw = wl.geometry(walls, wst, pos_t, rad)
+            v_rel_w = vw - vel_t[:, None, :]
             if scene.rotation:
-                arm_w = (rad[:, None] - 0.5 * ov)[..., None] * nw
-                v_rel_w = v_rel_w - ct.spin_cross(w_half[:, None], arm_w)
+                arm_w = (rad[None, :] - 0.5 * ov) * nw
+                v_rel_w = v_rel_w - ct.spin_cross(w_i, arm_w)
             rw = ct.pair_law(
                 prep.wall_normal, prep.wall_shear, sys.wall_contacts, nw, ov, v_rel_w, ov > 0,
                 dt, prep.wall_mu,
             )
             force = force + jnp.sum(rw.force, axis=1)
             if scene.rotation:
-                torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=1)
-            wcs, wf = rw.state, -jnp.sum(rw.force, axis=0)
+                torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=-2)
+            wcs, wf = rw.state, -jnp.sum(rw.force, axis=-1).T
 
-        acc = force * inv_m + (0.0 if gravity is None else gravity.astype(dtype))
-        vel = v_half + 0.5 * dt * acc
+        force = force.T  # (P, dim)
+        vel = v_half + 0.5 * dt * (force * inv_m + g)
         omega = None
         if scene.rotation:
+            torque = torque.T if dim == 3 else torque
             omega = w_half + 0.5 * dt * torque * inv_i
         return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new)
 
@@ -402,22 +421,16 @@ def make_simulation(scene: Scene) -> Simulation:
 # --------------------------------------------------------------------------- diagnostics
 
 
-def contact_forces(sim: Simulation, prep: Prepared, sys: System) -> dict:
-    """Per-slot applied normal force (P, S) N from the stored state (the last step's value)."""
-    f = sys.contacts.normal.f
-    return {"f_n": jnp.where(sys.contacts.delta > 0, jnp.maximum(f, 0.0), 0.0)}
-
-
 def _spring_energy(params, state: creep.CreepState, vector: bool):
     """Energy stored in the springs of a batch of elements (J): f^2/(2 k_M) + sum k_i u_i^2/2
-    (linear scheme: k u^2/2)."""
-    if vector:  # sum the components first
-        f2, uk2 = jnp.sum(state.f**2, axis=-1), jnp.sum(state.u_k**2, axis=-1)
-    else:
-        f2, uk2 = state.f**2, state.u_k**2
+    (linear scheme: k u^2/2). Leaves in the contacts layout (unit / component axes first)."""
+    f2 = ct.dot(state.f, state.f) if vector else state.f**2
+    uk = state.u_k
+    uk2 = [ct.dot(uk[i], uk[i]) if vector else uk[i] ** 2 for i in range(uk.shape[0])]
     if isinstance(params, creep.LinearParams):
-        return jnp.sum(0.5 * params.k * uk2[..., 0])
-    e = f2 / (2.0 * params.k_maxwell) + 0.5 * jnp.sum(params.k_kelvin * uk2, axis=-1)
+        return jnp.sum(0.5 * params.k * uk2[0])
+    kk = jnp.asarray(params.k_kelvin)
+    e = f2 / (2.0 * params.k_maxwell) + sum(0.5 * kk[i] * uk2[i] for i in range(len(uk2)))
     return jnp.sum(e)
 
 

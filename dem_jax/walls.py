@@ -70,14 +70,20 @@ def init_walls(walls: tuple[PlaneWall, ...], dtype) -> WallState:
     )
 
 
-def geometry(walls: tuple[PlaneWall, ...], state: WallState, pos, radius):
-    """Per particle and wall: overlap (P, W) m, normal from particle to wall (P, W, dim), wall
-    velocity (P, W, dim) m/s."""
-    normals = jnp.asarray([w.normal for w in walls], pos.dtype)  # (W, dim)
-    s = jnp.einsum("pwd,wd->pw", pos[:, None, :] - state.origin[None], normals)
-    overlap = radius[:, None] - s
-    n = jnp.broadcast_to(-normals[None], overlap.shape + (pos.shape[-1],))
-    v = jnp.broadcast_to(state.velocity[None], n.shape)
+def geometry(walls: tuple[PlaneWall, ...], state: WallState, pos_t, radius):
+    """Per wall and particle (structure of arrays, ``pos_t`` (dim, P)): overlap (W, P) m, unit
+    normal from particle to wall (dim, W, P), wall velocity (dim, W, P) m/s."""
+    normals = np.asarray([w.normal for w in walls], float)  # (W, dim), static
+    dim = pos_t.shape[0]
+    s = 0.0
+    for c in range(dim):
+        if np.any(normals[:, c] != 0):
+            nc = jnp.asarray(normals[:, c], pos_t.dtype)[:, None]
+            s = s + (pos_t[c][None, :] - state.origin[:, c][:, None]) * nc
+    overlap = radius[None, :] - s
+    shape = (dim,) + overlap.shape
+    n = jnp.broadcast_to(jnp.asarray(-normals.T, pos_t.dtype)[:, :, None], shape)
+    v = jnp.broadcast_to(state.velocity.T[:, :, None], shape)
     return overlap, n, v
 
 

@@ -43,7 +43,7 @@ def test_two_spheres_head_on_reproduce_the_recurrence(scheme):
     sys0 = sim.init(pos, vel, mat)
 
     def measure(m, s):
-        return {"delta": jnp.max(s.contacts.delta[0]), "f": s.contacts.normal.f[0].sum(),
+        return {"delta": jnp.max(s.contacts.delta[:, 0]), "f": s.contacts.normal.f[:, 0].sum(),
                 "fx": s.force[0, 0]}
 
     _, rec = _records(sim, mat, sys0, 400, 1, measure)
@@ -55,10 +55,13 @@ def test_two_spheres_head_on_reproduce_the_recurrence(scheme):
     assert np.all(delta[first : last + 1] > 0)
     u = np.concatenate([[0.0], delta[first : last + 1]])
     ref = np.asarray(creep.force_history(P_N, u, scene.dt, scheme))[1:]
-    np.testing.assert_allclose(f[first : last + 1], ref, rtol=1e-12, atol=1e-18)
+    # Same recurrence; only floating-point contraction differs (XLA fuses the overlap into the
+    # step). Overlaps come from coordinates ~1e-2 m: a few ulp there (1e-17 m) times k_M
+    # (1e3 N/m) bounds the absolute force difference: atol 1e-13 N.
+    np.testing.assert_allclose(f[first : last + 1], ref, rtol=1e-10, atol=1e-13)
     # the applied force on sphere 0 is -max(f, 0) along x
     np.testing.assert_allclose(
-        np.asarray(rec["fx"])[first : last + 1], -np.maximum(ref, 0), rtol=1e-12, atol=1e-18
+        np.asarray(rec["fx"])[first : last + 1], -np.maximum(ref, 0), rtol=1e-10, atol=1e-13
     )
 
 
@@ -159,7 +162,7 @@ def test_history_survives_rebuilds():
     s0 = sim.init(pos, vel, mat)
 
     def measure(m, s):
-        return {"delta": s.contacts.delta[0].max(), "f": s.contacts.normal.f[0].sum(),
+        return {"delta": s.contacts.delta[:, 0].max(), "f": s.contacts.normal.f[:, 0].sum(),
                 "builds": s.nbrs.n_builds}
 
     _, rec = _records(sim, mat, s0, 3000, 1, measure)

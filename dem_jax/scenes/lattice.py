@@ -24,6 +24,7 @@ initial velocities, normal and shear creep, Coulomb friction).
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import creep
@@ -196,13 +197,12 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     system = sim.init(pos.astype(dtype), vel.astype(dtype), material)
 
     def measure(mat, st):
-        f = st.contacts.normal.f
         act = st.contacts.delta > 0
-        n_c = np.float64(0) + act.sum()
+        f_n = jnp.where(act, jnp.maximum(st.contacts.normal.f, 0.0), 0.0)
         return {
             "time": st.time,
-            "mean_normal_force": (act * np.float64(1) * f.clip(0)).sum() / act.sum().clip(1),
-            "contacts": n_c,
+            "mean_normal_force": jnp.sum(f_n) / jnp.maximum(jnp.sum(act), 1),
+            "contacts": jnp.sum(act),
         }
 
     return Setup(sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure,
