@@ -16,6 +16,10 @@ C builds (all single thread, ``-DNK=<Kelvin units>``):
 * ``O3-native-strict``: ``-O3 -march=native -ffp-contract=off``: every operation rounded as
   written (closest to the JAX/XLA evaluation order).
 * ``O3-native-fastmath``: ``-O3 -march=native -ffast-math``: for scale; not IEEE.
+* ``O3-native-simd``: ``-O3 -march=native -fno-math-errno -fopenmp-simd -DSIMD_PAIRS``: the
+  pair loop split into a vectorised pass over all pairs (gathers, branch-free contact rules)
+  and a scalar scatter pass. Not what LAMMPS' granular styles do: a higher bar, for scale.
+  ``-fno-math-errno`` only lets ``sqrt`` vectorise; results stay IEEE.
 
 Usage:
     python benchmarks/bench_reference.py --sizes 16 20 24 --steps 1000 --repeats 3
@@ -49,6 +53,7 @@ BUILDS = {
     "O3-native": ["-O3", "-march=native"],
     "O3-native-strict": ["-O3", "-march=native", "-ffp-contract=off"],
     "O3-native-fastmath": ["-O3", "-march=native", "-ffast-math"],
+    "O3-native-simd": ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-DSIMD_PAIRS"],
 }
 
 MAGIC_IN = b"LDEMIN01"

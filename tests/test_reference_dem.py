@@ -33,21 +33,37 @@ def _load_driver():
 br = _load_driver()
 
 
-@pytest.fixture(scope="module")
-def exe(tmp_path_factory):
+# the LAMMPS-style build (scalar pair loop) and the vectorised pair pass
+BUILDS = ["O3-native", "O3-native-simd"]
+
+
+@pytest.fixture(scope="module", params=BUILDS)
+def exe(request, tmp_path_factory):
     assert jax.config.jax_enable_x64, "tests run in float64 (conftest)"
-    return br.compile_reference(tmp_path_factory.mktemp("ref") / "lattice_dem")
+    out = tmp_path_factory.mktemp("ref") / f"lattice_dem_{request.param}"
+    return br.compile_reference(out, br.BUILDS[request.param])
+
+
+_JAX_CACHE: dict = {}
+
+
+def _jax_bench(n, steps, overrides):
+    """``run_bench`` of the scene, once per scene for all builds."""
+    from dem_jax.bench import run_bench
+
+    key = (n, steps, tuple(overrides or ()))
+    if key not in _JAX_CACHE:
+        cfg, _ = br.bench_setup(n, steps, overrides)
+        _JAX_CACHE[key] = run_bench(cfg, "float64")
+    return _JAX_CACHE[key]
 
 
 def _run_both(exe, tmp_path, n, steps, overrides=None):
-    from dem_jax.bench import run_bench
-
     cfg, setup = br.bench_setup(n, steps, overrides)
     inp = tmp_path / "in.bin"
     br.write_input(inp, setup)
     c = br.run_reference(exe, inp, steps, tmp_path / "dump.bin")
-    j = run_bench(cfg, "float64")
-    return cfg, setup, c, j
+    return cfg, setup, c, _jax_bench(n, steps, overrides)
 
 
 def _rel(a, b):
@@ -66,6 +82,9 @@ def test_bench_scene_mean_force_and_contacts(exe, tmp_path):
         assert c[key] > 0
 
 
+_ROLLOUT_CACHE: dict = {}
+
+
 def test_final_state_matches_engine(exe, tmp_path):
     """Positions, velocities and spins after 50 steps, against a rollout of the same scene."""
     from dem_jax.rollout import make_rollout
@@ -76,8 +95,10 @@ def test_final_state_matches_engine(exe, tmp_path):
     br.write_input(inp, setup)
     br.run_reference(exe, inp, steps, tmp_path / "dump.bin")
     d = br.read_dump(tmp_path / "dump.bin")
-    fn = jax.jit(make_rollout(setup.sim, lambda m, s: {}, steps, 1))
-    s, _ = fn(setup.material, setup.system)
+    if "s" not in _ROLLOUT_CACHE:
+        fn = jax.jit(make_rollout(setup.sim, lambda m, s: {}, steps, 1))
+        _ROLLOUT_CACHE["s"] = fn(setup.material, setup.system)[0]
+    s = _ROLLOUT_CACHE["s"]
     box = np.asarray(setup.sim.scene.box)
     dpos = np.asarray(s.pos) - d["pos"]
     dpos -= box * np.round(dpos / box)

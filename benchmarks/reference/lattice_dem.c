@@ -45,6 +45,8 @@
  *
  * Build: gcc -O3 -march=native -DNK=2 lattice_dem.c -o lattice_dem -lm
  * (NK, the number of Kelvin units, is a compile-time constant and must match the input).
+ * Vectorised pair pass (not LAMMPS-style; NK = 2 only):
+ *        gcc -O3 -march=native -fno-math-errno -fopenmp-simd -DSIMD_PAIRS -DNK=2 ...
  */
 
 #define _POSIX_C_SOURCE 199309L
@@ -57,6 +59,11 @@
 
 #ifndef NK
 #define NK 2
+#endif
+#ifdef SIMD_PAIRS
+#define PAIR_PASS "simd"
+#else
+#define PAIR_PASS "scalar"
 #endif
 
 /* ------------------------------------------------------------------------ utilities */
@@ -131,6 +138,8 @@ typedef struct {
     int64_t npair; /* listed pairs */
     int64_t *first; /* (n+1): pairs of owner i are first[i] .. first[i+1]-1 */
     int32_t *j;     /* partner (> owner) */
+    int32_t *own;   /* owner of each pair */
+    double *s_f[8]; /* scratch of the vectorised pass: F (3), n x f_t (3), arms i, j */
     double *delta;  /* previous overlap */
     double *fn;     /* normal element force */
     double *ukn[NK];
@@ -143,6 +152,8 @@ static void pairs_alloc(PairList *pl, int64_t n, int64_t cap) {
     pl->npair = 0;
     pl->first = xcalloc((size_t)n + 1, sizeof(int64_t));
     pl->j = xmalloc((size_t)cap * sizeof(int32_t));
+    pl->own = xmalloc((size_t)cap * sizeof(int32_t));
+    for (int q = 0; q < 8; q++) pl->s_f[q] = xmalloc((size_t)cap * sizeof(double));
     pl->delta = xmalloc((size_t)cap * sizeof(double));
     pl->fn = xmalloc((size_t)cap * sizeof(double));
     pl->ftx = xmalloc((size_t)cap * sizeof(double));
@@ -166,6 +177,8 @@ static void pairs_grow(PairList *pl, int64_t cap) {
     size_t nd = (size_t)cap * sizeof(double);
     pl->cap = cap;
     pl->j = xrealloc(pl->j, (size_t)cap * sizeof(int32_t));
+    pl->own = xrealloc(pl->own, (size_t)cap * sizeof(int32_t));
+    for (int q = 0; q < 8; q++) pl->s_f[q] = xrealloc(pl->s_f[q], nd);
     pl->delta = xrealloc(pl->delta, nd);
     pl->fn = xrealloc(pl->fn, nd);
     pl->ftx = xrealloc(pl->ftx, nd);
@@ -312,6 +325,7 @@ static void build_pairs(const Scene *sc, Particles *p, Grid *g, PairList *dst, c
                 if (dx * dx + dy * dy + dz * dz >= cut * cut) continue;
                 if (k >= dst->cap) pairs_grow(dst, 2 * dst->cap + 1024);
                 dst->j[k] = j;
+                dst->own[k] = (int32_t)i;
                 int found = 0;
                 if (have_src) {
                     for (int64_t m = src->first[i]; m < src->first[i + 1]; m++) {
@@ -347,8 +361,8 @@ typedef struct {
     long long slips;   /* active contacts on the Coulomb cap */
 } Events;
 
-static void compute_forces(const Scene *sc, Particles *restrict p, PairList *restrict pl,
-                           Events *restrict ev) {
+__attribute__((unused)) static void compute_forces(const Scene *sc, Particles *restrict p,
+                                                   PairList *restrict pl, Events *restrict ev) {
     const int64_t n = p->n;
     const double Lx = sc->L[0], Ly = sc->L[1], Lz = sc->L[2];
     const double iLx = sc->invL[0], iLy = sc->invL[1], iLz = sc->invL[2];
@@ -511,6 +525,153 @@ static void compute_forces(const Scene *sc, Particles *restrict p, PairList *res
         tz[i] += tzi;
     }
 }
+
+#ifdef SIMD_PAIRS
+#if NK != 2
+#error "SIMD_PAIRS is written out for NK = 2 Kelvin units"
+#endif
+/* Vectorised variant (-DSIMD_PAIRS -fopenmp-simd -fno-math-errno): the same arithmetic as
+ * compute_forces, in two passes. Pass 1 runs over all listed pairs as one SIMD loop (gathers of
+ * the particle data, branch-free selects for the contact rules; an inactive pair's state is
+ * multiplied by 0, i.e. reset) and stores each pair's force and torque factors; pass 2 scatters
+ * them onto both particles (scalar). Beyond what LAMMPS' granular pair styles do; reported as
+ * a separate build. */
+static void compute_forces_simd(const Scene *sc, Particles *restrict p, PairList *restrict pl,
+                                Events *restrict ev) {
+    const int64_t n = p->n, m = pl->npair;
+    const double Lx = sc->L[0], Ly = sc->L[1], Lz = sc->L[2];
+    const double iLx = sc->invL[0], iLy = sc->invL[1], iLz = sc->invL[2];
+    const double dt = sc->dt, mu = sc->mu;
+    const Coeffs cn = sc->cn, ct = sc->ct;
+    const double *restrict x = p->x, *restrict y = p->y, *restrict z = p->z;
+    const double *restrict vx = p->vx, *restrict vy = p->vy, *restrict vz = p->vz;
+    const double *restrict wx = p->wx, *restrict wy = p->wy, *restrict wz = p->wz;
+    const double *restrict rad = p->rad;
+    const int32_t *restrict pj = pl->j, *restrict pi = pl->own;
+    double *restrict h_delta = pl->delta, *restrict h_fn = pl->fn;
+    double *restrict h_ftx = pl->ftx, *restrict h_fty = pl->fty, *restrict h_ftz = pl->ftz;
+    double *restrict un0 = pl->ukn[0], *restrict un1 = pl->ukn[1];
+    double *restrict ux0 = pl->ukx[0], *restrict uy0 = pl->uky[0], *restrict uz0 = pl->ukz[0];
+    double *restrict ux1 = pl->ukx[1], *restrict uy1 = pl->uky[1], *restrict uz1 = pl->ukz[1];
+    double *restrict oFx = pl->s_f[0], *restrict oFy = pl->s_f[1], *restrict oFz = pl->s_f[2];
+    double *restrict ocx = pl->s_f[3], *restrict ocy = pl->s_f[4], *restrict ocz = pl->s_f[5];
+    double *restrict oai = pl->s_f[6], *restrict oaj = pl->s_f[7];
+    long long losses = 0, tension = 0, slips = 0;
+#pragma omp simd reduction(+ : losses, tension, slips)
+    for (int64_t k = 0; k < m; k++) {
+        const int32_t i = pi[k], j = pj[k];
+        const double dx = min_image(x[j] - x[i], Lx, iLx);
+        const double dy = min_image(y[j] - y[i], Ly, iLy);
+        const double dz = min_image(z[j] - z[i], Lz, iLz);
+        const double d2 = dx * dx + dy * dy + dz * dz;
+        const double ri = rad[i], rj = rad[j];
+        const double d2s = d2 > 0.0 ? d2 : 1.0;
+        const double dist = sqrt(d2s);
+        const double ov = (ri + rj) - dist;
+        const int act = (d2 > 0.0) & (ov > 0.0);
+        losses += (!act) & (h_delta[k] != 0.0);
+        const double keep = act ? 1.0 : 0.0;
+        const double inv_d = 1.0 / dist;
+        const double nx = dx * inv_d, ny = dy * inv_d, nz = dz * inv_d;
+        const double f0 = keep * h_fn[k], d0 = keep * h_delta[k];
+        const double n0 = keep * un0[k], n1 = keep * un1[k];
+        const double du_n = ov - d0;
+        const double rhs = ((du_n - cn.d * f0) + (-cn.g[0] * n0)) + (-cn.g[1] * n1);
+        const double f1 = cn.inv_c * rhs;
+        un0[k] = keep * (cn.a[0] * n0 + cn.h[0] * (f1 + f0));
+        un1[k] = keep * (cn.a[1] * n1 + cn.h[1] * (f1 + f0));
+        h_fn[k] = keep * f1;
+        h_delta[k] = keep * ov;
+        const double fapp = act && f1 > 0.0 ? f1 : 0.0;
+        tension += act & (f1 < 0.0);
+        const double ai = ri - 0.5 * ov, aj = rj - 0.5 * ov;
+        const double aix = ai * nx, aiy = ai * ny, aiz = ai * nz;
+        const double ajx = aj * nx, ajy = aj * ny, ajz = aj * nz;
+        const double wxi = wx[i], wyi = wy[i], wzi = wz[i];
+        const double wxj = wx[j], wyj = wy[j], wzj = wz[j];
+        double vrx = vx[j] - vx[i], vry = vy[j] - vy[i], vrz = vz[j] - vz[i];
+        vrx = vrx - (wyi * aiz - wzi * aiy) - (wyj * ajz - wzj * ajy);
+        vry = vry - (wzi * aix - wxi * aiz) - (wzj * ajx - wxj * ajz);
+        vrz = vrz - (wxi * aiy - wyi * aix) - (wxj * ajy - wyj * ajx);
+        const double vn = vrx * nx + vry * ny + vrz * nz;
+        const double dux = (vrx - vn * nx) * dt, duy = (vry - vn * ny) * dt, duz = (vrz - vn * nz) * dt;
+#define TO_PLANE(X, Y, Z)                                                        \
+    do {                                                                         \
+        const double o2 = X * X + Y * Y + Z * Z;                                 \
+        const double s_ = X * nx + Y * ny + Z * nz;                              \
+        X -= s_ * nx;                                                            \
+        Y -= s_ * ny;                                                            \
+        Z -= s_ * nz;                                                            \
+        const double n2 = X * X + Y * Y + Z * Z;                                 \
+        const int ok_ = (n2 > 0.0) & (o2 > 0.0);                                 \
+        const double sc_ = ok_ ? sqrt(o2 / (ok_ ? n2 : 1.0)) : 0.0;              \
+        X *= sc_;                                                                \
+        Y *= sc_;                                                                \
+        Z *= sc_;                                                                \
+    } while (0)
+        double gx = keep * h_ftx[k], gy = keep * h_fty[k], gz = keep * h_ftz[k];
+        double qx0 = keep * ux0[k], qy0 = keep * uy0[k], qz0 = keep * uz0[k];
+        double qx1 = keep * ux1[k], qy1 = keep * uy1[k], qz1 = keep * uz1[k];
+        TO_PLANE(gx, gy, gz);
+        TO_PLANE(qx0, qy0, qz0);
+        TO_PLANE(qx1, qy1, qz1);
+        double ftx = ct.inv_c * (((dux - ct.d * gx) + (-ct.g[0] * qx0)) + (-ct.g[1] * qx1));
+        double fty = ct.inv_c * (((duy - ct.d * gy) + (-ct.g[0] * qy0)) + (-ct.g[1] * qy1));
+        double ftz = ct.inv_c * (((duz - ct.d * gz) + (-ct.g[0] * qz0)) + (-ct.g[1] * qz1));
+        ux0[k] = keep * (ct.a[0] * qx0 + ct.h[0] * (ftx + gx));
+        uy0[k] = keep * (ct.a[0] * qy0 + ct.h[0] * (fty + gy));
+        uz0[k] = keep * (ct.a[0] * qz0 + ct.h[0] * (ftz + gz));
+        ux1[k] = keep * (ct.a[1] * qx1 + ct.h[1] * (ftx + gx));
+        uy1[k] = keep * (ct.a[1] * qy1 + ct.h[1] * (fty + gy));
+        uz1[k] = keep * (ct.a[1] * qz1 + ct.h[1] * (ftz + gz));
+        const double cap = mu * fapp;
+        const double mag2 = ftx * ftx + fty * fty + ftz * ftz;
+        const int slip = mag2 > cap * cap;
+        slips += act & slip;
+        const double s = slip ? cap / sqrt(slip ? mag2 : 1.0) : 1.0;
+        ftx *= keep * s;
+        fty *= keep * s;
+        ftz *= keep * s;
+        h_ftx[k] = ftx;
+        h_fty[k] = fty;
+        h_ftz[k] = ftz;
+        oFx[k] = ftx - fapp * nx;
+        oFy[k] = fty - fapp * ny;
+        oFz[k] = ftz - fapp * nz;
+        ocx[k] = ny * ftz - nz * fty;
+        ocy[k] = nz * ftx - nx * ftz;
+        ocz[k] = nx * fty - ny * ftx;
+        oai[k] = ai;
+        oaj[k] = aj;
+    }
+    ev->losses += losses;
+    ev->tension += tension;
+    ev->slips += slips;
+    double *restrict fx = p->fx, *restrict fy = p->fy, *restrict fz = p->fz;
+    double *restrict tx = p->tx, *restrict ty = p->ty, *restrict tz = p->tz;
+    memset(fx, 0, (size_t)n * sizeof(double));
+    memset(fy, 0, (size_t)n * sizeof(double));
+    memset(fz, 0, (size_t)n * sizeof(double));
+    memset(tx, 0, (size_t)n * sizeof(double));
+    memset(ty, 0, (size_t)n * sizeof(double));
+    memset(tz, 0, (size_t)n * sizeof(double));
+    for (int64_t k = 0; k < m; k++) {
+        const int32_t i = pi[k], j = pj[k];
+        fx[i] += oFx[k];
+        fy[i] += oFy[k];
+        fz[i] += oFz[k];
+        fx[j] -= oFx[k];
+        fy[j] -= oFy[k];
+        fz[j] -= oFz[k];
+        tx[i] += oai[k] * ocx[k];
+        ty[i] += oai[k] * ocy[k];
+        tz[i] += oai[k] * ocz[k];
+        tx[j] += oaj[k] * ocx[k];
+        ty[j] += oaj[k] * ocy[k];
+        tz[j] += oaj[k] * ocz[k];
+    }
+}
+#endif /* SIMD_PAIRS */
 
 /* ------------------------------------------------------------------------ input */
 
@@ -719,7 +880,11 @@ int main(int argc, char **argv) {
             cur = 1 - cur;
             rebuilds++;
         }
+        #ifdef SIMD_PAIRS
+        compute_forces_simd(&sc, &p, &lists[cur], &ev);
+#else
         compute_forces(&sc, &p, &lists[cur], &ev);
+#endif
         /* kick (half) */
         for (int64_t i = 0; i < n; i++) {
             const double im = p.inv_m[i], ii = p.inv_i[i];
@@ -750,10 +915,10 @@ int main(int argc, char **argv) {
            "\"particle_steps_per_s\": %.9g, \"contact_updates_per_s\": %.9g, "
            "\"mean_normal_force_final\": %.17g, \"pairs_listed\": %lld, \"rebuilds\": %lld, "
            "\"losses\": %lld, \"tension\": %lld, \"slips\": %lld, "
-           "\"engine\": \"c-reference\", \"nk\": %d}\n",
+           "\"engine\": \"c-reference\", \"pair_pass\": \"%s\", \"nk\": %d}\n",
            (long long)n, steps, 2.0 * (double)active / (double)n, seconds, cpu_seconds,
            seconds > 0 ? ps / seconds : 0.0, seconds > 0 ? (double)active * steps / seconds : 0.0,
-           mean_fn, (long long)pl->npair, rebuilds, ev.losses, ev.tension, ev.slips, NK);
+           mean_fn, (long long)pl->npair, rebuilds, ev.losses, ev.tension, ev.slips, PAIR_PASS, NK);
     if (argc == 4) write_dump(argv[3], &p, pl);
     return 0;
 }
