@@ -48,7 +48,10 @@ def _creep_demo(args) -> int:
     from dem_jax.creep import CreepParams, compliance, displacement_history
 
     p = CreepParams(
-        k_maxwell=args.k_maxwell, c_maxwell=args.c_maxwell, k_kelvin=[2e3, 5e3], c_kelvin=[20.0, 500.0]
+        k_maxwell=args.k_maxwell,
+        c_maxwell=args.c_maxwell,
+        k_kelvin=[2e3, 5e3],
+        c_kelvin=[20.0, 500.0],
     )
     t = np.linspace(0.0, args.t_end, args.steps + 1)
     dt = float(t[1] - t[0])
@@ -69,8 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scene config and write HDF5")
     r.add_argument("config", help="scene TOML (see configs/)")
     r.add_argument("--out", default=None, help="output HDF5 file")
-    r.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
-                   help="override a config value (TOML syntax), repeatable")
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=VALUE",
+        help="override a config value (TOML syntax), repeatable",
+    )
     r.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     r.set_defaults(func=_run)
 

@@ -56,7 +56,7 @@ def load_toml(path: str | Path) -> dict:
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
-    """``"a.b.c=VALUE"`` -> (["a", "b", "c"], value); VALUE in TOML syntax, bare words as strings."""
+    """``"a.b.c=VALUE"`` -> (["a", "b", "c"], value); TOML syntax, bare words as strings."""
     if "=" not in item:
         raise ConfigError(f"--set expects key.path=value, got {item!r}")
     key, raw = item.split("=", 1)
@@ -88,7 +88,11 @@ def apply_overrides(cfg: dict, overrides: list[str] | None) -> dict:
 
 
 def _check_number(key: str, v, field: Field, integer: bool):
-    if isinstance(v, bool) or not isinstance(v, int | float) or (integer and not isinstance(v, int)):
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, int | float)
+        or (integer and not isinstance(v, int))
+    ):
         want = "an integer" if integer else "a number"
         raise ConfigError(f"{key} must be {want}, got {v!r}")
     if not integer and not math.isfinite(v):
@@ -148,7 +152,9 @@ def resolve(cfg: dict, schema: dict, prefix: str = "") -> dict:
         elif name in cfg:
             out[name] = _check_field(key, cfg[name], spec)
         elif spec.default is REQUIRED:
-            raise ConfigError(f"missing config key {key!r}" + (f" ({spec.doc})" if spec.doc else ""))
+            raise ConfigError(
+                f"missing config key {key!r}" + (f" ({spec.doc})" if spec.doc else "")
+            )
         else:
             out[name] = spec.default
     return out

@@ -56,7 +56,9 @@ class ContactState(NamedTuple):
     shear: creep.CreepState | None
 
 
-def init_contacts(batch: tuple, n_normal: int, n_shear: int | None, dim: int, dtype) -> ContactState:
+def init_contacts(
+    batch: tuple, n_normal: int, n_shear: int | None, dim: int, dtype
+) -> ContactState:
     """All contacts at rest. ``n_shear=None`` allocates no shear state."""
     z = jnp.zeros(batch, dtype)
     normal = creep.CreepState(z, jnp.zeros((n_normal,) + batch, dtype))
@@ -108,8 +110,8 @@ def _to_plane(x, n):
         comps = [x[c] for c in range(n.shape[0])]
     else:
         comps = [x[:, c] for c in range(n.shape[0])]
-    along = sum(xc * nc for xc, nc in zip(comps, n))
-    proj = [xc - along * nc for xc, nc in zip(comps, n)]
+    along = sum(xc * nc for xc, nc in zip(comps, n, strict=True))
+    proj = [xc - along * nc for xc, nc in zip(comps, n, strict=True)]
     old2 = sum(xc * xc for xc in comps)
     new2 = sum(pc * pc for pc in proj)
     ok = (new2 > 0) & (old2 > 0)

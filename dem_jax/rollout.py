@@ -73,7 +73,9 @@ class Progress:
         eta = (self.total - done) / rate if rate > 0 else float("nan")
         frac = done / self.total
         bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r[{bar:<30}] {done}/{self.total} steps  {rate:,.0f} steps/s  ETA {eta:,.0f} s ")
+        sys.stderr.write(
+            f"\r[{bar:<30}] {done}/{self.total} steps  {rate:,.0f} steps/s  ETA {eta:,.0f} s "
+        )
         sys.stderr.flush()
         if done >= self.total:
             sys.stderr.write("\n")

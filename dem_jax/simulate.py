@@ -399,8 +399,15 @@ def make_simulation(scene: Scene) -> Simulation:
                 arm_w = (rad[None, :] - 0.5 * ov) * nw
                 v_rel_w = v_rel_w - ct.spin_cross(w_i, arm_w)
             rw = ct.pair_law(
-                prep.wall_normal, prep.wall_shear, sys.wall_contacts, nw, ov, v_rel_w, ov > 0,
-                dt, prep.wall_mu,
+                prep.wall_normal,
+                prep.wall_shear,
+                sys.wall_contacts,
+                nw,
+                ov,
+                v_rel_w,
+                ov > 0,
+                dt,
+                prep.wall_mu,
             )
             force = force + jnp.sum(rw.force, axis=1)
             if scene.rotation:

@@ -23,7 +23,9 @@ def _bodies(p, dim=3, density=RHO, radius=R):
 def _scene(pos, box, periodic, dim=3, density=RHO, **kw):
     r, m, i = _bodies(len(pos), dim, density)
     kw.setdefault("dt", 1e-5)
-    return Scene(dim=dim, box=tuple(box), periodic=tuple(periodic), radius=r, mass=m, inertia=i, **kw)
+    return Scene(
+        dim=dim, box=tuple(box), periodic=tuple(periodic), radius=r, mass=m, inertia=i, **kw
+    )
 
 
 def _records(sim, mat, sys, steps, every, measure):
@@ -36,15 +38,26 @@ def test_two_spheres_head_on_reproduce_the_recurrence(scheme):
     """The overlap history of a head-on collision, fed to force_history, gives the same force."""
     pos = np.array([[0.01, 0.01, 0.01], [0.01 + 2 * R + 1e-6, 0.01, 0.01]])
     vel = np.array([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]])
-    scene = _scene(pos, (0.02, 0.02, 0.02), (False,) * 3, scheme=scheme, shear=False,
-                   rotation=False, capacity=4, skin=0.2 * R)
+    scene = _scene(
+        pos,
+        (0.02, 0.02, 0.02),
+        (False,) * 3,
+        scheme=scheme,
+        shear=False,
+        rotation=False,
+        capacity=4,
+        skin=0.2 * R,
+    )
     mat = Material(normal=P_N)
     sim = make_simulation(scene)
     sys0 = sim.init(pos, vel, mat)
 
     def measure(m, s):
-        return {"delta": jnp.max(s.contacts.delta[:, 0]), "f": s.contacts.normal.f[:, 0].sum(),
-                "fx": s.force[0, 0]}
+        return {
+            "delta": jnp.max(s.contacts.delta[:, 0]),
+            "f": s.contacts.normal.f[:, 0].sum(),
+            "fx": s.force[0, 0],
+        }
 
     _, rec = _records(sim, mat, sys0, 400, 1, measure)
     delta, f = np.asarray(rec["delta"]), np.asarray(rec["f"])
@@ -87,8 +100,16 @@ def test_elastic_contacts_conserve_energy():
     pos, vel, side = _gas()
     drift = []
     for dt in (2e-6, 1e-6):
-        scene = _scene(pos, (side,) * 3, (True,) * 3, dt=dt, capacity=12, skin=0.3 * R,
-                       shear=False, rotation=False)
+        scene = _scene(
+            pos,
+            (side,) * 3,
+            (True,) * 3,
+            dt=dt,
+            capacity=12,
+            skin=0.3 * R,
+            shear=False,
+            rotation=False,
+        )
         mat = Material(normal=pn)
         check_dt(scene, mat)
         sim = make_simulation(scene)
@@ -96,8 +117,11 @@ def test_elastic_contacts_conserve_energy():
 
         def measure(m, s, scene=scene):
             e = energies(scene, m, s)
-            return {"e": e["kinetic"] + e["elastic"], "contacts": jnp.sum(s.contacts.delta > 0),
-                    "builds": s.nbrs.n_builds}
+            return {
+                "e": e["kinetic"] + e["elastic"],
+                "contacts": jnp.sum(s.contacts.delta > 0),
+                "builds": s.nbrs.n_builds,
+            }
 
         _, rec = _records(sim, mat, s0, int(round(0.02 / dt)), 100, measure)
         assert np.max(rec["contacts"]) > 4 and rec["builds"][-1] > 5  # collisions, rebuilds
@@ -111,15 +135,17 @@ def test_elastic_contacts_conserve_energy():
 def test_momentum_conserved_with_full_physics():
     """Creep normal + shear, rotation, Coulomb slip, periodic box: linear momentum to round-off."""
     pos, vel, side = _gas()
-    scene = _scene(pos, (side,) * 3, (True,) * 3, dt=5e-6, capacity=12, skin=0.3 * R,
-                   friction=True)
+    scene = _scene(pos, (side,) * 3, (True,) * 3, dt=5e-6, capacity=12, skin=0.3 * R, friction=True)
     mat = Material(normal=P_N, shear=P_T, mu=0.3)
     sim = make_simulation(scene)
     s0 = sim.init(pos, vel, mat)
     mass = jnp.asarray(scene.mass)
 
     def measure(m, s):
-        return {"p": jnp.sum(mass[:, None] * s.vel, axis=0), "contacts": jnp.sum(s.contacts.delta > 0)}
+        return {
+            "p": jnp.sum(mass[:, None] * s.vel, axis=0),
+            "contacts": jnp.sum(s.contacts.delta > 0),
+        }
 
     _, rec = _records(sim, mat, s0, 2000, 100, measure)
     assert np.max(rec["contacts"]) > 4
@@ -131,8 +157,7 @@ def test_momentum_conserved_with_full_physics():
 def test_angular_momentum_conserved_for_an_isolated_cluster():
     pos, vel, side = _gas(n_side=3)
     pos = pos + 0.01  # away from the faces of a large periodic box
-    scene = _scene(pos, (0.05,) * 3, (True,) * 3, dt=2e-6, capacity=12, skin=0.3 * R,
-                   friction=True)
+    scene = _scene(pos, (0.05,) * 3, (True,) * 3, dt=2e-6, capacity=12, skin=0.3 * R, friction=True)
     mat = Material(normal=P_N, shear=P_T, mu=0.5)
     sim = make_simulation(scene)
     s0 = sim.init(pos, vel * 0.3, mat)
@@ -140,10 +165,13 @@ def test_angular_momentum_conserved_for_an_isolated_cluster():
     inertia = jnp.asarray(scene.inertia)
 
     def ang(s):
-        return jnp.sum(m[:, None] * jnp.cross(s.pos, s.vel), 0) + jnp.sum(inertia[:, None] * s.omega, 0)
+        return jnp.sum(m[:, None] * jnp.cross(s.pos, s.vel), 0) + jnp.sum(
+            inertia[:, None] * s.omega, 0
+        )
 
-    _, rec = _records(sim, mat, s0, 4000, 100, lambda mm, s: {"L": ang(s),
-                                                                "w": jnp.max(jnp.abs(s.omega))})
+    _, rec = _records(
+        sim, mat, s0, 4000, 100, lambda mm, s: {"L": ang(s), "w": jnp.max(jnp.abs(s.omega))}
+    )
     assert float(rec["w"].max()) > 0  # friction spun the particles
     l0 = np.asarray(ang(s0))
     scale = float(jnp.sum(m * jnp.linalg.norm(s0.pos, axis=1) * jnp.linalg.norm(s0.vel, axis=1)))
@@ -155,15 +183,27 @@ def test_history_survives_rebuilds():
     its creep state: its force follows force_history of its own overlap history."""
     pos = np.array([[0.002, 0.005, 0.005], [0.002 + 2 * R - 2e-6, 0.005, 0.005]])
     vel = np.array([[0.5, 0.3, 0.0], [0.5, 0.3, 0.0]])
-    scene = _scene(pos, (0.01,) * 3, (True,) * 3, density=1e9, shear=False, rotation=False,
-                   capacity=4, skin=0.1 * R, dt=1e-5)
+    scene = _scene(
+        pos,
+        (0.01,) * 3,
+        (True,) * 3,
+        density=1e9,
+        shear=False,
+        rotation=False,
+        capacity=4,
+        skin=0.1 * R,
+        dt=1e-5,
+    )
     mat = Material(normal=P_N)
     sim = make_simulation(scene)
     s0 = sim.init(pos, vel, mat)
 
     def measure(m, s):
-        return {"delta": s.contacts.delta[:, 0].max(), "f": s.contacts.normal.f[:, 0].sum(),
-                "builds": s.nbrs.n_builds}
+        return {
+            "delta": s.contacts.delta[:, 0].max(),
+            "f": s.contacts.normal.f[:, 0].sum(),
+            "builds": s.nbrs.n_builds,
+        }
 
     _, rec = _records(sim, mat, s0, 3000, 1, measure)
     assert rec["builds"][-1] > 20
@@ -179,8 +219,16 @@ def _converging(capacity):
     pos, _, side = _gas(n_side=4, spacing=2.6 * R, v=0.0)
     centre = pos.mean(axis=0)
     vel = -60.0 * (pos - centre)  # m/s: ~0.4 m/s at the corners
-    scene = _scene(pos, (side,) * 3, (True,) * 3, capacity=capacity, skin=0.4 * R, shear=False,
-                   rotation=False, dt=5e-6)
+    scene = _scene(
+        pos,
+        (side,) * 3,
+        (True,) * 3,
+        capacity=capacity,
+        skin=0.4 * R,
+        shear=False,
+        rotation=False,
+        dt=5e-6,
+    )
     return pos, vel, scene
 
 

@@ -23,8 +23,12 @@ def test_lattice_matches_closed_form(dim, scheme, tmp_path):
     counts = "[3, 3, 8]" if dim == 3 else "[3, 8]"
     cfg = scenes.load_config(
         CONFIG,
-        [f"scene.dim={dim}", f"lattice.counts={counts}", f"contact.scheme={scheme}",
-         "time.duration=0.2"],
+        [
+            f"scene.dim={dim}",
+            f"lattice.counts={counts}",
+            f"contact.scheme={scheme}",
+            "time.duration=0.2",
+        ],
     )
     res = run_config(cfg, out=str(tmp_path / "lattice.h5"))
     c = res["groups"]["creep"]
@@ -41,8 +45,13 @@ def test_lattice_matches_closed_form(dim, scheme, tmp_path):
 
 def test_gradient_of_creep_curve_loss_matches_finite_differences():
     cfg = scenes.load_config(
-        CONFIG, ["lattice.counts=[3, 3, 3]", "time.duration=0.04", "time.record_every=50",
-                 "load.ramp=0.01"]
+        CONFIG,
+        [
+            "lattice.counts=[3, 3, 3]",
+            "time.duration=0.04",
+            "time.record_every=50",
+            "load.ramp=0.01",
+        ],
     )
     setup = scenes.build(cfg)
     height0 = float(setup.system.walls.origin[1, -1])
@@ -66,7 +75,7 @@ def test_gradient_of_creep_curve_loss_matches_finite_differences():
     leaves, treedef = jax.tree_util.tree_flatten(mat)
     gleaves = jax.tree_util.tree_leaves(g)
     checked = 0
-    for li, (leaf, gl) in enumerate(zip(leaves, gleaves)):
+    for li, (leaf, gl) in enumerate(zip(leaves, gleaves, strict=True)):
         leaf = np.asarray(leaf, float)
         for k in range(leaf.size):
             h = 1e-4 * leaf.flat[k]
@@ -79,6 +88,11 @@ def test_gradient_of_creep_curve_loss_matches_finite_differences():
             ad = np.asarray(gl).flat[k]
             assert np.isfinite(ad)
             # central differences with h = 1e-4 x: truncation ~1e-8 relative; 1e-5 allows round-off
-            assert abs(ad - fd) <= 1e-5 * abs(fd) + 1e-12 * np.abs(np.asarray(gl)).max(), (li, k, ad, fd)
+            assert abs(ad - fd) <= 1e-5 * abs(fd) + 1e-12 * np.abs(np.asarray(gl)).max(), (
+                li,
+                k,
+                ad,
+                fd,
+            )
             checked += 1
     assert checked == 12  # normal and wall-normal: k_M, c_M, 2 k_K, 2 c_K each

@@ -54,6 +54,13 @@ def base_schema() -> dict:
             "friction": Field(float, None, nonneg=True, doc="Coulomb coefficient; absent: no cap"),
             "normal": _law_schema(),
             "shear": Optional(_law_schema()),  # absent: a normal-only scene
+            "field": Optional(
+                {
+                    "spread": Field(float, 0.0, nonneg=True, doc="log-normal sigma per particle"),
+                    "seed": Field(int, 0, nonneg=True),
+                    "params": Field("any", ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]),
+                }
+            ),
             "wall": Optional(
                 {
                     "normal": Optional(_law_schema()),
@@ -113,13 +120,55 @@ def material_from_cfg(cfg: dict, walls: bool) -> Material:
     mat = Material(normal=normal, shear=shear, mu=c["friction"])
     if walls:
         w = c["wall"] or {"normal": None, "shear": None, "friction": None}
-        wn = normal if w["normal"] is None else law_from_cfg(w["normal"], scheme, "contact.wall.normal")
+        wn = (
+            normal
+            if w["normal"] is None
+            else law_from_cfg(w["normal"], scheme, "contact.wall.normal")
+        )
         ws = None
         if shear is not None:
-            ws = shear if w["shear"] is None else law_from_cfg(w["shear"], scheme, "contact.wall.shear")
+            ws = (
+                shear
+                if w["shear"] is None
+                else law_from_cfg(w["shear"], scheme, "contact.wall.shear")
+            )
         wmu = w["friction"] if w["friction"] is not None else c["friction"]
         mat = mat._replace(wall_normal=wn, wall_shear=ws, wall_mu=wmu)
     return mat
+
+
+def apply_field(material: Material, cfg: dict, n: int) -> tuple[Material, bool]:
+    """Per-particle parameter field from ``[contact.field]`` (absent: uniform contacts).
+
+    Each listed parameter of the normal and shear laws gets, per particle i, the value
+    ``value * exp(spread * z_i)`` with z_i standard normal (numpy default_rng(seed)); each
+    Kelvin unit its own draw. Contacts mix the two particles' values by the harmonic mean
+    (:class:`dem_jax.simulate.Material`). Returns (material, heterogeneous).
+    """
+    f = cfg["contact"]["field"]
+    if f is None:
+        return material, False
+    allowed = LINEAR_KEYS if cfg["contact"]["scheme"] == "linear" else CREEP_KEYS
+    keys = f["params"]
+    if not isinstance(keys, list) or not keys or any(k not in allowed for k in keys):
+        raise ConfigError(
+            f"contact.field.params must be a list drawn from {list(allowed)}, got {keys!r}"
+        )
+    rng = np.random.default_rng(f["seed"])
+
+    def spread(p):
+        if p is None:
+            return None
+        out = {}
+        for name in allowed:
+            v = np.asarray(getattr(p, name), float)
+            full = np.broadcast_to(v, (n,) + v.shape).copy()
+            if name in keys:
+                full *= np.exp(f["spread"] * rng.standard_normal(full.shape))
+            out[name] = full
+        return type(p)(**out)
+
+    return material._replace(normal=spread(material.normal), shear=spread(material.shear)), True
 
 
 class Bodies(NamedTuple):

@@ -29,7 +29,14 @@ import numpy as np
 
 from dem_jax import creep
 from dem_jax.config import ConfigError, Field
-from dem_jax.scenes.common import base_schema, bodies, check_dim, material_from_cfg, n_steps
+from dem_jax.scenes.common import (
+    apply_field,
+    base_schema,
+    bodies,
+    check_dim,
+    material_from_cfg,
+    n_steps,
+)
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import Scene, check_dt, check_material, energies, make_simulation
 from dem_jax.walls import PlaneWall
@@ -114,8 +121,8 @@ def build_creep(cfg: dict) -> Setup:
             mass=platen_mass,
         ),
     )
-    material = material_from_cfg(cfg, walls=True)
-    scene = _scene(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material)
+    material, het = apply_field(material_from_cfg(cfg, walls=True), cfg, len(pos))
+    scene = _scene(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material, het)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)
@@ -145,15 +152,19 @@ def build_creep(cfg: dict) -> Setup:
                 "strain": strain,
                 "stress": stress,
                 "compliance": strain / sigma,
-                "analytic_compliance": analytic_compliance(material, n_z, area_col, height, t, ramp),
+                "analytic_compliance": analytic_compliance(
+                    material, n_z, area_col, height, t, ramp
+                ),
                 "measured_stress": rec["platen_force"] / area,
             }
         }
 
-    return Setup(sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg)
+    return Setup(
+        sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg
+    )
 
 
-def _scene(cfg, dim, box, periodic, b, walls, material) -> Scene:
+def _scene(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> Scene:
     nb = cfg["neighbors"]
     shear = material.shear is not None
     return Scene(
@@ -175,6 +186,7 @@ def _scene(cfg, dim, box, periodic, b, walls, material) -> Scene:
         skin=nb["skin"] * float(np.mean(b.radius)),
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
+        heterogeneous=heterogeneous,
     )
 
 
@@ -189,8 +201,8 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     v0 = cfg["lattice"]["velocity"]
     vel = np.random.default_rng(cfg["scene"]["seed"]).uniform(-v0, v0, size=pos.shape)
     b = bodies(np.full(len(pos), r), cfg)
-    material = material_from_cfg(cfg, walls=False)
-    scene = _scene(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material)
+    material, het = apply_field(material_from_cfg(cfg, walls=False), cfg, len(pos))
+    scene = _scene(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)
@@ -205,5 +217,13 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
             "contacts": jnp.sum(act),
         }
 
-    return Setup(sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure,
-                 lambda rec: {}, cfg)
+    return Setup(
+        sim,
+        material,
+        system,
+        n_steps(cfg),
+        cfg["time"]["record_every"],
+        measure,
+        lambda rec: {},
+        cfg,
+    )

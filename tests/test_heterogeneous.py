@@ -1,0 +1,100 @@
+"""Per-particle parameter fields: mixing, uniform equivalence, per-particle gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import creep, scenes
+from dem_jax.rollout import make_rollout
+from dem_jax.simulate import make_simulation
+
+
+def _setup():
+    cfg = scenes.load_config(
+        "configs/lattice_creep.toml",
+        [
+            "lattice.counts=[3, 3, 3]",
+            "time.duration=0.02",
+            "time.record_every=50",
+            "load.ramp=0.005",
+        ],
+    )
+    return cfg, scenes.build(cfg)
+
+
+def _per_particle(p: creep.CreepParams, n: int) -> creep.CreepParams:
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + np.shape(a)), p)
+
+
+def _roll(setup, scene):
+    sim = make_simulation(scene)
+
+    def measure(mat, s):
+        return {"h": s.walls.origin[1, -1], "f": s.contacts.normal.f}
+
+    roll = make_rollout(sim, measure, setup.record_every, setup.steps // setup.record_every)
+    return sim, roll
+
+
+def test_uniform_field_equals_uniform_contacts():
+    cfg, setup = _setup()
+    n = setup.sim.scene.n
+    _, roll_u = _roll(setup, setup.sim.scene)
+    _, rec_u = jax.jit(roll_u)(setup.material, setup.system)
+    het = setup.sim.scene.replace(heterogeneous=True)
+    _, roll_h = _roll(setup, het)
+    mat_h = setup.material._replace(normal=_per_particle(setup.material.normal, n))
+    _, rec_h = jax.jit(roll_h)(mat_h, setup.system)
+    np.testing.assert_allclose(rec_h["h"], rec_u["h"], rtol=1e-13)
+    np.testing.assert_allclose(rec_h["f"], rec_u["f"], rtol=1e-9, atol=1e-15)
+
+
+def test_softer_particles_creep_more_and_gradients_split_by_the_mixing_rule():
+    cfg, setup = _setup()
+    n = setup.sim.scene.n
+    het = setup.sim.scene.replace(heterogeneous=True)
+    _, roll_h = _roll(setup, het)
+    _, roll_u = _roll(setup, setup.sim.scene)
+    h0 = float(setup.system.walls.origin[1, -1])
+
+    def loss(mat, roll):
+        _, rec = roll(mat, setup.system)
+        return (h0 - rec["h"][-1]) / h0  # final strain
+
+    mat_h = setup.material._replace(normal=_per_particle(setup.material.normal, n))
+    g_h = jax.jit(jax.grad(lambda m: loss(m, roll_h)))(mat_h)
+    g_u = jax.jit(jax.grad(lambda m: loss(m, roll_u)))(setup.material)
+    # d(strain)/d(k_maxwell) < 0 for every particle (stiffer -> less strain), and the per-particle
+    # sensitivities add up to the uniform one: the harmonic mean of equal values has
+    # d/da = 1/2 for each of the two particles of a contact.
+    gk = np.asarray(g_h.normal.k_maxwell)
+    assert gk.shape == (n,) and np.all(gk < 0)
+    np.testing.assert_allclose(gk.sum(), float(g_u.normal.k_maxwell), rtol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(g_h.normal.c_kelvin).sum(axis=0), np.asarray(g_u.normal.c_kelvin), rtol=1e-9
+    )
+    # one particle softer -> larger final strain; finite difference agrees with its gradient
+    i = n // 2
+    k = np.asarray(mat_h.normal.k_maxwell, float).copy()
+    eps = 1e-4 * k[i]
+    kp, km = k.copy(), k.copy()
+    kp[i] += eps
+    km[i] -= eps
+    lf = jax.jit(lambda m: loss(m, roll_h))
+    fd = (
+        lf(
+            mat_h._replace(
+                normal=mat_h.normal.__class__(
+                    kp, mat_h.normal.c_maxwell, mat_h.normal.k_kelvin, mat_h.normal.c_kelvin
+                )
+            )
+        )
+        - lf(
+            mat_h._replace(
+                normal=mat_h.normal.__class__(
+                    km, mat_h.normal.c_maxwell, mat_h.normal.k_kelvin, mat_h.normal.c_kelvin
+                )
+            )
+        )
+    ) / (2 * eps)
+    np.testing.assert_allclose(gk[i], fd, rtol=1e-5)
