@@ -159,8 +159,12 @@ def build_creep(cfg: dict) -> Setup:
             }
         }
 
+    def compliance(rec):
+        return (height - rec["height"]) / height / sigma
+
     return Setup(
-        sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg
+        sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg,
+        compliance,
     )
 
 

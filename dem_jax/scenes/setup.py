@@ -16,6 +16,8 @@ class Setup(NamedTuple):
     measure: ``measure(material, system) -> dict`` recorded every ``record_every`` steps.
     post: ``post(records) -> {hdf5 group: {dataset: array}}``: derived outputs (e.g. /creep).
     cfg: the resolved config.
+    compliance: ``compliance(records) -> (n_records,)`` creep compliance (1/Pa), traceable by
+      JAX (creep scenes; what :mod:`fitting.dem` differentiates). None for other scenes.
     """
 
     sim: Simulation
@@ -26,3 +28,4 @@ class Setup(NamedTuple):
     measure: Callable
     post: Callable
     cfg: dict
+    compliance: Callable | None = None
