@@ -1,0 +1,648 @@
+"""Verlet neighbour lists with fixed per-particle slots (full lists), cell-list or all-pairs search.
+
+A :class:`NeighborList` holds, for each of the ``P`` particles, ``S`` slots of partner ids
+(``idx``, shape ``(P, S)``, int32). The list is *full*: a pair ``(i, j)`` appears in row ``i``
+and in row ``j``, so a force loop over the slots needs no scatter. Empty slots hold the sentinel
+``P``. Within a row the partners are in ascending id order, empty slots last, so the result is
+deterministic and does not depend on the search method.
+
+Two particles are neighbours when (eq. N1)
+
+    |d_ij| < r_i + r_j + cutoff_pad,    d_ij = x_j - x_i   (minimum image on periodic axes),
+
+with ``cutoff_pad`` the Verlet skin (m; 0 means exact contact). A list built at positions
+``x_ref`` stays valid (contains every touching pair) while every particle has moved less than
+``cutoff_pad / 2`` from ``x_ref`` (minimum image) and the radii have not grown: ``update``
+rebuilds under :func:`jax.lax.cond` only when that is violated.
+
+Fixed capacities (static shapes, jax-md style): ``capacity = S`` slots per particle, and for the
+cell method ``cell_capacity``, the most particles read from one *strip* (see below). Whenever a
+build meets more than that (or a radius above ``r_max``, for which the cells are too small),
+``overflow`` becomes True and stays True (sticky) until the host re-allocates. A pair is never
+dropped without the flag being set. ``max_count`` / ``max_cell_count`` report what the last
+build met, to size a new allocation::
+
+    if nl.overflow:   # on the host, between jitted chunks
+        nl = fns.allocate(pos, radius, capacity=int(nl.max_count) + 2,
+                          cell_capacity=int(nl.max_cell_count) + 4)
+
+Method ``"cell"`` (cost and memory linear in ``P``). A uniform grid whose cells have side
+``>= range = 2 r_max + cutoff_pad`` on the first ``dim - 1`` axes and ``>= range / 2`` on the
+last axis (sides enlarged by a relative 1e-3 so that float32 rounding cannot put two neighbours
+further apart in cell coordinates than the stencil reaches). Particles are sorted by cell id
+(one int32 sort of the key ``cell * P + id``). A *strip* is a run of 5 consecutive cells along
+the last axis in one row of cells; in sorted order it is one contiguous range, so each particle
+reads, for each of the ``3^(dim-1)`` rows around its own, one window of ``cell_capacity``
+entries with a contiguous (slice) gather: ``P * 3^(dim-1) * cell_capacity`` candidate tests,
+about 20% fewer than 27 cells of side ``range`` and with far less padding than a fixed
+per-cell capacity. On a periodic last axis each row is stored twice in a row, so that a strip
+that wraps round the box is still contiguous. Periodic axes with few cells visit each
+neighbouring row or cell once (no candidate is seen twice). The hits are packed into 32-bit
+words, slot ``s`` takes the ``s``-th hit (running popcount + bit search) and the row is then
+sorted by id. On a free (non-periodic) axis particles may lie outside ``[0, L)``: their cell
+coordinate is clamped to the first/last layer of cells (clamping never moves two particles
+further apart in cell coordinates, so no pair is lost; only the edge cells get fuller). On a
+periodic axis positions are folded into the box for the cell search only (``ref_pos`` is the
+position as given). XLA:CPU notes that shaped this: row gathers ``x[idx]`` of ``(P, K, 3)`` are
+~10x slower than 1-D or slice gathers, ``argsort`` ~5x slower than a one-operand int32 sort,
+and a per-candidate ``top_k``/``sort`` costs more than the whole search here.
+
+Method ``"all_pairs"``: the ``(P, P)`` distance matrix, O(P^2) time and memory; the reference
+for small systems and tests.
+
+Units: positions, radii, box, ``cutoff_pad``, ``r_max`` in m. Float32 and float64 positions both
+work (the arithmetic is done in the dtype of ``pos``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax.space import check_geometry, displacement_fn, min_image, wrap_fn
+
+__all__ = ["METHODS", "NeighborFns", "NeighborList", "match_slots", "neighbor_list"]
+
+METHODS = ("cell", "all_pairs")
+
+# Relative enlargement of the cell side over the interaction range: float32 cell coordinates
+# x * n / L carry an absolute error of a few n * eps; 1e-3 covers n up to ~2000 cells per axis.
+_CELL_MARGIN = 1e-3
+# Automatic cell_capacity: the largest strip occupancy at allocation, plus 2 + 25%.
+_CELL_SLACK = 2
+_CELL_SLACK_FRACTION = 0.25
+# Cells per interaction range along the last axis (the strip axis): a strip spans
+# 2 _SUBDIV + 1 cells, (2 + 1/_SUBDIV) ranges.
+_SUBDIV = 2
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NeighborList:
+    """Fixed-capacity full neighbour list (a PyTree).
+
+    Attributes:
+      idx: partner ids, int32 ``(P, S)``; row ``i`` lists its partners in ascending id order,
+        then the sentinel ``P`` in the empty slots. ``S`` (= capacity) is its static width.
+      ref_pos: positions at the last build, m, ``(P, dim)`` (dtype of the positions given to
+        ``allocate``).
+      overflow: bool scalar, sticky: True once any build met more than ``S`` partners for one
+        particle, more than ``cell_capacity`` particles in one strip, or a radius above
+        ``r_max``. The list may then be incomplete; re-allocate on the host.
+      n_builds: int32 scalar, number of builds since allocation (allocation's build counts 1).
+      max_count: int32 scalar, the largest number of partners any particle had at the last
+        build (a lower bound when a strip overflowed).
+      max_cell_count: int32 scalar, the most particles any strip (5 cells along the last
+        axis, see the module docstring) held at the last build (0 for ``all_pairs``).
+      cell_capacity: static int, particles read per strip (0 for ``all_pairs``).
+      grid: static tuple of ints, cells per axis (empty for ``all_pairs``).
+    """
+
+    idx: jax.Array
+    ref_pos: jax.Array
+    overflow: jax.Array
+    n_builds: jax.Array
+    max_count: jax.Array
+    max_cell_count: jax.Array
+    cell_capacity: int = dataclasses.field(default=0, metadata=dict(static=True))
+    grid: tuple[int, ...] = dataclasses.field(default=(), metadata=dict(static=True))
+
+    @property
+    def capacity(self) -> int:
+        """Slots per particle ``S`` (static)."""
+        return self.idx.shape[1]
+
+
+class NeighborFns(NamedTuple):
+    """The functions returned by :func:`neighbor_list`.
+
+    Attributes:
+      allocate: ``allocate(pos, radius, capacity=None, cell_capacity=None) -> NeighborList``;
+        host side (not jit-able), validates the input, sizes the static parts from the data and
+        builds once. Raises ValueError if that first build overflows.
+      update: ``update(pos, radius, nl) -> NeighborList``; rebuilds only when some particle
+        moved more than ``cutoff_pad / 2`` since ``nl.ref_pos``.
+      build: ``build(pos, radius, nl) -> NeighborList``; rebuilds unconditionally.
+
+    ``update`` and ``build`` are pure and already wrapped in :func:`jax.jit` (so eager calls
+    and ``allocate`` share one compiled version); they trace into an enclosing
+    ``jit``/``scan``/``vmap`` like any function.
+    """
+
+    allocate: Callable[..., NeighborList]
+    update: Callable[[jax.Array, jax.Array, NeighborList], NeighborList]
+    build: Callable[[jax.Array, jax.Array, NeighborList], NeighborList]
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _within(d2: jax.Array, ri: jax.Array, rj: jax.Array, pad: jax.Array) -> jax.Array:
+    """Neighbour criterion (eq. N1) on squared distances: ``d2 < (ri + rj + pad)^2``."""
+    cut = ri + rj + pad
+    return d2 < cut * cut
+
+
+def _take(arr: jax.Array, idx: jax.Array) -> jax.Array:
+    """``arr[idx]`` for indices known to be in range (no negative-index or clamping code)."""
+    return arr.at[idx].get(mode="promise_in_bounds", wrap_negative_indices=False)
+
+
+def _barrier(*xs):
+    """Materialise small shared intermediates: keeps XLA from recomputing them in every fusion
+    that uses them (it duplicates cheap producers, which costs more than it saves here)."""
+    out = jax.lax.optimization_barrier(xs)
+    return out if len(xs) > 1 else out[0]
+
+
+def _sort_rows(x: jax.Array) -> jax.Array:
+    """Sort each row of a small-width int array ``(P, S)`` ascending.
+
+    By rank: two fused ``(P, S, S)`` passes (compare-count, then place); ties (the sentinel)
+    keep their slot order. About 3x faster on XLA:CPU than ``jnp.sort`` for S ~ 8-16 (and as
+    fast as a sorting network over the columns, with far fewer kernels).
+    """
+    s = jnp.arange(x.shape[1], dtype=jnp.int32)
+    before = (x[:, None, :] < x[:, :, None]) | (
+        (x[:, None, :] == x[:, :, None]) & (s[None, None, :] < s[None, :, None])
+    )
+    rank = _barrier(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
+    return jnp.sum(jnp.where(rank[:, None, :] == s[None, :, None], x[:, None, :], 0), axis=2)
+
+
+def _stencil(grid: tuple[int, ...], periodic: tuple[bool, ...]) -> np.ndarray:
+    """Cell offsets (M, dim) to visit: -1, 0, 1 per axis, without repeats on periodic axes.
+
+    A periodic axis with 2 cells needs offsets {0, 1} only (-1 is the same cell as +1), one cell
+    needs {0}; a free axis with one cell needs {0}.
+    """
+    per_axis = []
+    for n, p in zip(grid, periodic, strict=True):
+        if n == 1:
+            per_axis.append([0])
+        elif p and n == 2:
+            per_axis.append([0, 1])
+        else:
+            per_axis.append([-1, 0, 1])
+    mesh = np.meshgrid(*per_axis, indexing="ij")
+    return np.stack([m.reshape(-1) for m in mesh], axis=-1).astype(np.int32)
+
+
+def _grid_shape(box: np.ndarray, cell_min: float, n_particles: int) -> tuple[int, ...]:
+    """Cells per axis: side >= cell_min, except the last axis (side >= cell_min / _SUBDIV).
+
+    At most about max(4 P, 4096) * _SUBDIV cells in all: coarser cells are always correct (only
+    more candidates per strip); the cap keeps the tables proportional to P for dilute systems in
+    large boxes.
+    """
+    side = cell_min * (1.0 + _CELL_MARGIN)
+    sides = np.full(box.shape, side)
+    sides[-1] = side / _SUBDIV
+    n = np.maximum(1, np.floor(box / sides)).astype(np.int64)
+    limit = max(4 * n_particles, 4096) * _SUBDIV
+    while int(np.prod(n)) > limit:
+        factor = (np.prod(n) / limit) ** (1.0 / len(n)) * 1.0001
+        n = np.maximum(1, np.floor(n / factor)).astype(np.int64)
+    return tuple(int(v) for v in n)
+
+
+def _strip_mode(n_last: int, periodic_last: bool) -> str:
+    """How strips run along the last axis: "clip" (free axis), "whole" (a periodic row shorter
+    than a strip: the strip is the whole row), "double" (periodic: read from a doubled row)."""
+    if not periodic_last:
+        return "clip"
+    return "double" if n_last >= 2 * _SUBDIV + 1 else "whole"
+
+
+def _max_strip(counts: np.ndarray, periodic_last: bool) -> int:
+    """Largest particle count in one strip (host side); ``counts`` has the grid's shape."""
+    n = counts.shape[-1]
+    mode = _strip_mode(n, periodic_last)
+    if mode == "whole":
+        return int(counts.sum(axis=-1).max())
+    if mode == "double":
+        total = sum(np.roll(counts, s, axis=-1) for s in range(-_SUBDIV, _SUBDIV + 1))
+    else:
+        padded = np.pad(counts, [(0, 0)] * (counts.ndim - 1) + [(_SUBDIV, _SUBDIV)])
+        total = sum(padded[..., s : s + n] for s in range(2 * _SUBDIV + 1))
+    return int(total.max())
+
+
+# ----------------------------------------------------------------------------- factory
+
+
+def neighbor_list(
+    box,
+    periodic: Sequence[bool],
+    capacity: int,
+    cutoff_pad: float,
+    r_max: float,
+    method: str = "cell",
+    cell_capacity: int | None = None,
+) -> NeighborFns:
+    """Neighbour-list factory: returns ``NeighborFns(allocate, update, build)``.
+
+    Args:
+      box: side lengths, m, shape ``(dim,)``, concrete (static geometry).
+      periodic: tuple of ``dim`` Python bools, True for a periodic axis.
+      capacity: slots per particle ``S`` (default for ``allocate``; the width of ``nl.idx`` is
+        what ``build``/``update`` use).
+      cutoff_pad: Verlet skin, m, >= 0: pairs with ``|d| < r_i + r_j + cutoff_pad`` are listed.
+      r_max: largest radius the list must handle, m, > 0 (sets the cell side
+        ``>= 2 r_max + cutoff_pad``; a build that meets a larger radius sets ``overflow``).
+      method: ``"cell"`` (linear cost) or ``"all_pairs"`` (O(P^2) reference).
+      cell_capacity: for ``"cell"``, the most particles read from one strip of 5 cells along
+        the last axis (module docstring); None: sized by ``allocate`` from the data as the
+        largest strip occupancy + 2 + 25%.
+
+    Raises:
+      ValueError: bad arguments, or a periodic side shorter than ``2 (2 r_max + cutoff_pad)``
+        (the minimum image would then not be unique).
+    """
+    box_np, periodic = check_geometry(box, periodic)
+    dim = box_np.shape[0]
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
+        raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+    capacity = int(capacity)
+    if cell_capacity is not None and (
+        isinstance(cell_capacity, bool) or int(cell_capacity) != cell_capacity or cell_capacity < 1
+    ):
+        raise ValueError(f"cell_capacity must be a positive integer or None, got {cell_capacity!r}")
+    cutoff_pad = float(cutoff_pad)
+    r_max = float(r_max)
+    if not math.isfinite(cutoff_pad) or cutoff_pad < 0:
+        raise ValueError(f"cutoff_pad must be finite and >= 0 (m), got {cutoff_pad}")
+    if not math.isfinite(r_max) or r_max <= 0:
+        raise ValueError(f"r_max must be finite and > 0 (m), got {r_max}")
+    cell_min = 2.0 * r_max + cutoff_pad
+    for a in range(dim):
+        if periodic[a] and box_np[a] < 2.0 * cell_min:
+            raise ValueError(
+                f"periodic axis {a}: box side {box_np[a]} m is shorter than 2 (2 r_max + "
+                f"cutoff_pad) = {2.0 * cell_min} m; the minimum image would not be unique"
+            )
+
+    capacity_default = capacity
+    cell_capacity_default = cell_capacity
+    disp = displacement_fn(box_np, periodic)
+    wrap = wrap_fn(box_np, periodic)
+    inv_np = np.where(np.asarray(periodic), 1.0 / box_np, 0.0)
+
+    def _dtypes(pos, radius):
+        pos = jnp.asarray(pos)
+        if not jnp.issubdtype(pos.dtype, jnp.floating):
+            pos = pos.astype(jnp.result_type(float))
+        return pos, jnp.asarray(radius).astype(pos.dtype)
+
+    def _cell_coords(pos: jax.Array, grid: tuple[int, ...]) -> jax.Array:
+        """Integer cell coordinates (P, dim), folded (periodic) or clamped (free)."""
+        n = np.asarray(grid)
+        scale = jnp.asarray(n / box_np, dtype=pos.dtype)
+        u = jnp.floor(wrap(pos) * scale)
+        u = jnp.clip(u, 0, jnp.asarray(n - 1, dtype=pos.dtype))
+        return u.astype(jnp.int32)
+
+    def _linear(u: jax.Array, grid: tuple[int, ...]) -> jax.Array:
+        strides = np.cumprod((grid[1:] + (1,))[::-1])[::-1]
+        lin = u[..., 0] * int(strides[0])
+        for a in range(1, len(grid)):
+            lin = lin + u[..., a] * int(strides[a])
+        return lin
+
+    # ------------------------------------------------------------------ cell build
+
+    def _sorted_by_cell(lin: jax.Array, n_cells: int):
+        """Permutation grouping particles by cell (ids ascending within a cell) and cell starts.
+
+        Returns ``order`` (P,) int32 and ``start`` (n_cells + 1,) int32, the first sorted index
+        of each cell (``start[-1] == P``).
+        """
+        n_part = lin.shape[0]
+        ids = jnp.arange(n_part, dtype=jnp.int32)
+        if n_cells * n_part < 2**31:  # one packed int32 key sorts ~5x faster than argsort
+            order = jax.lax.rem(jax.lax.sort(lin * n_part + ids), jnp.int32(n_part))
+        else:
+            order = jax.lax.sort((lin, ids), num_keys=2)[1]
+        counts = jnp.zeros(n_cells, jnp.int32).at[lin].add(1)
+        start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts, dtype=jnp.int32)])
+        return order, start
+
+    def _build_cell(pos, radius, nl):
+        n_part = pos.shape[0]
+        slots = nl.idx.shape[1]
+        grid = nl.grid
+        width = nl.cell_capacity  # particles read per strip
+        n_last = grid[-1]
+        n_cells = int(np.prod(grid))
+        mode = _strip_mode(n_last, periodic[-1])
+        dtype = pos.dtype
+        ids = jnp.arange(n_part, dtype=jnp.int32)
+        sentinel = jnp.int32(n_part)
+
+        # Cells, sort, and each particle's place in its row of cells along the last axis.
+        u = _cell_coords(pos, grid)
+        row = jnp.zeros((n_part,), jnp.int32)
+        for a in range(dim - 1):
+            row = row * grid[a] + u[:, a]
+        c = u[:, -1]
+        u, row, c = _barrier(u, row, c)
+        order, start = _sorted_by_cell(row * n_last + c, n_cells)
+        rank = jnp.zeros(n_part, jnp.int32).at[order].set(ids)  # sorted position of each id
+        seg = _take(start, row * n_last)  # first sorted index of the particle's row
+        seg_len = _take(start, (row + 1) * n_last) - seg
+
+        # Table the strips read from (sorted order). For a periodic last axis every row is
+        # stored twice in a row ([row][row]), so that a strip that wraps is contiguous.
+        if mode == "double":
+            first = _take(seg, order) + ids  # 2 seg + (p - seg) for the particle at sorted p
+            second = first + _take(seg_len, order)
+            source = jnp.zeros(2 * n_part, jnp.int32)
+            source = source.at[first].set(order, mode="promise_in_bounds")
+            source = source.at[second].set(order, mode="promise_in_bounds")
+        else:
+            source = order
+        n_src = source.shape[0]
+        table = jnp.stack(
+            [jnp.pad(_take(pos[:, a], source), (0, width)) for a in range(dim)]
+            + [jnp.pad(_take(radius, source), (0, width))],
+            axis=0,
+        )  # (dim + 1, n_src + width): rows x, (y, (z,)) r; SoA slices gather ~3x faster
+
+        # Strips: one per offset of the other axes; strip m is table[lo[:, m] : lo + n_in].
+        stencil = _stencil(grid[:-1], periodic[:-1])
+        n_stencil = stencil.shape[0]
+        ok = jnp.ones((n_part, n_stencil), dtype=bool)
+        rn = jnp.zeros((n_part, n_stencil), jnp.int32)
+        for a in range(dim - 1):
+            ca = u[:, a][:, None] + jnp.asarray(stencil[:, a])[None, :]
+            if periodic[a]:
+                ca = jnp.where(ca < 0, ca + grid[a], jnp.where(ca >= grid[a], ca - grid[a], ca))
+            else:
+                ok = ok & (ca >= 0) & (ca < grid[a])
+            rn = rn * grid[a] + ca
+        rn = jnp.where(ok, rn, 0) * n_last  # first cell of each neighbouring row
+        if mode == "clip":
+            a0 = jnp.maximum(c - _SUBDIV, 0)[:, None]
+            b0 = jnp.minimum(c + _SUBDIV + 1, n_last)[:, None]
+            lo = _take(start, rn + a0)
+            hi = _take(start, rn + b0)
+            own = rank
+        elif mode == "whole":
+            lo = _take(start, rn)
+            hi = _take(start, rn + n_last)
+            own = rank
+        else:
+            wraps = c < _SUBDIV
+            a0 = jnp.where(wraps, c - _SUBDIV + n_last, c - _SUBDIV)[:, None]
+            b0 = a0 + 2 * _SUBDIV + 1  # in [1, 2 n_last)
+            s0 = _take(start, rn)
+            row_len = _take(start, rn + n_last) - s0
+            lo = s0 + _take(start, rn + a0)  # = 2 s0 + (start[a0] - s0)
+            hi = jnp.where(
+                b0 <= n_last,
+                s0 + _take(start, rn + jnp.minimum(b0, n_last)),
+                s0 + row_len + _take(start, rn + jnp.maximum(b0 - n_last, 0)),
+            )
+            own = seg + rank + jnp.where(wraps, seg_len, 0)  # 2 seg + offset (+ row if wrapped)
+        n_in = jnp.where(ok, hi - lo, 0)  # (P, M)
+        lo = jnp.where(ok, lo, 0)
+        lo, n_in, own = _barrier(lo, n_in, own)
+        max_strip = jnp.max(n_in)
+
+        # Test the candidates: (P, M, width) windows gathered as contiguous slices.
+        win = jax.vmap(
+            jax.vmap(lambda s: jax.lax.dynamic_slice(table, (jnp.int32(0), s), (dim + 1, width)))
+        )(lo)  # (P, M, dim + 1, width)
+        w = jnp.arange(width, dtype=jnp.int32)
+        valid = (w[None, None, :] < n_in[:, :, None]) & (
+            lo[:, :, None] + w[None, None, :] != own[:, None, None]
+        )
+        d2 = jnp.zeros(valid.shape, dtype)
+        for a in range(dim):
+            da = win[:, :, a, :] - pos[:, a][:, None, None]
+            if periodic[a]:
+                da = min_image(da, box_np[a], inv_np[a])
+            d2 = d2 + da * da
+        pad = jnp.asarray(cutoff_pad, dtype)
+        hit = valid & _within(d2, radius[:, None, None], win[:, :, dim, :], pad)
+
+        # Pack hits into 32-bit words, (P, NW) with wps words per strip.
+        wps = -(-width // 32)
+        if wps > 1:
+            hit = jnp.pad(hit, ((0, 0), (0, 0), (0, wps * 32 - width)))
+        n_words = n_stencil * wps
+        hit = hit.reshape(n_part, n_words, hit.shape[-1] // wps)
+        shifts = jnp.arange(hit.shape[-1], dtype=jnp.uint32)
+        words = jnp.sum(hit.astype(jnp.uint32) << shifts, axis=-1, dtype=jnp.uint32)
+
+        # Slot s takes the s-th hit (in strip order): find its word from the running popcount,
+        # then its bit by a 5-step binary search on popcounts of the masked word.
+        words = _barrier(words)
+        pc = jax.lax.population_count(words).astype(jnp.int32)
+        running = [pc[:, 0]]
+        for j in range(1, n_words):
+            running.append(running[-1] + pc[:, j])
+        count = running[-1]
+        excl = jnp.stack(running, axis=1) - pc
+        s = jnp.arange(slots, dtype=jnp.int32)
+        jw = jnp.zeros((n_part, slots), jnp.int32)
+        for j in range(n_words - 1):
+            jw = jw + (running[j][:, None] <= s[None, :])
+        has = s[None, :] < count[:, None]
+        word = jnp.take_along_axis(words, jw, axis=1)
+        k = s[None, :] - jnp.take_along_axis(excl, jw, axis=1)  # rank of the hit in its word
+        bit = jnp.zeros(word.shape, jnp.uint32)
+        for step in (16, 8, 4, 2, 1):
+            mid = bit + jnp.uint32(step)
+            below = jax.lax.population_count(word & ((jnp.uint32(1) << mid) - jnp.uint32(1)))
+            bit = jnp.where(below.astype(jnp.int32) <= k, mid, bit)
+        if wps == 1:
+            g = jnp.take_along_axis(lo, jw, axis=1) + bit.astype(jnp.int32)
+        else:
+            strip = jax.lax.div(jw, jnp.int32(wps))
+            g = jnp.take_along_axis(lo, strip, axis=1) + (jw - strip * wps) * 32
+            g = g + bit.astype(jnp.int32)
+        partner = jnp.where(has, _take(source, jnp.clip(g, 0, n_src - 1)), sentinel)
+        partner = _barrier(partner)
+        idx = _sort_rows(partner)
+
+        max_count = jnp.max(count)
+        over = (max_count > slots) | (max_strip > width) | (jnp.max(radius) > r_max)
+        return max_count, max_strip, over, idx
+
+    # ------------------------------------------------------------------ all-pairs build
+
+    def _build_all_pairs(pos, radius, nl):
+        n_part = pos.shape[0]
+        slots = nl.idx.shape[1]
+        d = disp(pos[:, None, :], pos[None, :, :])
+        d2 = jnp.sum(d * d, axis=-1)
+        pad = jnp.asarray(cutoff_pad, pos.dtype)
+        hit = _within(d2, radius[:, None], radius[None, :], pad)
+        hit = hit & ~jnp.eye(n_part, dtype=bool)
+        count = jnp.sum(hit, axis=1, dtype=jnp.int32)
+        key = jnp.where(hit, jnp.arange(n_part, dtype=jnp.int32)[None, :], jnp.int32(n_part))
+        key = jnp.sort(key, axis=1)
+        if slots > n_part:
+            key = jnp.pad(key, ((0, 0), (0, slots - n_part)), constant_values=n_part)
+        max_count = jnp.max(count)
+        return max_count, jnp.int32(0), max_count > slots, key[:, :slots]
+
+    _impl = _build_cell if method == "cell" else _build_all_pairs
+
+    def build(pos: jax.Array, radius: jax.Array, nl: NeighborList) -> NeighborList:
+        """Rebuild the list unconditionally (jit-able).
+
+        Args:
+          pos: positions, m, ``(P, dim)``.
+          radius: radii, m, ``(P,)``.
+          nl: the current list (its static capacities and ``P`` must match).
+
+        Returns:
+          The new list; ``overflow`` is the old flag OR this build's overflow.
+        """
+        pos, radius = _dtypes(pos, radius)
+        if pos.shape != nl.ref_pos.shape:
+            raise ValueError(
+                f"pos has shape {pos.shape}, the list was allocated for {nl.ref_pos.shape}"
+            )
+        max_count, max_cell, over, idx = _impl(pos, radius, nl)
+        return dataclasses.replace(
+            nl,
+            idx=idx.astype(jnp.int32),
+            ref_pos=pos.astype(nl.ref_pos.dtype),
+            overflow=nl.overflow | over,
+            n_builds=nl.n_builds + jnp.int32(1),
+            max_count=max_count.astype(jnp.int32),
+            max_cell_count=jnp.asarray(max_cell, jnp.int32),
+        )
+
+    def update(pos: jax.Array, radius: jax.Array, nl: NeighborList) -> NeighborList:
+        """Rebuild only if some particle moved more than ``cutoff_pad / 2`` since the last build.
+
+        The displacement is measured with the minimum image, from ``nl.ref_pos``. Jit-able
+        (:func:`jax.lax.cond`; under ``vmap`` both branches run). Radii must not have grown
+        since the last build (call ``build`` if they did).
+
+        Args:
+          pos: positions, m, ``(P, dim)``.
+          radius: radii, m, ``(P,)``.
+          nl: the current list.
+
+        Returns:
+          ``nl`` itself (unchanged, ``n_builds`` too) or the rebuilt list.
+        """
+        pos, radius = _dtypes(pos, radius)
+        d = disp(nl.ref_pos.astype(pos.dtype), pos)
+        moved2 = jnp.max(jnp.sum(d * d, axis=-1))
+        half = jnp.asarray(0.5 * cutoff_pad, pos.dtype)
+        return jax.lax.cond(moved2 > half * half, build, lambda p, r, n: n, pos, radius, nl)
+
+    build = jax.jit(build)
+    update = jax.jit(update)
+
+    def allocate(
+        pos, radius, capacity: int | None = None, cell_capacity: int | None = None
+    ) -> NeighborList:
+        """Allocate and build a list on the host (not jit-able).
+
+        Args:
+          pos: positions, m, ``(P, dim)``, finite; its dtype is kept (float32 or float64).
+          radius: radii, m, ``(P,)``, finite, ``0 <= radius <= r_max``.
+          capacity: slots per particle; default: the factory's ``capacity``.
+          cell_capacity: particles read per strip (``"cell"``); default: the factory's, else
+            the largest strip occupancy of ``pos`` + 2 + 25%.
+
+        Returns:
+          A built :class:`NeighborList` (``n_builds == 1``).
+
+        Raises:
+          ValueError: bad shapes or values, or the first build overflows (the message gives
+            the capacities that would have been needed).
+        """
+        pos, radius = _dtypes(pos, radius)
+        if pos.ndim != 2 or pos.shape[1] != dim or pos.shape[0] < 1:
+            raise ValueError(f"pos must have shape (P, {dim}) with P >= 1, got {pos.shape}")
+        n_part = pos.shape[0]
+        if radius.shape != (n_part,):
+            raise ValueError(f"radius must have shape ({n_part},), got {radius.shape}")
+        pos_np, rad_np = np.asarray(pos), np.asarray(radius)
+        if not np.all(np.isfinite(pos_np)):
+            raise ValueError("pos contains non-finite values")
+        if not np.all(np.isfinite(rad_np)) or np.any(rad_np < 0):
+            raise ValueError("radius must be finite and >= 0")
+        if rad_np.max() > r_max:
+            raise ValueError(f"max radius {rad_np.max()} m exceeds r_max = {r_max} m")
+        cap = capacity_default if capacity is None else capacity
+        if isinstance(cap, bool) or int(cap) != cap or cap < 1:
+            raise ValueError(f"capacity must be a positive integer, got {cap!r}")
+        cap = int(cap)
+
+        if method == "cell":
+            grid = _grid_shape(box_np, cell_min, n_part)
+            ccap = cell_capacity if cell_capacity is not None else cell_capacity_default
+            if ccap is None:
+                lin = np.asarray(_linear(_cell_coords(pos, grid), grid))
+                counts = np.bincount(lin, minlength=int(np.prod(grid))).reshape(grid)
+                most = _max_strip(counts, periodic[-1])
+                ccap = most + _CELL_SLACK + int(math.ceil(_CELL_SLACK_FRACTION * most))
+            if isinstance(ccap, bool) or int(ccap) != ccap or ccap < 1:
+                raise ValueError(f"cell_capacity must be a positive integer, got {ccap!r}")
+            ccap = int(ccap)
+        else:
+            grid, ccap = (), 0
+
+        empty = NeighborList(
+            idx=jnp.full((n_part, cap), n_part, dtype=jnp.int32),
+            ref_pos=pos,
+            overflow=jnp.zeros((), dtype=bool),  # not weak-typed: same avals as after a build
+            n_builds=jnp.zeros((), dtype=jnp.int32),
+            max_count=jnp.zeros((), dtype=jnp.int32),
+            max_cell_count=jnp.zeros((), dtype=jnp.int32),
+            cell_capacity=ccap,
+            grid=grid,
+        )
+        nl = build(pos, radius, empty)
+        if bool(nl.overflow):
+            raise ValueError(
+                f"neighbour list overflows at allocation: largest partner count "
+                f"{int(nl.max_count)} vs capacity {cap}, largest cell occupancy "
+                f"{int(nl.max_cell_count)} vs cell_capacity {ccap} (method {method!r})"
+            )
+        return nl
+
+    return NeighborFns(allocate=allocate, update=update, build=build)
+
+
+# ----------------------------------------------------------------------------- history transfer
+
+
+def match_slots(old_idx: jax.Array, new_idx: jax.Array, sentinel) -> tuple[jax.Array, jax.Array]:
+    """Where each new slot's partner sat in the old list, to carry contact history over a rebuild.
+
+    For every new slot ``(i, s)`` with partner ``j = new_idx[i, s]``, finds ``s'`` with
+    ``old_idx[i, s'] == j``. Works for any slot order (O(S_old * S_new) comparisons per row).
+    Use as ``where(found, take_along_axis(old_state, src, axis=1), 0)`` (add trailing axes to
+    ``src``/``found`` for per-slot vectors).
+
+    Args:
+      old_idx: int ``(P, S_old)`` partner ids before the rebuild, sentinel in empty slots.
+      new_idx: int ``(P, S_new)`` partner ids after the rebuild.
+      sentinel: the empty-slot value (``P``).
+
+    Returns:
+      ``(src, found)``: ``src`` int32 ``(P, S_new)``, the old slot (0 where not found);
+      ``found`` bool ``(P, S_new)``, False for empty new slots and for new partners.
+    """
+    eq = new_idx[:, :, None] == old_idx[:, None, :]
+    found = jnp.any(eq, axis=2) & (new_idx != sentinel)
+    src = jnp.argmax(eq, axis=2).astype(jnp.int32)
+    return jnp.where(found, src, 0), found
