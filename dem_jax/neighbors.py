@@ -307,6 +307,7 @@ def neighbor_list(
         n = np.asarray(grid)
         scale = jnp.asarray(n / box_np, dtype=pos.dtype)
         u = jnp.floor(wrap(pos) * scale)
+        u = jnp.where(jnp.isnan(u), 0, u)  # keeps every table index in range even for NaN input
         u = jnp.clip(u, 0, jnp.asarray(n - 1, dtype=pos.dtype))
         return u.astype(jnp.int32)
 
@@ -328,9 +329,10 @@ def neighbor_list(
         n_part = lin.shape[0]
         ids = jnp.arange(n_part, dtype=jnp.int32)
         if n_cells * n_part < 2**31:  # one packed int32 key sorts ~5x faster than argsort
-            order = jax.lax.rem(jax.lax.sort(lin * n_part + ids), jnp.int32(n_part))
+            key = jax.lax.sort(lin * n_part + ids, is_stable=False)  # keys are unique
+            order = jax.lax.rem(key, jnp.int32(n_part))
         else:
-            order = jax.lax.sort((lin, ids), num_keys=2)[1]
+            order = jax.lax.sort((lin, ids), num_keys=2, is_stable=False)[1]
         counts = jnp.zeros(n_cells, jnp.int32).at[lin].add(1)
         start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts, dtype=jnp.int32)])
         return order, start
@@ -614,7 +616,7 @@ def neighbor_list(
         if bool(nl.overflow):
             raise ValueError(
                 f"neighbour list overflows at allocation: largest partner count "
-                f"{int(nl.max_count)} vs capacity {cap}, largest cell occupancy "
+                f"{int(nl.max_count)} vs capacity {cap}, largest strip occupancy "
                 f"{int(nl.max_cell_count)} vs cell_capacity {ccap} (method {method!r})"
             )
         return nl

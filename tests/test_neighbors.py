@@ -123,12 +123,11 @@ def test_float32_positions():
     ref32 = neighbor_list(box, periodic, 32, PAD, R_MAX, method="all_pairs").allocate(pos32, rad32)
     assert nl32.ref_pos.dtype == jnp.float32
     np.testing.assert_array_equal(nl32.idx, ref32.idx)
-    # float32 rounding may only decide pairs within ~1e-6 m of the cutoff
+    # float32 rounding (~1e-6 m here) may only decide pairs this close to the cutoff
     hit = brute_force(pos, rad, box, periodic, PAD)
     d_cut = np.sqrt(np.maximum(0, _dist2(pos, box, periodic))) - (rad[:, None] + rad[None, :] + PAD)
     near = np.abs(d_cut) < 1e-5
-    diff = {p for p in pairs_of(nl32.idx) ^ pairs_of(nl64.idx)}
-    assert all(near[i, j] for i, j in diff)
+    assert all(near[i, j] for i, j in pairs_of(nl32.idx) ^ pairs_of(nl64.idx))
     assert pairs_of(nl64.idx) == {(int(i), int(j)) for i, j in zip(*np.nonzero(hit), strict=True)}
     up = cell.update(pos32 + 1e-4, rad32, nl32)
     assert up.ref_pos.dtype == jnp.float32 and int(up.n_builds) == 1
@@ -345,3 +344,9 @@ def test_bad_input_is_rejected():
         fns.allocate(np.zeros((10, 3)), np.full(10, 0.1))
     with pytest.raises(ValueError, match="r_max"):
         fns.allocate(np.ones((10, 2)), np.full(10, 2 * R_MAX))
+    # a NaN position (a blown-up run) must not make the search index out of its tables
+    pos = np.random.default_rng(0).uniform(0, 6, (50, 2))
+    nl = fns.allocate(pos, np.full(50, 0.1))
+    pos[3] = np.nan
+    out = fns.build(jnp.asarray(pos), jnp.full(50, 0.1), nl)
+    assert np.all((np.asarray(out.idx) >= 0) & (np.asarray(out.idx) <= 50))
