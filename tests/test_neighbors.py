@@ -119,7 +119,6 @@ def test_float32_positions():
     pos32, rad32 = jnp.asarray(pos, jnp.float32), jnp.asarray(rad, jnp.float32)
     cell = neighbor_list(box, periodic, 32, PAD, R_MAX)
     nl32 = cell.allocate(pos32, rad32)
-    nl64 = cell.allocate(pos, rad)
     ref32 = neighbor_list(box, periodic, 32, PAD, R_MAX, method="all_pairs").allocate(pos32, rad32)
     assert nl32.ref_pos.dtype == jnp.float32
     np.testing.assert_array_equal(nl32.idx, ref32.idx)
@@ -127,8 +126,8 @@ def test_float32_positions():
     hit = brute_force(pos, rad, box, periodic, PAD)
     d_cut = np.sqrt(np.maximum(0, _dist2(pos, box, periodic))) - (rad[:, None] + rad[None, :] + PAD)
     near = np.abs(d_cut) < 1e-5
-    assert all(near[i, j] for i, j in pairs_of(nl32.idx) ^ pairs_of(nl64.idx))
-    assert pairs_of(nl64.idx) == {(int(i), int(j)) for i, j in zip(*np.nonzero(hit), strict=True)}
+    exact = {(int(i), int(j)) for i, j in zip(*np.nonzero(hit), strict=True)}
+    assert all(near[i, j] for i, j in pairs_of(nl32.idx) ^ exact)
     up = cell.update(pos32 + 1e-4, rad32, nl32)
     assert up.ref_pos.dtype == jnp.float32 and int(up.n_builds) == 1
 
@@ -153,7 +152,7 @@ def test_capacity_overflow():
         )
         with pytest.raises(ValueError, match="capacity"):
             fns.allocate(pos, rad)
-        # in-jit: allocate roomy, then a compressed configuration overflows; the flag is sticky
+        # in jit: allocate roomy, then a compressed configuration overflows; the flag is sticky
         nl = fns.allocate(pos, rad, capacity=int(need))
         assert not bool(nl.overflow) and int(nl.max_count) == need
         build = fns.build
@@ -162,8 +161,7 @@ def test_capacity_overflow():
         assert int(dense.max_count) == brute_force(0.5 * pos, rad, box, periodic, PAD).sum(1).max()
         again = build(jnp.asarray(pos), jnp.asarray(rad), dense)
         assert bool(again.overflow) and int(again.max_count) == need
-        bigger = fns.allocate(0.5 * pos, rad, capacity=int(dense.max_count))
-        assert not bool(bigger.overflow)
+        np.testing.assert_array_equal(again.idx, nl.idx)  # the list itself is rebuilt
 
 
 def test_cell_capacity_overflow():
