@@ -72,6 +72,8 @@ FIELDS = [
     "min_s",
     "median_cpu_s",
     "particle_steps_per_s",
+    "particle_steps_per_s_best",
+    "particle_steps_per_cpu_s",
     "contact_updates_per_s",
     "mean_normal_force_final",
     "rel_diff_vs_c",
@@ -255,6 +257,7 @@ def summarise(engine, build, dtype, n, runs, ref_force=None) -> dict:
     r0 = runs[0]
     p, steps = r0["particles"], r0["steps"]
     f = r0["mean_normal_force_final"]
+    cpu = statistics.median(r["cpu_seconds"] for r in runs) if "cpu_seconds" in r0 else None
     return {
         "engine": engine,
         "build": build,
@@ -266,12 +269,10 @@ def summarise(engine, build, dtype, n, runs, ref_force=None) -> dict:
         "contacts_mean": r0["contacts_mean"],
         "median_s": round(med, 5),
         "min_s": round(min(secs), 5),
-        "median_cpu_s": (
-            round(statistics.median(r["cpu_seconds"] for r in runs), 5)
-            if "cpu_seconds" in r0
-            else ""
-        ),
+        "median_cpu_s": "" if cpu is None else round(cpu, 5),
         "particle_steps_per_s": float(f"{p * steps / med:.4g}"),
+        "particle_steps_per_s_best": float(f"{p * steps / min(secs):.4g}"),
+        "particle_steps_per_cpu_s": "" if cpu is None else float(f"{p * steps / cpu:.4g}"),
         "contact_updates_per_s": float(f"{r0['contacts_mean'] * p / 2 * steps / med:.4g}"),
         "mean_normal_force_final": f,
         "rel_diff_vs_c": ""
@@ -283,11 +284,11 @@ def summarise(engine, build, dtype, n, runs, ref_force=None) -> dict:
 
 def table(rows) -> str:
     head = (
-        "| n | particles | engine | build / dtype | particle-steps/s | contact updates/s | "
-        "median s | min s | vs C O3-native | contacts/particle | mean f_n final (N) | "
-        "rel. diff vs C |"
+        "| n | particles | engine | build / dtype | particle-steps/s (median) | best run | "
+        "per CPU-s | vs C O3-native | contact updates/s | median s | "
+        "contacts/particle | mean f_n final (N) | rel. diff vs C |"
     )
-    lines = [head, "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     base = {
         r["n"]: r["particle_steps_per_s"]
         for r in rows
@@ -297,10 +298,12 @@ def table(rows) -> str:
         ratio = r["particle_steps_per_s"] / base[r["n"]] if r["n"] in base else float("nan")
         what = r["build"] if r["engine"] == "c-reference" else f"jax {r['dtype']}"
         rel = r["rel_diff_vs_c"]
+        cpu = r["particle_steps_per_cpu_s"]
         lines.append(
             f"| {r['n']} | {r['particles']} | {r['engine']} | {what} | "
-            f"{r['particle_steps_per_s']:.3g} | {r['contact_updates_per_s']:.3g} | "
-            f"{r['median_s']:.4f} | {r['min_s']:.4f} | {ratio:.3f} | {r['contacts_mean']:.4g} | "
+            f"{r['particle_steps_per_s']:.3g} | {r['particle_steps_per_s_best']:.3g} | "
+            f"{'' if cpu == '' else f'{cpu:.3g}'} | {ratio:.3f} | "
+            f"{r['contact_updates_per_s']:.3g} | {r['median_s']:.4f} | {r['contacts_mean']:.4g} | "
             f"{r['mean_normal_force_final']:.12g} | {'' if rel == '' else f'{rel:.2g}'} |"
         )
     return "\n".join(lines)
@@ -387,8 +390,8 @@ def main(argv=None):
         "",
         f"- command: `{cmd}`",
         f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}, load average at the start: "
-        f"{info['loadavg']}",
+        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; load average (1, 5, 15 min) "
+        f"at the start: {info['loadavg']}, at the end: {machine_info(args.cc)['loadavg']}",
         f"- compiler: {info['gcc']}; builds: {flags}",
         f"- jax {info['jax']} (cpu), numpy {info['numpy']}, Python {info['python']}",
         "",
@@ -396,7 +399,12 @@ def main(argv=None):
         "",
         "Notes:",
         "- The machine has 2 cores shared with other work: expect +-20 % between runs, sometimes",
-        "  1.8x; compare rows of one run. `median_cpu_s` in the CSV is the C process CPU time.",
+        "  1.8x; compare rows of one run. particle-steps/s is from the median wall time, best run",
+        "  from the fastest; per CPU-s (C only) from the median CPU time of the C process's time",
+        "  loop, the figure least disturbed by the other work. The JAX bench reports wall time",
+        "  only (XLA:CPU may use both cores).",
+        "- float32 (JAX only): the mean force differs from float64 by ~1e-4 relative, the float32",
+        "  resolution of a 2e-5 m overlap computed from positions of up to n x 2 mm.",
         "- rel. diff vs C: |f_JAX - f_C| / f_C of the mean applied normal force over the active",
         "  contacts after the last step, against the first C build listed (float64).",
         "- contact updates/s: active pairs (each pair once) x steps / s, both engines.",
