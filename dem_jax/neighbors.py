@@ -154,11 +154,29 @@ def _take(arr: jax.Array, idx: jax.Array) -> jax.Array:
     return arr.at[idx].get(mode="promise_in_bounds", wrap_negative_indices=False)
 
 
-def _barrier(*xs):
-    """Materialise small shared intermediates: keeps XLA from recomputing them in every fusion
-    that uses them (it duplicates cheap producers, which costs more than it saves here)."""
-    out = jax.lax.optimization_barrier(xs)
-    return out if len(xs) > 1 else out[0]
+def _take_along_rows(arr: jax.Array, idx: jax.Array) -> jax.Array:
+    """``take_along_axis(arr, idx, axis=1)`` for in-range ``idx``, as one flat 1-D gather."""
+    rows = jnp.arange(arr.shape[0], dtype=jnp.int32)[:, None] * arr.shape[1]
+    return _take(arr.reshape(-1), rows + idx)
+
+
+def _materialize(*xs):
+    """Store small shared intermediates in memory (a no-op scatter XLA cannot fuse away).
+
+    XLA:CPU otherwise recomputes a cheap producer chain (e.g. the cell coordinates from the
+    positions) inside every fusion that reads it, up to once per candidate.
+    ``lax.optimization_barrier`` does not help there: XLA:CPU removes it before fusion.
+    """
+    out = []
+    for x in xs:
+        if _MATERIALIZE:  # a one-element scatter: its operand must exist as a buffer
+            first = (0,) * x.ndim
+            x = x.at[first].set(x[first], mode="promise_in_bounds")
+        out.append(x)
+    return tuple(out) if len(out) > 1 else out[0]
+
+
+_MATERIALIZE = True
 
 
 def _sort_rows(x: jax.Array) -> jax.Array:
@@ -172,7 +190,7 @@ def _sort_rows(x: jax.Array) -> jax.Array:
     before = (x[:, None, :] < x[:, :, None]) | (
         (x[:, None, :] == x[:, :, None]) & (s[None, None, :] < s[None, :, None])
     )
-    rank = _barrier(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
+    rank = _materialize(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
     return jnp.sum(jnp.where(rank[:, None, :] == s[None, :, None], x[:, None, :], 0), axis=2)
 
 
@@ -355,7 +373,7 @@ def neighbor_list(
         for a in range(dim - 1):
             row = row * grid[a] + u[:, a]
         c = u[:, -1]
-        u, row, c = _barrier(u, row, c)
+        u, row, c = _materialize(u, row, c)
         order, start = _sorted_by_cell(row * n_last + c, n_cells)
         rank = jnp.zeros(n_part, jnp.int32).at[order].set(ids)  # sorted position of each id
         seg = _take(start, row * n_last)  # first sorted index of the particle's row
@@ -390,7 +408,7 @@ def neighbor_list(
             else:
                 ok = ok & (ca >= 0) & (ca < grid[a])
             rn = rn * grid[a] + ca
-        rn = jnp.where(ok, rn, 0) * n_last  # first cell of each neighbouring row
+        rn, ok = _materialize(jnp.where(ok, rn, 0) * n_last, ok)  # first cell of each row
         if mode == "clip":
             a0 = jnp.maximum(c - _SUBDIV, 0)[:, None]
             b0 = jnp.minimum(c + _SUBDIV + 1, n_last)[:, None]
@@ -416,7 +434,7 @@ def neighbor_list(
             own = seg + rank + jnp.where(wraps, seg_len, 0)  # 2 seg + offset (+ row if wrapped)
         n_in = jnp.where(ok, hi - lo, 0)  # (P, M)
         lo = jnp.where(ok, lo, 0)
-        lo, n_in, own = _barrier(lo, n_in, own)
+        lo, n_in, own = _materialize(lo, n_in, own)
         max_strip = jnp.max(n_in)
 
         # Test the candidates: (P, M, width) windows gathered as contiguous slices.
@@ -447,33 +465,33 @@ def neighbor_list(
 
         # Slot s takes the s-th hit (in strip order): find its word from the running popcount,
         # then its bit by a 5-step binary search on popcounts of the masked word.
-        words = _barrier(words)
+        words = _materialize(words)
         pc = jax.lax.population_count(words).astype(jnp.int32)
         running = [pc[:, 0]]
         for j in range(1, n_words):
             running.append(running[-1] + pc[:, j])
-        count = running[-1]
-        excl = jnp.stack(running, axis=1) - pc
+        incl = _materialize(jnp.stack(running, axis=1))  # (P, NW) hits up to word j
+        count = incl[:, -1]
         s = jnp.arange(slots, dtype=jnp.int32)
-        jw = jnp.zeros((n_part, slots), jnp.int32)
-        for j in range(n_words - 1):
-            jw = jw + (running[j][:, None] <= s[None, :])
+        jw = jnp.sum(incl[:, None, :-1] <= s[None, :, None], axis=2, dtype=jnp.int32)
+        jw = _materialize(jw)  # (P, S) the word holding hit s
         has = s[None, :] < count[:, None]
-        word = jnp.take_along_axis(words, jw, axis=1)
-        k = s[None, :] - jnp.take_along_axis(excl, jw, axis=1)  # rank of the hit in its word
+        word = _take_along_rows(words, jw)
+        excl = _take_along_rows(incl, jw) - jax.lax.population_count(word).astype(jnp.int32)
+        k = s[None, :] - excl  # rank of the hit within its word
         bit = jnp.zeros(word.shape, jnp.uint32)
         for step in (16, 8, 4, 2, 1):
             mid = bit + jnp.uint32(step)
             below = jax.lax.population_count(word & ((jnp.uint32(1) << mid) - jnp.uint32(1)))
             bit = jnp.where(below.astype(jnp.int32) <= k, mid, bit)
         if wps == 1:
-            g = jnp.take_along_axis(lo, jw, axis=1) + bit.astype(jnp.int32)
+            g = _take_along_rows(lo, jw) + bit.astype(jnp.int32)
         else:
             strip = jax.lax.div(jw, jnp.int32(wps))
-            g = jnp.take_along_axis(lo, strip, axis=1) + (jw - strip * wps) * 32
+            g = _take_along_rows(lo, strip) + (jw - strip * wps) * 32
             g = g + bit.astype(jnp.int32)
         partner = jnp.where(has, _take(source, jnp.clip(g, 0, n_src - 1)), sentinel)
-        partner = _barrier(partner)
+        partner = _materialize(partner)
         idx = _sort_rows(partner)
 
         max_count = jnp.max(count)
