@@ -80,6 +80,9 @@ _CELL_SLACK_FRACTION = 0.25
 # Cells per interaction range along the last axis (the strip axis): a strip spans
 # 2 _SUBDIV + 1 cells, (2 + 1/_SUBDIV) ranges.
 _SUBDIV = 2
+# Sort cell ids packed with particle ids into one int32 key while n_cells * P stays below this
+# (then int64 when x64 is on, else a two-operand sort). Tests lower it to reach the fallbacks.
+_PACKED_KEY_LIMIT = 2**31
 
 
 @jax.tree_util.register_dataclass
@@ -346,9 +349,13 @@ def neighbor_list(
         """
         n_part = lin.shape[0]
         ids = jnp.arange(n_part, dtype=jnp.int32)
-        if n_cells * n_part < 2**31:  # one packed int32 key sorts ~5x faster than argsort
+        if n_cells * n_part < _PACKED_KEY_LIMIT:  # one packed int32 key: ~5x faster than argsort
             key = jax.lax.sort(lin * n_part + ids, is_stable=False)  # keys are unique
             order = jax.lax.rem(key, jnp.int32(n_part))
+        elif jax.config.jax_enable_x64 and _PACKED_KEY_LIMIT > 0:
+            key = lin.astype(jnp.int64) * n_part + ids
+            order = jax.lax.rem(jax.lax.sort(key, is_stable=False), jnp.int64(n_part))
+            order = order.astype(jnp.int32)
         else:
             order = jax.lax.sort((lin, ids), num_keys=2, is_stable=False)[1]
         counts = jnp.zeros(n_cells, jnp.int32).at[lin].add(1)

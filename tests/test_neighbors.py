@@ -112,6 +112,19 @@ def test_cell_equals_all_pairs_and_brute_force(box, periodic, n, seeds):
         assert wrapped_pairs > 0  # the configurations did exercise pairs across the boundary
 
 
+@pytest.mark.parametrize("x64", [True, False])
+def test_sort_fallbacks_for_large_systems(monkeypatch, x64):
+    # pretend n_cells * P does not fit an int32 key: int64 key (x64) or a two-operand sort
+    import dem_jax.neighbors as nb
+
+    monkeypatch.setattr(nb, "_PACKED_KEY_LIMIT", 1 if x64 else 0)
+    box, periodic = np.array([6.0, 5.0, 7.0]), (True, True, True)
+    pos, rad = scene(10, box, periodic, 300)
+    nl = nb.neighbor_list(box, periodic, 32, PAD, R_MAX).allocate(pos, rad)
+    hit = brute_force(pos, rad, box, periodic, PAD)
+    assert pairs_of(nl.idx) == {(int(i), int(j)) for i, j in zip(*np.nonzero(hit), strict=True)}
+
+
 def test_float32_positions():
     box = np.array([6.0, 5.0, 7.0])
     periodic = (True, False, True)
