@@ -4,8 +4,8 @@
 
 Without CONFIG the embedded default (:data:`DEFAULT_CONFIG_TOML`, the same text as
 ``configs/fit_bulk_peg1500.toml``) fits the shipped PEG 1500 curve. The config is dispatched
-on ``[fit] mode``: ``"bulk"`` (closed-form fit of J(t), :mod:`fitting.bulk`) is implemented;
-``"dem"`` (through DEM simulations) is planned and refused with a :class:`ConfigError` for now.
+on ``[fit] mode``: ``"bulk"`` (closed-form fit of J(t), :mod:`fitting.bulk`) and ``"dem"``
+(contact parameters through DEM simulations of a creep scene, :mod:`fitting.dem_cli`).
 A new mode registers a :class:`Mode` (its schema and its runner) in :data:`MODES`.
 
 Paths: ``fit.data`` relative to the config file's folder (to the working directory for the
@@ -40,7 +40,7 @@ DEFAULT_CONFIG_TOML = """\
 # Run: dem-jax fit configs/fit_bulk_peg1500.toml   (the same as plain `dem-jax fit`)
 
 [fit]
-mode = "bulk"                # "bulk" (closed form); "dem" (through the DEM) is planned
+mode = "bulk"                # "bulk" (closed form); "dem": see configs/fit_dem_peg1500.toml
 data = "builtin:peg1500"     # CSV path (relative to this file) or builtin:NAME
 kind = ""                    # "shear" | "compression"; "" = from the file's "# kind:" line
 n_kelvin = "auto"            # "auto" (chosen by `criterion`) or 1..4
@@ -99,13 +99,7 @@ class Mode(NamedTuple):
 
 
 #: Modes known but not implemented yet, with the message given to the user.
-PLANNED = {
-    "dem": (
-        "fit.mode = 'dem' (fitting the contact parameters through DEM simulations of the "
-        "creep test) is not available yet; use mode = 'bulk' (closed-form fit of the bulk "
-        "creep curve)"
-    ),
-}
+PLANNED: dict = {}
 
 
 def _n_kelvin(value, n_max: int):
@@ -130,7 +124,8 @@ def resolve_config(raw: dict) -> dict:
     mode = resolve({"mode": fit.get("mode", "bulk")}, mode_schema, "fit.")["mode"]
     if mode in PLANNED:
         raise ConfigError(PLANNED[mode])
-    cfg = resolve(raw, MODES[mode].schema)
+    schema = MODES[mode].schema if MODES[mode].schema is not None else _dem_schema()
+    cfg = resolve(raw, schema)
     cfg["fit"]["n_kelvin"] = _n_kelvin(cfg["fit"]["n_kelvin"], cfg["fit"].get("n_max", 4))
     return cfg
 
@@ -283,7 +278,19 @@ def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
     return True
 
 
-MODES: dict[str, Mode] = {"bulk": Mode(BULK_SCHEMA, run_bulk)}
+def _run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
+    from fitting.dem_cli import run_dem
+
+    return run_dem(cfg, data, out, progress)
+
+
+def _dem_schema():
+    from fitting.dem_cli import DEM_SCHEMA
+
+    return DEM_SCHEMA
+
+
+MODES: dict[str, Mode] = {"bulk": Mode(BULK_SCHEMA, run_bulk), "dem": Mode(None, _run_dem)}
 
 
 # --------------------------------------------------------------------------- command line
@@ -330,6 +337,7 @@ def _fit_main(args) -> int:
                 raise ConfigError("fit must be a table")
             fit["data"] = str(Path(args.data).expanduser().resolve())
         cfg = resolve_config(raw)
+        cfg["_base_dir"] = str(base)
         data = data_path(cfg["fit"]["data"], base)
         out = Path(args.out) if args.out else Path(cfg["output"]["path"])
         summary = MODES[cfg["fit"]["mode"]].run(cfg, data, out, _tty_progress())

@@ -239,7 +239,7 @@ def test_cli_config_relative_data_and_overrides(tmp_path, capsys, monkeypatch):
     "sets, match",
     [
         (["fit.bogus=1"], "unknown config key 'fit.bogus'"),
-        (["fit.mode=dem"], "'dem'.*not available yet"),
+        (["fit.mode=dem"], "unknown config key 'fit.adam_steps'"),
         (["fit.mode=magic"], "fit.mode = 'magic' is not one of"),
         (["fit.n_kelvin=three"], 'fit.n_kelvin must be "auto" or an integer 1..4'),
         (["fit.n_kelvin=5"], "fit.n_kelvin must be"),
@@ -261,11 +261,14 @@ def test_cli_config_errors(tmp_path, capsys, monkeypatch, sets, match):
     assert not (tmp_path / "x.h5").exists()
 
 
-def test_dem_mode_is_a_config_error():
+def test_dem_mode_has_its_own_schema():
+    """The bulk keys do not belong to a DEM fit; a DEM fit needs its scene."""
     raw = tomllib.loads(DEFAULT_CONFIG_TOML)
     raw["fit"]["mode"] = "dem"
-    with pytest.raises(ConfigError, match="not available yet"):
+    with pytest.raises(ConfigError, match="unknown config key 'fit.adam_steps'"):
         resolve_config(raw)
+    with pytest.raises(ConfigError, match="missing config key 'fit.scene'"):
+        resolve_config({"fit": {"mode": "dem"}})
 
 
 def test_plot_skipped_without_matplotlib(tmp_path, capsys, monkeypatch, peg_fit):

@@ -1,0 +1,484 @@
+"""Fitting contact parameters through the DEM: the simulated bulk creep curve matches the data.
+
+Pipeline (:func:`fit_dem`):
+
+1. Bulk fit of the data (:func:`fitting.bulk.fit_bulk`): J0, J_i, tau_i, eta_N.
+2. First guess of the contact law from the lattice closed form
+   (:mod:`dem_jax.scenes.lattice`): a column of n contacts of compliance J_c(t) over height
+   2 R n with a column area (2R)^2 has D(t) = 2 R J_c(t) for large n, so
+   J_c = D / alpha with alpha = 2 R_mean (m). Time constants carry over unchanged.
+3. Calibration run: one simulation of the scene with that guess. For a linear viscoelastic
+   network whose contacts all share one law shape (shear law = ``shear_ratio`` x normal law),
+   quasi-static and at small strain, the bulk compliance is exactly proportional to the contact
+   compliance, D_sim(t) = alpha_eff J_c(t) (correspondence principle). The least-squares ratio
+   of D_sim to the data rescales every k and c of the guess by one factor.
+4. Refinement through the full ``lax.scan`` rollout, in log parameters. Default:
+   Levenberg–Marquardt on the residual vector with its Jacobian by forward mode
+   (``jax.jacfwd``: one JVP per free parameter, memory independent of the rollout length).
+   Options: optax L-BFGS or Adam on the loss by reverse mode, with ``jax.checkpoint`` on every
+   record block (memory ~ one system per record + one block), gradients clipped to a global
+   norm. Either way a non-finite loss or gradient refuses the step and is logged. What the
+   refinement corrects: inertia, geometric nonlinearity, contacts that open or slip.
+   Why LM by default: the problem is a small least-squares fit (2 + 2N parameters); on the
+   lattice test problem (start 30% off) optax L-BFGS took 40 iterations / 83 s and still had
+   one time constant 20% off, LM converges in a handful of iterations.
+
+The loss is the mean squared relative residual D_sim(t_k + t_r/2) / D_data(t_k) - 1 over the
+data points with t_k >= t_r (t_r: the scene's load ramp; the smoothstep ramp delays the
+response by t_r/2 to first order).
+
+Reduced parameter set (documented choice): the free parameters are the normal law's
+k_maxwell, c_maxwell, k_kelvin[i], c_kelvin[i] (any subset, ``free``); the shear law is tied
+to it, k and c of every unit times ``shear_ratio``; wall contacts use the particle laws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dem_jax import creep, scenes
+from dem_jax.rollout import make_rollout
+from dem_jax.scenes.setup import Setup
+
+NAMES = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
+
+
+def contact_from_bulk(bulk, alpha: float) -> creep.CreepParams:
+    """Contact law whose compliance is D_bulk(t) / alpha (alpha in m): k = alpha / J, c = k tau."""
+    kk = [alpha / j for j in bulk.J]
+    return creep.CreepParams(
+        k_maxwell=alpha / bulk.J0,
+        c_maxwell=alpha * bulk.eta_N,
+        k_kelvin=kk,
+        c_kelvin=[k * t for k, t in zip(kk, bulk.tau, strict=True)],
+    )
+
+
+def _theta(p: creep.CreepParams) -> np.ndarray:
+    """Log parameters, flat: [log k_M, log c_M, log k_K (N), log c_K (N)]."""
+    return np.log(
+        np.concatenate([[p.k_maxwell], [p.c_maxwell], np.ravel(p.k_kelvin), np.ravel(p.c_kelvin)])
+    )
+
+
+def _params(theta, n: int) -> creep.CreepParams:
+    e = jnp.exp(theta)
+    return creep.CreepParams(e[0], e[1], e[2 : 2 + n], e[2 + n : 2 + 2 * n])
+
+
+def law_dict(p: creep.CreepParams) -> dict:
+    return {
+        "k_maxwell": float(p.k_maxwell),
+        "c_maxwell": float(p.c_maxwell),
+        "k_kelvin": [float(x) for x in np.ravel(p.k_kelvin)],
+        "c_kelvin": [float(x) for x in np.ravel(p.c_kelvin)],
+    }
+
+
+def scene_overrides(p: creep.CreepParams, shear_ratio: float | None, duration: float) -> list:
+    """``--set`` items that put a contact law (and its tied shear law) into a scene config."""
+    out = [f"time.duration={duration!r}"]
+    for table, scale in (("normal", 1.0), ("shear", shear_ratio)):
+        if scale is None:
+            continue
+        d = law_dict(p)
+        for k in NAMES:
+            v = d[k]
+            v = [x * scale for x in v] if isinstance(v, list) else v * scale
+            out.append(f"contact.{table}.{k}={v!r}")
+    return out
+
+
+@dataclasses.dataclass
+class Problem:
+    """A DEM creep fit: the scene, the data and the differentiable loss."""
+
+    setup: Setup
+    t_data: np.ndarray
+    d_data: np.ndarray
+    mask: np.ndarray
+    n_kelvin: int
+    shear_ratio: float | None
+    free: np.ndarray  # bool mask over theta
+    theta_fixed: np.ndarray
+    simulate: Callable  # theta -> D_sim at the (shifted) data times
+    loss: Callable  # theta -> scalar, mean squared relative residual
+    residuals: Callable | None = None  # theta -> weighted residual vector (sum of squares = loss)
+
+    def material(self, theta):
+        p = _params(theta, self.n_kelvin)
+        mat = self.setup.material
+        shear = None
+        if self.shear_ratio is not None and mat.shear is not None:
+            shear = jax.tree_util.tree_map(lambda x: x * self.shear_ratio, p)
+        wall_n = p if mat.wall_normal is not None else None
+        wall_s = shear if mat.wall_shear is not None else None
+        return mat._replace(normal=p, shear=shear, wall_normal=wall_n, wall_shear=wall_s)
+
+
+def make_problem(
+    scene_cfg_raw: dict,
+    t_data,
+    d_data,
+    guess: creep.CreepParams,
+    shear_ratio: float | None = 0.5,
+    free=NAMES,
+    checkpoint: bool = True,
+    overrides: list | None = None,
+) -> Problem:
+    """Build the scene with ``guess`` as contact law and the loss over the data."""
+    from dem_jax.config import apply_overrides
+
+    t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
+    raw = apply_overrides(scene_cfg_raw, overrides)
+    ramp = float(raw.get("load", {}).get("ramp", 0.0))
+    duration = float(t_data.max() + 0.5 * ramp)
+    has_shear = "shear" in raw.get("contact", {})
+    cfg = scenes.resolve_config(
+        apply_overrides(raw, scene_overrides(guess, shear_ratio if has_shear else None, duration))
+    )
+    setup = scenes.build(cfg)
+    if setup.compliance is None:
+        raise ValueError(f"scene kind {cfg['scene']['kind']!r} records no creep compliance")
+    n = guess.n_kelvin
+    names = np.array(["k_maxwell", "c_maxwell"] + ["k_kelvin"] * n + ["c_kelvin"] * n)
+    bad = [f for f in free if f not in NAMES]
+    if bad:
+        raise ValueError(f"fit.free: unknown parameter {bad[0]!r}; choose from {list(NAMES)}")
+    free_mask = np.isin(names, list(free))
+    theta0 = _theta(guess)
+    mask = t_data >= ramp
+    n_rec = setup.steps // setup.record_every
+    roll = make_rollout(setup.sim, setup.measure, setup.record_every, n_rec, checkpoint)
+    t_query = jnp.asarray(t_data + 0.5 * ramp)
+    w = jnp.asarray(mask / max(mask.sum(), 1))
+    dd = jnp.asarray(d_data)
+    problem = Problem(
+        setup,
+        t_data,
+        d_data,
+        mask,
+        n,
+        shear_ratio if has_shear else None,
+        free_mask,
+        theta0,
+        None,
+        None,
+    )
+
+    def simulate(theta):
+        _, rec = roll(problem.material(theta), setup.system)
+        t_rec = jnp.concatenate([jnp.zeros((1,), rec["time"].dtype), rec["time"]])
+        d_rec = jnp.concatenate([jnp.zeros((1,), rec["time"].dtype), setup.compliance(rec)])
+        return jnp.interp(t_query, t_rec, d_rec)
+
+    sw = jnp.sqrt(w)
+
+    def residuals(theta):
+        return sw * (simulate(theta) / dd - 1.0)
+
+    def loss(theta):
+        r = residuals(theta)
+        return jnp.sum(r * r)
+
+    problem.simulate, problem.loss, problem.residuals = simulate, loss, residuals
+    return problem
+
+
+def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
+    """Rescale every k and c by the least-squares ratio of simulated to data compliance."""
+    d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
+    m = problem.mask
+    rho = float(np.sum(d_sim[m] / problem.d_data[m]) / m.sum())  # mean ratio (relative weights)
+    # D_sim = alpha_eff J_c: multiplying k and c by rho divides J_c (hence D_sim) by rho
+    return np.asarray(theta) + math.log(rho), rho
+
+
+@dataclasses.dataclass
+class RefineResult:
+    theta: np.ndarray
+    loss_history: list
+    grad_norm_history: list
+    events: list
+    seconds: float
+
+
+def refine(
+    problem: Problem,
+    theta0,
+    max_iter: int = 20,
+    optimizer: str = "lm",
+    learning_rate: float = 0.05,
+    clip: float = 1.0,
+    gtol: float = 1e-8,
+    progress: Callable | None = None,
+    bound: float = 10.0,
+) -> RefineResult:
+    """Minimise the loss over the free log parameters.
+
+    ``"lm"`` (default): Levenberg–Marquardt, see :func:`levenberg_marquardt`.
+    ``"lbfgs"``: optax.lbfgs with its zoom line search (value and gradient reused);
+    ``"adam"``: optax.adam after clipping the gradient to global norm ``clip``. A step whose
+    gradient or loss is not finite is refused (the parameters stay), recorded in ``events``,
+    and the learning rate / line search restarts; three in a row stop the refinement.
+    """
+    if optimizer == "lm":
+        return levenberg_marquardt(
+            problem, theta0, max_iter, gtol=gtol, progress=progress, bound=bound
+        )
+    free = jnp.asarray(problem.free)
+    fixed = jnp.asarray(theta0)
+
+    def full(z):
+        return jnp.where(free, z, fixed)
+
+    def value(z):
+        return problem.loss(full(z))
+
+    vg = jax.jit(jax.value_and_grad(value))
+    if optimizer == "lbfgs":
+        opt = optax.lbfgs()
+    elif optimizer == "adam":
+        opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+    else:
+        raise ValueError(f"fit.optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+    z = jnp.asarray(theta0)
+    state = opt.init(z)
+
+    @jax.jit
+    def update(z, state, val, g):
+        g = jnp.where(free, g, 0.0)
+        if optimizer == "lbfgs":
+            upd, state = opt.update(g, state, z, value=val, grad=g, value_fn=lambda x: value(x))
+        else:
+            upd, state = opt.update(g, state, z)
+        return optax.apply_updates(z, upd), state
+
+    losses, gnorms, events = [], [], []
+    t0 = time.perf_counter()
+    bad = 0
+    best_z, best = z, np.inf
+    for it in range(max_iter):
+        val, g = vg(z)
+        val_f, gn = float(val), float(jnp.linalg.norm(jnp.where(free, g, 0.0)))
+        if not (np.isfinite(val_f) and np.isfinite(gn)):
+            events.append({"iter": it, "event": "non-finite loss or gradient; step refused"})
+            bad += 1
+            z, state = best_z, opt.init(best_z)
+            if bad >= 3:
+                break
+            continue
+        bad = 0
+        losses.append(val_f)
+        gnorms.append(gn)
+        if val_f < best:
+            best, best_z = val_f, z
+        if progress:
+            progress(
+                {"iter": it, "loss": val_f, "grad_norm": gn, "elapsed": time.perf_counter() - t0}
+            )
+        if gn < gtol:
+            break
+        z, state = update(z, state, val, g)
+    val, _ = vg(z)
+    if np.isfinite(float(val)) and float(val) < best:
+        best, best_z = float(val), z
+        losses.append(best)
+    return RefineResult(np.asarray(full(best_z)), losses, gnorms, events, time.perf_counter() - t0)
+
+
+def levenberg_marquardt(
+    problem: Problem,
+    theta0,
+    max_iter: int = 20,
+    gtol: float = 1e-10,
+    ftol: float = 1e-12,
+    progress: Callable | None = None,
+    max_step: float = 0.5,
+    bound: float = 10.0,
+) -> RefineResult:
+    """Levenberg–Marquardt on the weighted relative residuals, Jacobian by ``jax.jacfwd``.
+
+    Step: (J^T J + lam diag(J^T J)) delta = -J^T r over the free log parameters, each component
+    limited to ``max_step`` (a factor e^0.5 = 1.65 per iteration) and the parameters kept within
+    a factor ``bound`` of the start (a unit cannot run off to zero compliance, and a much stiffer
+    contact would break the explicit step). Accepted when the loss falls (lam / 3), else
+    lam * 4 and retried. Stops when the gradient norm is below ``gtol``, the relative loss
+    change below ``ftol``, or after ``max_iter`` Jacobians.
+    """
+    free_idx = np.nonzero(problem.free)[0]
+    base = jnp.asarray(theta0)
+
+    def full(z):
+        return base.at[free_idx].set(z)
+
+    res_fn = jax.jit(lambda z: problem.residuals(full(z)))
+    jac_fn = jax.jit(jax.jacfwd(lambda z: problem.residuals(full(z))))
+    z = jnp.asarray(np.asarray(theta0)[free_idx])
+    lo, hi = np.asarray(z) - math.log(bound), np.asarray(z) + math.log(bound)
+    r = np.asarray(res_fn(z))
+    cur = float(r @ r)
+    lam, losses, gnorms, events = 1e-3, [cur], [], []
+    t0 = time.perf_counter()
+    for it in range(max_iter):
+        jm = np.asarray(jac_fn(z))
+        g = jm.T @ r
+        gn = float(np.linalg.norm(g))
+        gnorms.append(gn)
+        if progress:
+            progress(
+                {
+                    "iter": it,
+                    "loss": cur,
+                    "grad_norm": gn,
+                    "lambda": lam,
+                    "elapsed": time.perf_counter() - t0,
+                }
+            )
+        if not np.all(np.isfinite(jm)):
+            events.append({"iter": it, "event": "non-finite Jacobian; stopped"})
+            break
+        if gn < gtol:
+            break
+        a = jm.T @ jm
+        for _ in range(12):
+            step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-30), -g)
+            step = np.clip(step, -max_step, max_step)
+            step = np.clip(np.asarray(z) + step, lo, hi) - np.asarray(z)
+            r_new = np.asarray(res_fn(z + step))
+            new = float(r_new @ r_new)
+            if np.isfinite(new) and new < cur:
+                break
+            if not np.isfinite(new):
+                events.append({"iter": it, "event": "non-finite loss on trial step; refused"})
+            lam *= 4.0
+        else:
+            events.append({"iter": it, "event": "no decreasing step found; stopped"})
+            break
+        z, r, lam = z + step, r_new, max(lam / 3.0, 1e-12)
+        change = (cur - new) / max(cur, 1e-300)
+        cur = new
+        losses.append(cur)
+        if change < ftol:
+            break
+    return RefineResult(np.asarray(full(z)), losses, gnorms, events, time.perf_counter() - t0)
+
+
+def sensitivity(problem: Problem, theta) -> dict:
+    """d(loss)/d(parameter) of every particle (heterogeneous field at the fitted values).
+
+    Returns arrays (P,) for k_maxwell, c_maxwell and (P, N) for the Kelvin units, in loss per
+    unit of the parameter (1/(N/m), 1/(N s/m)), and the same times the parameter value
+    (d loss / d log p, dimensionless), for the normal law.
+    """
+    setup = problem.setup
+    scene = setup.sim.scene.replace(heterogeneous=True)
+    from dem_jax.simulate import make_simulation
+
+    sim = make_simulation(scene)
+    n_rec = setup.steps // setup.record_every
+    roll = make_rollout(sim, setup.measure, setup.record_every, n_rec, True)
+    mat0 = problem.material(jnp.asarray(theta))
+    p_count = scene.n
+    field = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (p_count,) + jnp.shape(a)), mat0.normal
+    )
+    t_query = jnp.asarray(problem.t_data + 0.5 * float(setup.cfg.get("load", {}).get("ramp", 0.0)))
+    w = jnp.asarray(problem.mask / max(problem.mask.sum(), 1))
+
+    def loss(normal):
+        shear = None
+        if problem.shear_ratio is not None and mat0.shear is not None:
+            shear = jax.tree_util.tree_map(lambda x: x * problem.shear_ratio, normal)
+        mat = mat0._replace(normal=normal, shear=shear)
+        _, rec = roll(mat, setup.system)
+        z = jnp.zeros((1,), rec["time"].dtype)
+        t_rec = jnp.concatenate([z, rec["time"]])
+        d_rec = jnp.concatenate([z, setup.compliance(rec)])
+        r = jnp.interp(t_query, t_rec, d_rec) / jnp.asarray(problem.d_data) - 1.0
+        return jnp.sum(w * r * r)
+
+    g = jax.jit(jax.grad(loss))(field)
+    out = {}
+    for name in NAMES:
+        gv, pv = np.asarray(getattr(g, name)), np.asarray(getattr(field, name))
+        out[name] = gv
+        out[f"{name}_log"] = gv * pv
+    return out
+
+
+@dataclasses.dataclass
+class DemFit:
+    """Result of :func:`fit_dem`."""
+
+    problem: Problem
+    bulk: object  # fitting.bulk.BulkFit of the data
+    guess: creep.CreepParams  # lattice-scaled first guess
+    calibration_factor: float
+    refine: RefineResult
+    d_fit: np.ndarray  # simulated compliance at the data times, 1/Pa
+    seconds: float
+
+    @property
+    def normal(self) -> creep.CreepParams:
+        return self.problem.material(self.refine.theta).normal
+
+    @property
+    def shear(self) -> creep.CreepParams | None:
+        return self.problem.material(self.refine.theta).shear if self.problem.shear_ratio else None
+
+    @property
+    def rms_residual(self) -> float:
+        m = self.problem.mask
+        return float(np.sqrt(np.mean((self.d_fit[m] - self.problem.d_data[m]) ** 2)))
+
+    @property
+    def rms_relative(self) -> float:
+        m = self.problem.mask
+        return float(np.sqrt(np.mean((self.d_fit[m] / self.problem.d_data[m] - 1.0) ** 2)))
+
+
+def fit_dem(
+    scene_raw: dict,
+    t_data,
+    d_data,
+    n_kelvin="auto",
+    shear_ratio: float | None = 0.5,
+    free=NAMES,
+    overrides: list | None = None,
+    calibrate_first: bool = True,
+    optimizer: str = "lm",
+    max_iter: int = 8,
+    checkpoint: bool = True,
+    progress: Callable | None = None,
+    **refine_kw,
+) -> DemFit:
+    """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
+    calibration run -> refinement through the rollout."""
+    from fitting.bulk import fit_bulk
+
+    t0 = time.perf_counter()
+    t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
+    from dem_jax.config import apply_overrides
+
+    ramp = float(apply_overrides(scene_raw, overrides).get("load", {}).get("ramp", 0.0))
+    keep = t_data >= ramp  # the points the loss uses
+    bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
+    radius = float(scene_raw.get("particles", {}).get("radius", 1e-3))
+    guess = contact_from_bulk(bulk, 2.0 * radius)
+    prob = make_problem(scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides)
+    theta, rho = prob.theta_fixed, 1.0
+    if calibrate_first:
+        theta, rho = calibrate(prob, theta)
+        prob.theta_fixed = theta
+    res = refine(prob, theta, max_iter, optimizer, progress=progress, **refine_kw)
+    d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
+    return DemFit(prob, bulk, guess, rho, res, d_fit, time.perf_counter() - t0)

@@ -1,0 +1,230 @@
+"""``dem-jax fit`` in ``mode = "dem"``: contact parameters through DEM creep simulations.
+
+Config (TOML, see configs/fit_dem_peg1500.toml):
+
+    [fit]
+    mode = "dem"
+    data = "builtin:peg1500"        # the creep curve (its kind must match the scene's load)
+    scene = "creep_test.toml"       # scene config, relative to this file
+    scene_set = ["packing.n_particles=150"]   # --set style overrides of the scene
+    n_kelvin = 2                    # Kelvin units ("auto": chosen by the bulk pre-fit)
+    shear_ratio = 0.5               # shear law = ratio x normal law (k and c); 0: no tie
+    free = ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]
+    calibrate = true                # rescale the first guess by one calibration run
+    optimizer = "lm"                # "lm" | "lbfgs" | "adam"
+    max_iter = 8
+    sensitivity = true              # per-particle d(loss)/d(parameter) into the HDF5
+
+Output: one JSON line with ``normal`` and ``shear`` laws (k_maxwell, c_maxwell, k_kelvin,
+c_kelvin, SI) and ``rms_residual`` (1/Pa) of the bulk curve; HDF5 (layout in
+:func:`write_dem_h5`); a PNG of data vs simulation when matplotlib is installed.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dem_jax.config import ConfigError, Field, load_toml
+
+DEM_SCHEMA_FIT = {
+    "mode": Field(str, "dem", choices=("bulk", "dem")),
+    "data": Field(str, "builtin:peg1500"),
+    "kind": Field(str, "", choices=("", "shear", "compression")),
+    "stress_Pa": Field(float, None, positive=True),
+    "n_kelvin": Field("any", 2),
+    "n_max": Field(int, 4, positive=True),
+    "scene": Field(str, doc="scene TOML, relative to the fit config"),
+    "scene_set": Field("any", []),
+    "shear_ratio": Field(float, 0.5, nonneg=True),
+    "free": Field("any", ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]),
+    "calibrate": Field(bool, True),
+    "optimizer": Field(str, "lm", choices=("lm", "lbfgs", "adam")),
+    "max_iter": Field(int, 8, positive=True),
+    "learning_rate": Field(float, 0.05, positive=True),
+    "clip": Field(float, 1.0, positive=True),
+    "bound": Field(float, 10.0, positive=True, doc="parameters stay within this factor"),
+    "checkpoint": Field(bool, True),
+    "sensitivity": Field(bool, True),
+}
+
+DEM_SCHEMA = {
+    "fit": DEM_SCHEMA_FIT,
+    "output": {
+        "path": Field(str, "fit_dem.h5"),
+        "plot": Field(bool, True),
+        "plot_log_time": Field(bool, True),
+    },
+}
+
+
+def _progress_printer():
+    if not sys.stderr.isatty():
+        return None
+
+    def show(info):
+        print(
+            f"[fit dem] iter {info['iter']:3d}  loss {info['loss']:.3e}  |g| "
+            f"{info['grad_norm']:.2e}  {info['elapsed']:7.1f} s",
+            file=sys.stderr,
+        )
+
+    return show
+
+
+def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
+    """Bulk pre-fit, first guess, calibration, refinement, sensitivity; HDF5 + PNG."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the fit runs in float64 (an application choice)
+    from fitting import dem
+    from fitting.data import load_curve
+
+    f = cfg["fit"]
+    t_start = time.perf_counter()
+    curve = load_curve(data, kind=f["kind"] or None, stress_Pa=f["stress_Pa"])
+    scene_path = Path(cfg.get("_base_dir", ".")) / f["scene"]
+    raw = load_toml(scene_path)
+    sets = list(f["scene_set"])
+    if not all(isinstance(s, str) for s in sets):
+        raise ConfigError(f"fit.scene_set must be a list of 'key=value' strings, got {sets!r}")
+    scene_kind = raw.get("scene", {}).get("kind")
+    if scene_kind == "creep_test":
+        sets.append(f"load.mode={curve.kind}")  # the scene runs the test the data came from
+    elif curve.kind != "compression":
+        raise ConfigError(
+            f"the data is a {curve.kind} creep curve but scene kind {scene_kind!r} only loads in "
+            "compression; use a creep_test scene"
+        )
+    ratio = f["shear_ratio"] or None
+    free = f["free"]
+    if not isinstance(free, list):
+        raise ConfigError(f"fit.free must be a list, got {free!r}")
+    fit = dem.fit_dem(
+        raw,
+        curve.time,
+        curve.compliance,
+        f["n_kelvin"],
+        ratio,
+        free,
+        sets,
+        f["calibrate"],
+        f["optimizer"],
+        f["max_iter"],
+        f["checkpoint"],
+        progress or _progress_printer(),
+        **(
+            {"bound": f["bound"]}
+            if f["optimizer"] == "lm"
+            else {"learning_rate": f["learning_rate"], "clip": f["clip"]}
+        ),
+    )
+    prob, res, d_fit = fit.problem, fit.refine, fit.d_fit
+    sens = dem.sensitivity(prob, res.theta) if f["sensitivity"] else None
+    summary = {
+        "normal": dem.law_dict(fit.normal),
+        "shear": dem.law_dict(fit.shear) if fit.shear is not None else None,
+        "rms_residual": fit.rms_residual,
+        "rms_relative": fit.rms_relative,
+        "n_kelvin": prob.n_kelvin,
+        "calibration_factor": fit.calibration_factor,
+        "iterations": len(res.grad_norm_history),
+        "particles": prob.setup.sim.scene.n,
+        "steps_per_simulation": prob.setup.steps,
+        "events": res.events,
+        "material": curve.label,
+        "out": str(out),
+    }
+    info = {
+        "bulk": fit.bulk.summary(),
+        "guess": dem.law_dict(fit.guess),
+        "seconds_refine": res.seconds,
+        "seconds_fit": fit.seconds,
+        "seconds_total": time.perf_counter() - t_start,
+    }
+    write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens)
+    summary["plot"] = None
+    if cfg["output"]["plot"]:
+        png = out.with_suffix(".png")
+        if plot_dem(png, curve, d_fit, prob.mask, cfg["output"]["plot_log_time"]):
+            summary["plot"] = str(png)
+    return summary
+
+
+def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> None:
+    """HDF5 layout:
+
+    attrs: mode="dem", config (JSON), scene_config (resolved scene, JSON), summary (JSON), info
+    data/: time_s, compliance_per_Pa (attrs kind, metadata)
+    fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa,
+      used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
+      events (JSON attr)
+    parameters/normal/, parameters/shear/: k_maxwell, c_maxwell, k_kelvin, c_kelvin (SI)
+    sensitivity/: per particle, d loss / d parameter (k_maxwell (P,), c_maxwell (P,),
+      k_kelvin (P, N), c_kelvin (P, N)) and *_log (times the parameter: d loss / d log p);
+      positions (P, dim) of the particles at t = 0 for mapping
+    """
+    from dem_jax.output import atomic_h5, write_config
+
+    with atomic_h5(path) as fh:
+        write_config(fh, cfg)
+        fh.attrs["mode"] = "dem"
+        fh.attrs["scene_config"] = json.dumps(prob.setup.cfg, sort_keys=True)
+        fh.attrs["summary"] = json.dumps(summary, sort_keys=True)
+        fh.attrs["info"] = json.dumps(info, sort_keys=True)
+        d = fh.create_group("data")
+        d["time_s"] = curve.time
+        d["compliance_per_Pa"] = curve.compliance
+        d.attrs["kind"] = curve.kind
+        d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+        g = fh.create_group("fit")
+        g["compliance_per_Pa"] = d_fit
+        g["residual_per_Pa"] = d_fit - curve.compliance
+        g["used"] = prob.mask
+        g["loss_history"] = np.asarray(res.loss_history)
+        g["grad_norm_history"] = np.asarray(res.grad_norm_history)
+        g["theta"] = res.theta
+        g.attrs["events"] = json.dumps(res.events)
+        p = fh.create_group("parameters")
+        for name in ("normal", "shear"):
+            law = summary[name]
+            if law is None:
+                continue
+            gg = p.create_group(name)
+            for k, v in law.items():
+                gg[k] = np.asarray(v)
+        if sens is not None:
+            s = fh.create_group("sensitivity")
+            for k, v in sens.items():
+                s[k] = v
+            s["positions"] = np.asarray(prob.setup.system.pos)
+
+
+def plot_dem(png: Path, curve, d_fit, used, log_time: bool) -> bool:
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        print("dem-jax fit: note: matplotlib is not installed; no plot written", file=sys.stderr)
+        return False
+    fig = Figure(figsize=(6.4, 4.2))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(111)
+    t = curve.time
+    keep = t > 0 if log_time else np.ones_like(t, bool)
+    ax.plot(t[keep], curve.compliance[keep], "o", ms=3, label=f"data ({curve.label})")
+    ax.plot(t[keep & used], d_fit[keep & used], "-", label="DEM, fitted contacts")
+    if log_time:
+        ax.set_xscale("log")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("compliance (1/Pa)")
+    ax.legend()
+    fig.tight_layout()
+    tmp = png.with_name(png.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(png)
+    return True

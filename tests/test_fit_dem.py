@@ -1,0 +1,129 @@
+"""DEM fit: recovery of known contact parameters, calibration, gradients, the command line."""
+
+import json
+import tomllib
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax import creep
+from dem_jax.cli import main
+from fitting import dem
+from fitting.data import CreepCurve, save_curve
+
+# A small lattice column (36 spheres, 10000 steps); contact time constants 0.04 s (Kelvin),
+# 0.2 s (Maxwell), resolved by the data window 20 ms .. 0.2 s. The load ramp
+# (10 ms) spans ~15 periods of the column's lowest elastic mode: the lattice is nearly
+# undamped, and with a 4 ms ramp its ringing reached 2% of the compliance, enough to leave the
+# fits in local minima (the inverse problem is ill-conditioned: 0.1% rms in the curve moves
+# parameters by tens of percent).
+OV = ["lattice.counts=[3, 3, 4]", "time.record_every=50", "load.ramp=0.01", "time.dt=2e-5"]
+# One Kelvin unit (4 parameters): with two, the 2% recovery is beyond what a one-decade curve
+# carrying 0.1-0.3% ringing determines (measured: the pipeline then swapped and mixed the units;
+# bulk-fit standard errors of the time constants ~50%).
+TRUE = creep.CreepParams(k_maxwell=1e3, c_maxwell=200.0, k_kelvin=[2e3], c_kelvin=[80.0])
+T_DATA = np.geomspace(0.02, 0.2, 25)
+
+
+@pytest.fixture(scope="module")
+def raw():
+    with open("configs/lattice_creep.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.fixture(scope="module")
+def synthetic(raw):
+    prob = dem.make_problem(raw, T_DATA, np.ones_like(T_DATA), TRUE, None, overrides=OV)
+    return np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
+
+
+def test_refinement_recovers_known_parameters_from_a_start_30_percent_off(raw, synthetic):
+    """Levenberg-Marquardt through the rollout alone (no bulk fit, no calibration).
+
+    The start moves every parameter by 30% (the Kelvin time constant by 1.9x).
+    """
+    start = creep.CreepParams(k_maxwell=1.3e3, c_maxwell=140.0, k_kelvin=[1.4e3], c_kelvin=[104.0])
+    prob = dem.make_problem(raw, T_DATA, synthetic, start, None, overrides=OV)
+    res = dem.refine(prob, prob.theta_fixed, max_iter=14)
+    err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err
+    assert res.loss_history[-1] < 1e-6 * res.loss_history[0]
+    assert not res.events
+
+
+def test_pipeline_recovers_known_parameters(raw, synthetic):
+    """bulk fit -> lattice-scaled guess -> calibration -> refinement: within 2%."""
+    fit = dem.fit_dem(
+        raw, T_DATA, synthetic, n_kelvin=1, shear_ratio=None, overrides=OV, max_iter=6
+    )
+    err = np.exp(dem._theta(fit.normal)) / np.exp(dem._theta(TRUE)) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err
+    assert fit.rms_relative < 1e-3
+
+
+def test_calibration_removes_a_common_scale(raw, synthetic):
+    """Contacts 2x too compliant everywhere: one calibration run finds the factor 2 (the bulk
+    compliance of a linear network of identical contacts is proportional to theirs)."""
+    soft = jax.tree_util.tree_map(lambda x: np.asarray(x) / 2.0, TRUE)
+    prob = dem.make_problem(raw, T_DATA, synthetic, soft, None, overrides=OV)
+    theta, rho = dem.calibrate(prob, prob.theta_fixed)
+    assert rho == pytest.approx(2.0, rel=2e-3)
+    np.testing.assert_allclose(np.exp(theta), np.exp(dem._theta(TRUE)), rtol=2e-3)
+
+
+def test_loss_gradient_equals_central_differences(raw, synthetic):
+    start = jax.tree_util.tree_map(lambda x: np.asarray(x) * 1.1, TRUE)
+    ov = ["lattice.counts=[3, 3, 3]", "time.record_every=50", "load.ramp=0.004", "time.dt=2e-5"]
+    prob = dem.make_problem(raw, T_DATA[:10], synthetic[:10], start, None, overrides=ov)
+    theta = jnp.asarray(prob.theta_fixed)
+    g = np.asarray(jax.jit(jax.grad(prob.loss))(theta))
+    lf = jax.jit(prob.loss)
+    for k in range(len(theta)):
+        h = 1e-5
+        e = jnp.zeros_like(theta).at[k].set(h)
+        fd = (float(lf(theta + e)) - float(lf(theta - e))) / (2 * h)
+        assert g[k] == pytest.approx(fd, rel=1e-4, abs=1e-9 * np.abs(g).max()), (k, g[k], fd)
+
+
+def test_cli_dem_fit_end_to_end(tmp_path, raw, synthetic, capsys):
+    curve = CreepCurve(
+        time=T_DATA,
+        compliance=synthetic,
+        kind="compression",
+        metadata={"material": "synthetic lattice"},
+    )
+    save_curve(curve, tmp_path / "curve.csv")
+    scene = tmp_path / "scene.toml"
+    scene.write_text(open("configs/lattice_creep.toml").read())
+    sets = ", ".join(repr(s) for s in OV)
+    (tmp_path / "fit.toml").write_text(
+        f"""
+[fit]
+mode = "dem"
+data = "curve.csv"
+scene = "scene.toml"
+scene_set = [{sets}]
+n_kelvin = 1
+max_iter = 6
+sensitivity = true
+[output]
+path = "{tmp_path / "fit.h5"}"
+plot = false
+"""
+    )
+    assert main(["fit", str(tmp_path / "fit.toml")]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
+        assert key in out["normal"]
+    assert out["rms_relative"] < 0.01
+    fitted = np.array([out["normal"]["k_maxwell"], *out["normal"]["k_kelvin"]])
+    np.testing.assert_allclose(fitted, [1e3, 2e3], rtol=0.02)
+    with h5py.File(tmp_path / "fit.h5") as fh:
+        assert fh.attrs["mode"] == "dem"
+        assert fh["sensitivity"]["k_maxwell"].shape == (36,)
+        assert fh["sensitivity"]["k_kelvin"].shape == (36, 1)
+        assert fh["fit"]["compliance_per_Pa"].shape == T_DATA.shape
+        assert len(fh["fit"]["loss_history"]) >= 1
