@@ -34,7 +34,7 @@ further apart in cell coordinates than the stencil reaches). Particles are sorte
 the last axis in one row of cells; in sorted order it is one contiguous range, so each particle
 reads, for each of the ``3^(dim-1)`` rows around its own, one window of ``cell_capacity``
 entries with a contiguous (slice) gather: ``P * 3^(dim-1) * cell_capacity`` candidate tests,
-about 20% fewer than 27 cells of side ``range`` and with far less padding than a fixed
+about 17% fewer than 27 cells of side ``range`` and with far less padding than a fixed
 per-cell capacity. On a periodic last axis each row is stored twice in a row, so that a strip
 that wraps round the box is still contiguous. Periodic axes with few cells visit each
 neighbouring row or cell once (no candidate is seen twice). The hits are packed into 32-bit
