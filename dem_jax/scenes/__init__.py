@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from dem_jax.config import ConfigError, apply_overrides, load_toml, resolve
-from dem_jax.scenes import lattice
+from dem_jax.scenes import creep_test, lattice
 
 SCENES = {
     "lattice_creep": (lattice.creep_schema, lattice.build_creep),
     "lattice_bench": (lattice.bench_schema, lattice.build_bench),
+    "creep_test": (creep_test.schema, creep_test.build),
 }
 
 

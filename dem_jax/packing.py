@@ -1,0 +1,539 @@
+"""Seeded random dense packings between two plane walls, generated with the engine itself.
+
+:func:`make_packing` builds a packing of spheres (3D) or discs (2D) in a cell that is periodic
+along the first ``dim - 1`` axes and bounded by two plane walls normal to the last axis (z):
+
+1. **Radii.** ``r_i = r (1 + p (u_i - 1/2))``, ``u_i ~ U(0, 1)``: ``p`` (``polydispersity``) is
+   the relative radius spread (r_max - r_min) / r, uniform; 0 gives a monodisperse packing.
+2. **Random sequential addition.** In a tall box whose height gives the solid fraction
+   ``insert_fraction`` (defaults 0.30 in 3D, 0.45 in 2D, well below the RSA jamming limits
+   0.38 and 0.547), particles are placed one by one, largest first, at uniformly random
+   positions that overlap neither an earlier particle (minimum image sideways) nor a wall.
+3. **Compression with the engine.** Linear spring-dashpot contacts (scheme ``"linear"``),
+   frictionless, no shear law, no rotation, no gravity, in reduced units (mean radius 1, k = 1,
+   mass r_i^dim; damping ratio about 0.35 for a pair). The bottom wall is fixed; the top wall
+   (prescribed velocity, set by the host between chunks of ``chunk`` steps) moves down at
+   ``v_approach`` until both walls carry the load P A (A the lateral area), then holds while
+   the packing relaxes (kinetic energy below 1e-2 of the elastic energy and the two wall forces
+   within 10%, or 10 chunks), pushing on slowly if the load drops below P A / 2. P is given as
+   ``pressure`` = P d^(dim-2) / k (d the mean diameter), the typical relative contact overlap
+   delta/d of the compressed packing: a larger P jams faster (rearrangements take ~ d sqrt(m /
+   (P d^(dim-1)))), the overlaps scale with it.
+4. **Unloading** (``overlaps="remove"``). The platen is moved back up, elastically, to the small
+   pressure ``final_pressure``: regula falsi on the platen position, each move followed by two
+   chunks of relaxation started from rest (a quench: the barely damped low-pressure packing
+   would otherwise keep the kinetic energy released by the unloading) and a reading of the mean
+   wall force. It ends within 30% of the target, or when the bracket is narrower than a strain
+   of ``final_pressure`` (near jamming the relaxed force keeps decaying at a fixed platen).
+5. **Overlap removal** (``overlaps="remove"``). Every radius is multiplied by
+   ``s = (1 - rho_max)(1 - 1e-6)``, rho_max the largest relative overlap
+   (r_i + r_j - d_ij) / (r_i + r_j) of any pair, so that no two particles overlap (the pair at
+   rho_max keeps a gap of 1e-6 of its radii sum, safe in float32 too). The walls are placed at
+   the lowest and highest particle surface, 1e-6 r outside. No stored force: every contact of a
+   test started from it forms at rest. The price: a uniform shrink by ~rho_max (~5
+   ``final_pressure``) and gaps (< 2 rho_max r) at the former contacts, and a sample at zero
+   stress, where the contact network is still to be built (a test loading it from rest first
+   closes gaps and forms contacts: its response is not linear at small strain).
+
+   ``overlaps="keep"`` instead returns the relaxed compressed state of step 3 (overlaps of
+   ~``pressure`` d, the walls at the platen positions, overlapping the particles they touch).
+   It is meant for a test that starts every contact *at rest at its present overlap*
+   (:func:`dem_jax.scenes.creep_test.contacts_at_rest`): the overlaps then are the force-free
+   reference state of each contact (a per-contact equivalent of the shrink), so there is no
+   stored force either, but the whole contact network, wall contacts included, exists at t = 0.
+
+Everything is deterministic for a given seed and arguments (NumPy ``default_rng`` for the
+insertion; the engine's step is deterministic on a given machine). Packings are cached in
+memory per process (never on disk) by their arguments; :func:`make_packing` returns copies.
+
+Units: SI (lengths in m) for the results; the compression runs in the reduced units above and
+is scaled by the mean radius at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import creep
+from dem_jax.rollout import make_rollout
+from dem_jax.simulate import (
+    Material,
+    Scene,
+    energies,
+    make_simulation,
+    remap_contacts,
+    stable_dt,
+)
+from dem_jax.walls import PlaneWall
+
+__all__ = ["Packing", "make_packing", "slab_fraction", "pair_overlaps"]
+
+# Relative gap left by the overlap removal (pairs and walls), see module docstring, step 4.
+GAP = 1e-6
+_INSERT = {2: 0.45, 3: 0.30}  # default insertion fractions
+_GUESS = {2: 0.82, 3: 0.62}  # final fractions assumed to size the lateral box for ``aspect``
+
+
+@dataclass(frozen=True)
+class Packing:
+    """A packing at rest between two walls, no overlaps.
+
+    pos: (P, dim) m; the last axis is z, lateral coordinates in [0, box[a]).
+    radius: (P,) m.
+    box: (dim,) m: the lateral periodic sides, then the wall gap H (= top - bottom).
+    bottom, top: z of the two walls, m (bottom = 0).
+    fraction: solid fraction of the whole cell between the walls (sum of particle volumes,
+      discs' areas in 2D, over box volume).
+    bulk_fraction: solid fraction of the central slab one mean diameter away from each wall
+      (wall layering excluded), see :func:`slab_fraction`; equal to ``fraction`` for a cell
+      thinner than four diameters.
+    overlaps: "remove" (no overlaps) or "keep" (the compressed state, see the module docstring).
+    info: diagnostics of the generation (steps, shrink factor, pressure reached, converged...).
+    """
+
+    pos: np.ndarray
+    radius: np.ndarray
+    box: tuple
+    bottom: float
+    top: float
+    fraction: float
+    bulk_fraction: float
+    overlaps: str = "remove"
+    info: dict = field(default_factory=dict)
+
+    @property
+    def dim(self) -> int:
+        return int(self.pos.shape[1])
+
+    @property
+    def n(self) -> int:
+        return int(self.pos.shape[0])
+
+    @property
+    def height(self) -> float:
+        return float(self.top - self.bottom)
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def _volume(r: np.ndarray, dim: int) -> np.ndarray:
+    """Sphere volumes (3D) or disc areas (2D)."""
+    return 4.0 / 3.0 * math.pi * r**3 if dim == 3 else math.pi * r**2
+
+
+def _min_image(d: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """Minimum image on the lateral (periodic) axes of displacements d (..., dim)."""
+    out = d.copy()
+    k = len(lateral)
+    out[..., :k] -= lateral * np.round(d[..., :k] / lateral)
+    return out
+
+
+def pair_overlaps(pos: np.ndarray, radius: np.ndarray, lateral) -> np.ndarray:
+    """Overlap r_i + r_j - d_ij (m) of every pair i < j, minimum image on the lateral axes.
+
+    pos: (P, dim); radius: (P,); lateral: (dim - 1,) periodic sides. Returns (P (P - 1) / 2,).
+    O(P^2) memory (fine up to a few thousand particles).
+    """
+    lateral = np.asarray(lateral, float)
+    i, j = np.triu_indices(len(pos), 1)
+    d = _min_image(pos[j] - pos[i], lateral)
+    return radius[i] + radius[j] - np.sqrt(np.sum(d * d, axis=-1))
+
+
+def slab_fraction(pos, radius, lateral, z0: float, z1: float) -> float:
+    """Solid fraction of the slab z0 <= z <= z1 (exact sphere / disc sections).
+
+    A sphere of radius r centred at c contributes pi [r^2 s - (s - c)^3 / 3] between the clipped
+    limits; a disc 2 int sqrt(r^2 - (s - c)^2) ds (arcsin form).
+    """
+    pos, radius = np.asarray(pos), np.asarray(radius)
+    dim = pos.shape[1]
+    c = pos[:, -1]
+    a = np.clip(z0 - c, -radius, radius)
+    b = np.clip(z1 - c, -radius, radius)
+    if dim == 3:
+        prim = lambda s: math.pi * (radius**2 * s - s**3 / 3.0)  # noqa: E731
+    else:
+
+        def prim(s):
+            x = np.clip(s / radius, -1.0, 1.0)
+            return radius**2 * (x * np.sqrt(1.0 - x * x) + np.arcsin(x))
+
+    vol = float(np.sum(prim(b) - prim(a)))
+    return vol / (float(np.prod(lateral)) * (z1 - z0))
+
+
+# --------------------------------------------------------------------------- step 2: insertion
+
+
+def random_sequential_addition(radius, lateral, height, rng, max_tries: int = 2000):
+    """Place discs/spheres of ``radius`` (in the given order) without overlap in the box
+    ``lateral`` (periodic) x [0, height] (walls). Returns positions (P, dim).
+
+    Each particle gets up to ``max_tries`` uniform random trial positions; raises RuntimeError
+    (naming the fraction) if one finds no room.
+    """
+    radius = np.asarray(radius, float)
+    lateral = np.asarray(lateral, float)
+    dim = len(lateral) + 1
+    pos = np.empty((len(radius), dim))
+    batch = 64  # trial positions drawn at once (vectorised test)
+    for i, r in enumerate(radius):
+        lo = np.append(np.zeros(dim - 1), r)
+        hi = np.append(lateral, height - r)
+        placed = False
+        for _ in range(0, max_tries, batch):
+            trial = lo + (hi - lo) * rng.random((batch, dim))
+            if i == 0:
+                pos[0] = trial[0]
+                placed = True
+                break
+            d = _min_image(trial[:, None, :] - pos[None, :i], lateral)
+            ok = np.all(np.sum(d * d, axis=-1) >= (r + radius[:i]) ** 2, axis=1)
+            if ok.any():
+                pos[i] = trial[int(np.argmax(ok))]
+                placed = True
+                break
+        if not placed:
+            frac = float(np.sum(_volume(radius[:i], dim))) / (float(np.prod(lateral)) * height)
+            raise RuntimeError(
+                f"random sequential addition found no room for particle {i} at solid fraction "
+                f"{frac:.3f}; lower packing.insert_fraction"
+            )
+    return pos
+
+
+# --------------------------------------------------------------------------- step 3: compression
+
+
+def _compress(pos, radius, lateral, height, cfg: dict, dtype):
+    """Compress the insertion (reduced units), then unload unless ``cfg["keep"]``; see the
+    module docstring, steps 3 and 4.
+
+    Returns (positions, top wall z, info).
+    """
+    dim = pos.shape[1]
+    mass = radius**dim
+    k, c = 1.0, 0.5  # damping ratio c / (2 sqrt(k m / 2)) ~ 0.35 for an equal pair
+    law = creep.LinearParams(k=k, c=c)
+    area = float(np.prod(lateral))
+    f_high = cfg["pressure"] * k / 2.0 ** (dim - 2) * area  # P = pressure k / d^(dim-2), d = 2
+    v_a, chunk, max_steps = cfg["v_approach"], cfg["chunk"], cfg["max_steps"]
+    ez = np.eye(dim)[-1]
+    walls = (
+        PlaneWall(normal=tuple(ez), origin=(0.0,) * dim),
+        PlaneWall(normal=tuple(-ez), origin=tuple(height * ez)),  # prescribed, set by the host
+    )
+    r_max = float(np.max(radius))
+    skin = 0.3
+    # a dense strip of 3 cells (side 2 r_max + skin) holds at most ~0.9 of its volume / v_min
+    side = 2.0 * r_max + skin
+    v_min = float(np.min(_volume(radius, dim)))
+    cell_cap = int(math.ceil(0.9 * 3.0 * side**dim / v_min)) + 2
+    scene = Scene(
+        dim=dim,
+        box=tuple(float(x) for x in lateral) + (float(height),),
+        periodic=(True,) * (dim - 1) + (False,),
+        radius=radius,
+        mass=mass,
+        inertia=0.4 * mass * radius**2,
+        dt=1.0,
+        scheme="linear",
+        rotation=False,
+        shear=False,
+        walls=walls,
+        capacity=16 if dim == 3 else 10,
+        skin=skin,
+        cell_capacity=cell_cap,
+    )
+    material = Material(normal=law, wall_normal=law)
+    scene = scene.replace(dt=0.8 * stable_dt(scene, material))
+    rad_pad = jnp.asarray(np.append(radius, 0.0), dtype)
+    lat = jnp.asarray(lateral, dtype)
+
+    def measure(mat, s):
+        e = energies(scene, mat, s)
+        # largest relative pair overlap, from the positions and the neighbour list (P, S)
+        idx = s.nbrs.idx
+        pos_pad = jnp.concatenate([s.pos, jnp.full((1, dim), 1e9, dtype)])
+        d = pos_pad[idx] - s.pos[:, None, :]
+        d = d.at[..., :-1].add(-lat * jnp.round(d[..., :-1] / lat))
+        r_sum = rad_pad[:-1, None] + rad_pad[idx]
+        rho = 1.0 - jnp.sqrt(jnp.sum(d * d, axis=-1)) / r_sum
+        return {
+            "f_bottom": -s.wall_force[0, -1],
+            "f_top": s.wall_force[1, -1],
+            "kinetic": e["kinetic"],
+            "elastic": e["elastic"],
+            "rho_max": jnp.max(rho),
+        }
+
+    sim = make_simulation(scene)
+    system = sim.init(jnp.asarray(pos, dtype), jnp.zeros(pos.shape, dtype), material)
+    n_rec = 4  # records per chunk, averaged for the force readings
+    roll = jax.jit(make_rollout(sim, measure, chunk // n_rec, n_rec))
+    t_chunk = (chunk // n_rec) * n_rec * scene.dt
+    f_low = f_high * cfg["final_pressure"] / cfg["pressure"]
+    steps, regrown, phase, held, relax = 0, 0, "approach", 0, 0
+    history, points = {}, []  # points: (platen z, relaxed mean wall force) of the unloading
+    z_goal, v = None, -v_a
+    while steps < max_steps:
+        wv = system.walls.velocity.at[1, -1].set(v)
+        system = system._replace(walls=system.walls._replace(velocity=wv))
+        new, rec = roll(material, system)
+        if bool(new.nbrs.overflow):  # rare: size the buffers from what the build met
+            if regrown >= 4:
+                raise RuntimeError("packing: neighbour buffers keep overflowing")
+            scene = scene.replace(
+                capacity=max(scene.capacity, int(new.nbrs.max_count) + 4),
+                cell_capacity=max(scene.cell_capacity, int(new.nbrs.max_cell_count) + 4),
+            )
+            sim = make_simulation(scene)  # the system moves over, contact history kept
+            nbrs = sim.neighbor_fns.allocate(system.pos, jnp.asarray(radius, dtype))
+            cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, len(radius))
+            system = system._replace(nbrs=nbrs, contacts=cs)
+            roll = jax.jit(make_rollout(sim, measure, chunk // n_rec, n_rec))
+            regrown += 1
+            continue
+        system, steps = new, steps + chunk
+        m = {key: float(val[-1]) for key, val in rec.items()}
+        f_mean = 0.5 * float(np.mean(rec["f_top"]) + np.mean(rec["f_bottom"]))
+        ft, fb = m["f_top"] / f_high, m["f_bottom"] / f_high
+        calm = m["kinetic"] < 1e-2 * max(m["elastic"], 1e-300)
+        z = float(system.walls.origin[1, -1])
+        history[phase] = steps
+        if phase == "approach":  # at v_a until the packing carries the high load
+            if ft >= 1.0 and fb >= 0.5:
+                phase, v = "hold", 0.0
+            continue
+        if phase == "hold":  # relax at the high load; push on slowly if it gives way
+            held += 1
+            v = -0.2 * v_a if ft < 0.5 else 0.0
+            if v == 0.0 and ((calm and abs(fb / ft - 1.0) < 0.1) or held >= 10):
+                if cfg["keep"]:
+                    phase = "done"
+                    break
+                phase, relax = "unload", 99
+            else:
+                continue
+        # unloading (elastic): move the platen to z_goal in one chunk, relax two, read the force
+        if relax < 2:  # relax chunks start from rest (quench): the low-pressure packing is
+            relax += 1  # barely damped, its kinetic energy would blur the force reading
+            v = 0.0
+            system = system._replace(vel=jnp.zeros_like(system.vel))
+            continue
+        if z_goal is not None or phase == "unload":
+            points.append((z, f_mean))
+        loaded = [p[0] for p in points if p[1] > f_low]
+        free = [p[0] for p in points if p[1] <= f_low]
+        on_target = (
+            abs(f_mean - f_low) < 0.3 * f_low and abs(m["f_top"] - m["f_bottom"]) < 0.3 * f_low
+        )
+        # near jamming the relaxed force keeps decaying slowly at a fixed platen (rearrangement),
+        # so a bracket narrower than a strain of final_pressure also ends the unloading
+        narrow = loaded and free and min(free) - max(loaded) < cfg["final_pressure"] * height
+        if on_target or narrow:
+            phase = "done"
+            break
+        phase = "unload"
+        z_goal = _next_platen_z(points, f_low, f_high / (cfg["pressure"] * height))
+        v, relax = (z_goal - z) / t_chunk, 0
+    converged = phase == "done"
+    info = {
+        "steps": steps,
+        "phase_steps": history,
+        "unload_iterations": len(points),
+        "pressure_mean": f_mean / f_high * cfg["pressure"],
+        "chunk_steps": chunk,
+        "dt_reduced": scene.dt,
+        "converged": converged,
+        "pressure_top": m["f_top"] / f_high * cfg["pressure"],
+        "pressure_bottom": m["f_bottom"] / f_high * cfg["pressure"],
+        "residual_overlap": m["rho_max"],
+    }
+    if not converged:
+        warnings.warn(
+            f"packing: compression did not finish within {max_steps} steps (phase {phase}); "
+            "raise packing.max_steps",
+            stacklevel=3,
+        )
+    return np.asarray(system.pos, float), float(system.walls.origin[1, -1]), info
+
+
+def _next_platen_z(points, f_target, k_guess):
+    """Next platen position of the unloading: the relaxed wall force F(z) decreases with z
+    (elastic unloading). Regula falsi on the bracket once there is one (bisection when the
+    upper end carries no force), else a secant extrapolation from the loaded side (first step:
+    stiffness ``k_guess``)."""
+    loaded = [p for p in points if p[1] > f_target]
+    free = [p for p in points if p[1] <= f_target]
+    z_a, f_a = max(loaded) if loaded else points[-1]
+    if free:
+        z_b, f_b = min(free)
+        if f_b < 0.1 * f_target or f_a == f_b:
+            return 0.5 * (z_a + z_b)
+        return z_a + (f_a - f_target) * (z_b - z_a) / (f_a - f_b)
+    k = k_guess
+    if len(loaded) >= 2:
+        (z1, f1), (z2, f2) = sorted(loaded)[-2:]
+        if f1 > f2:
+            k = (f1 - f2) / (z2 - z1)
+    return z_a + (f_a - f_target) / k
+
+
+# --------------------------------------------------------------------------- entry point
+
+_CACHE: dict = {}
+
+
+def make_packing(
+    dim: int,
+    n_particles: int,
+    radius: float,
+    polydispersity: float = 0.0,
+    seed: int = 0,
+    aspect: float = 1.0,
+    insert_fraction: float | None = None,
+    pressure: float = 3e-3,
+    final_pressure: float = 1e-5,
+    overlaps: str = "remove",
+    max_steps: int = 60_000,
+    v_approach: float = 0.05,
+    chunk: int = 200,
+    cache: bool = True,
+) -> Packing:
+    """A random dense packing at rest between two walls (see the module docstring).
+
+    Args:
+      dim: 2 or 3.
+      n_particles: number of particles P.
+      radius: mean radius r, m.
+      polydispersity: relative radius spread p in [0, 1): radii uniform in r [1 - p/2, 1 + p/2].
+      seed: seed of the insertion (NumPy ``default_rng``).
+      aspect: wall gap / lateral side, approximately (the lateral side is sized assuming a final
+        fraction of 0.62 in 3D, 0.82 in 2D).
+      insert_fraction: solid fraction of the random insertion (None: 0.30 3D, 0.45 2D).
+      pressure: compression load P d^(dim-2)/k, the typical relative overlap delta/d under it.
+      final_pressure: ``overlaps="remove"``: unloaded to this pressure (same units) before the
+        overlap removal.
+      overlaps: ``"remove"`` (unload, shrink: no overlaps) or ``"keep"`` (the compressed state).
+      max_steps: cap on the engine steps.
+      v_approach: platen speed on the approach, mean radii per reduced time unit sqrt(m/k).
+      chunk: steps per host check.
+      cache: reuse a packing made earlier in this process with the same arguments.
+
+    Returns:
+      :class:`Packing` (copies of the cached arrays).
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
+    if int(n_particles) != n_particles or n_particles < 2:
+        raise ValueError(f"n_particles must be an integer >= 2, got {n_particles}")
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0 (m), got {radius}")
+    if not 0.0 <= polydispersity < 1.0:
+        raise ValueError(f"polydispersity must be in [0, 1), got {polydispersity}")
+    if not aspect > 0:
+        raise ValueError(f"aspect must be > 0, got {aspect}")
+    if overlaps not in ("remove", "keep"):
+        raise ValueError(f"overlaps must be 'remove' or 'keep', got {overlaps!r}")
+    limit = 0.38 if dim == 3 else 0.54
+    phi0 = _INSERT[dim] if insert_fraction is None else float(insert_fraction)
+    if not 0.0 < phi0 < limit:
+        raise ValueError(
+            f"insert_fraction must be in (0, {limit}) (below the random sequential addition "
+            f"limit), got {phi0}"
+        )
+    if not 0.0 < pressure <= 0.05:
+        raise ValueError(
+            f"pressure (relative overlap P d^(dim-2)/k) must be in (0, 0.05], got {pressure}"
+        )
+    if overlaps == "remove" and not 0.0 < final_pressure < pressure:
+        raise ValueError(
+            f"final_pressure must be in (0, pressure = {pressure}), got {final_pressure}"
+        )
+    if int(chunk) < 4:
+        raise ValueError(f"chunk must be >= 4 steps, got {chunk}")
+    ccfg = {
+        "pressure": float(pressure),
+        "final_pressure": float(final_pressure),
+        "keep": overlaps == "keep",
+        "max_steps": int(max_steps),
+        "v_approach": float(v_approach),
+        "chunk": int(chunk),
+    }
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    key = (
+        dim,
+        int(n_particles),
+        float(radius),
+        float(polydispersity),
+        int(seed),
+        float(aspect),
+        phi0,
+        tuple(sorted(ccfg.items())),
+        str(dtype),
+    )
+    if cache and key in _CACHE:
+        return _copy(_CACHE[key])
+
+    rng = np.random.default_rng(seed)
+    rad = 1.0 + polydispersity * (rng.random(int(n_particles)) - 0.5)  # reduced units
+    rad = np.sort(rad)[::-1].copy()  # largest first: the insertion succeeds more easily
+    v_p = float(np.sum(_volume(rad, dim)))
+    side = (v_p / (aspect * _GUESS[dim])) ** (1.0 / dim)
+    lateral = np.full(dim - 1, side)
+    if side < 2.0 * (2.0 * rad.max() + 0.3) + 1e-9:
+        raise ValueError(
+            f"packing: the lateral side ({side:.3g} radii) is too short for a periodic cell "
+            f"(needs > {2 * (2 * rad.max() + 0.3):.3g} radii); raise n_particles or lower aspect"
+        )
+    h0 = v_p / (float(np.prod(lateral)) * phi0)
+    pos0 = random_sequential_addition(rad, lateral, h0, rng)
+    pos, top, info = _compress(pos0, rad, lateral, h0, ccfg, dtype)
+    pos = pos.copy()
+    pos[:, :-1] = np.mod(pos[:, :-1], lateral)
+    i, j = np.triu_indices(len(rad), 1)
+    rho_max = max(float(np.max(pair_overlaps(pos, rad, lateral) / (rad[i] + rad[j]))), 0.0)
+    info["max_relative_overlap"] = rho_max
+    if overlaps == "remove":  # step 5: a uniform shrink, then walls at the particles' extremes
+        shrink = (1.0 - rho_max) * (1.0 - GAP)
+        rad = rad * shrink
+        bottom = float(np.min(pos[:, -1] - rad)) - GAP
+        top = float(np.max(pos[:, -1] + rad)) + GAP
+        pos[:, -1] -= bottom
+        top -= bottom
+        info["shrink"] = shrink
+    info["insert_height"] = h0 * radius
+    # back to SI
+    pos_si, rad_si, lateral_si, h_si = pos * radius, rad * radius, lateral * radius, top * radius
+    frac = float(np.sum(_volume(rad_si, dim))) / (float(np.prod(lateral_si)) * h_si)
+    d = 2.0 * radius
+    bulk = frac if h_si < 4 * d else slab_fraction(pos_si, rad_si, lateral_si, d, h_si - d)
+    pk = Packing(
+        pos=pos_si,
+        radius=rad_si,
+        box=tuple(float(x) for x in lateral_si) + (h_si,),
+        bottom=0.0,
+        top=h_si,
+        fraction=frac,
+        bulk_fraction=bulk,
+        overlaps=overlaps,
+        info=info,
+    )
+    if cache:
+        _CACHE[key] = pk
+    return _copy(pk)
+
+
+def _copy(p: Packing) -> Packing:
+    return dataclasses.replace(p, pos=p.pos.copy(), radius=p.radius.copy(), info=dict(p.info))

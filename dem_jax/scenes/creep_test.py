@@ -1,0 +1,318 @@
+"""``creep_test``: the parallel-plate creep test on a random dense packing (2D and 3D).
+
+The sample is a packing made by :func:`dem_jax.packing.make_packing` (seeded, deterministic),
+periodic along the lateral axes, between a fixed bottom plate (z = 0) and a top plate (z = H0).
+A constant stress is applied to the top plate from t = 0, reaching its target over a smoothstep
+ramp of ``load.ramp`` s (:func:`dem_jax.walls.ramp_factor`), and the creep curve is recorded.
+Two modes (``load.mode``):
+
+* ``"shear"`` (simple shear between parallel plates, the Shama–Sherman viscoelastometer): the
+  top plate is load-controlled along x with the shear stress tau = ``load.stress`` while its
+  normal position (and its other lateral component) is held. Shear strain
+  gamma(t) = (x(t) - x(0)) / H0; creep compliance J(t) = gamma(t) / tau. Wall contacts carry
+  the shear through their shear law with no Coulomb cap (``contact.wall.friction`` absent), so
+  the plates grip the particles they touch.
+* ``"compression"`` (uniaxial): the top platen is load-controlled along z with the compressive
+  stress sigma = ``load.stress`` (its lateral velocity held at zero), the lateral axes are
+  periodic. Strain eps(t) = (H0 - H(t)) / H0 (H the plate gap); D(t) = eps(t) / sigma.
+
+**No stored force at t = 0.** ``packing.overlaps`` chooses how the packing's compression
+overlaps are made force-free:
+
+* ``"keep"`` (default): the packing is the relaxed compressed state (overlaps ~
+  ``packing.pressure`` d, walls overlapping the particles they touch) and every contact, wall
+  contacts included, starts *at rest at its present overlap* (:func:`contacts_at_rest`): its
+  overlap at t = 0 is its force-free reference, so the whole contact network exists at t = 0
+  and carries no force; the plates grip from the start. This is the per-contact equivalent of
+  the uniform shrink, and the response is linear at small strain (tested): doubling the stress
+  leaves the compliance within ~1% (compression) and ~3% (shear) in the shipped config. The
+  reference overlaps are geometry, not load (``/creep/reference_overlap``); what the load adds
+  is recorded in ``/creep/max_relative_overlap`` minus it.
+* ``"remove"``: radii shrunk, no overlaps (:func:`dem_jax.packing.make_packing`): no contact
+  exists at t = 0. In compression the load first closes gaps and builds the contact network (a
+  granular packing at zero stress): the response stiffens with the stress (the compliance at
+  50 Pa is ~50% above that at 200 Pa in the shipped config). Shear is refused: a plane wall can
+  only grip particles it overlaps, so the plate would slide off a stress-free sample.
+
+Stress: force on the plate / area, the area being the product of the lateral sides (3D) or the
+lateral side times the disc thickness (2D, ``particles.thickness``, 0 meaning the mean
+diameter; see :func:`dem_jax.scenes.common.bodies`).
+
+Records (``/frames``) and derived outputs (``/creep``): ``time`` s; ``strain``; ``stress`` (the
+applied stress, Pa, ramp included); ``compliance`` (strain / target stress, 1/Pa);
+``measured_stress`` (the particles' force on the top plate along the load / area, Pa; equals
+``stress`` once the inertial transient has passed); ``normal_stress`` (Pa, the particles' normal
+push on the top plate; in shear it measures the dilatancy at a held gap);
+``kinetic_to_elastic`` (kinetic energy of the particles and the plate over the elastic energy
+stored in the contacts: small for a quasi-static run, the check on the mass scaling and the
+ramp); ``max_relative_overlap`` (largest particle overlap / mean radius); ``mode``
+(``b"shear"`` / ``b"compression"``); the scalars ``height`` (H0, m), ``area`` (m^2),
+``packing_fraction`` and ``reference_overlap``.
+
+:func:`make_runner` turns a :class:`Setup` into ``run(material) -> /creep dict``, compiled once
+per setup (the material is an array leaf: new parameters do not recompile).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import packing as pk
+from dem_jax.config import ConfigError, Field
+from dem_jax.rollout import make_rollout
+from dem_jax.scenes.common import base_schema, bodies, check_dim, material_from_cfg, n_steps
+from dem_jax.scenes.setup import Setup
+from dem_jax.simulate import (
+    Scene,
+    System,
+    check_dt,
+    check_material,
+    energies,
+    make_simulation,
+    prepare,
+)
+from dem_jax.walls import PlaneWall, ramp_factor
+
+MODES = ("compression", "shear")
+
+
+def schema() -> dict:
+    s = base_schema()
+    s["particles"]["polydispersity"] = Field(
+        float, 0.2, nonneg=True, doc="relative radius spread (r_max - r_min) / r, uniform"
+    )
+    s["packing"] = {
+        "n_particles": Field(int, 400, positive=True),
+        "seed": Field(int, 0, nonneg=True, doc="seed of the random insertion"),
+        "aspect": Field(float, 1.0, positive=True, doc="plate gap / lateral side, about"),
+        "insert_fraction": Field(
+            float, 0.0, nonneg=True, doc="solid fraction of the insertion (0: 0.30 3D, 0.45 2D)"
+        ),
+        "pressure": Field(
+            float, 3e-3, positive=True, doc="compression load P d^(dim-2)/k (relative overlap)"
+        ),
+        "final_pressure": Field(
+            float, 1e-5, positive=True, doc="overlaps = 'remove': unloaded to this pressure"
+        ),
+        "overlaps": Field(
+            str, "keep", choices=("keep", "remove"), doc="force-free reference: see the module"
+        ),
+        "max_steps": Field(int, 60000, positive=True, doc="cap on the packing's engine steps"),
+    }
+    s["load"] = {
+        "mode": Field(str, "shear", choices=MODES),
+        "stress": Field(float, positive=True, doc="applied stress, Pa (shear or compressive)"),
+        "ramp": Field(float, 0.05, nonneg=True, doc="s, smoothstep ramp of the load"),
+        "platen_mass": Field(float, 0.0, nonneg=True, doc="kg (0: the mass of one layer)"),
+    }
+    return s
+
+
+def packing_from_cfg(cfg: dict) -> pk.Packing:
+    """The packing of a resolved config (cached in memory per process)."""
+    p = cfg["packing"]
+    try:
+        return pk.make_packing(
+            dim=cfg["scene"]["dim"],
+            n_particles=p["n_particles"],
+            radius=cfg["particles"]["radius"],
+            polydispersity=cfg["particles"]["polydispersity"],
+            seed=p["seed"],
+            aspect=p["aspect"],
+            insert_fraction=p["insert_fraction"] or None,
+            pressure=p["pressure"],
+            final_pressure=p["final_pressure"],
+            overlaps=p["overlaps"],
+            max_steps=p["max_steps"],
+        )
+    except ValueError as e:
+        raise ConfigError(f"packing: {e}") from None
+
+
+def _capacity_needed(pack: pk.Packing, skin: float) -> int:
+    """Largest number of neighbours (gap < skin) of any particle of the packing."""
+    ov = pk.pair_overlaps(pack.pos, pack.radius, pack.box[:-1])
+    i, j = np.triu_indices(pack.n, 1)
+    near = ov > -skin
+    count = np.bincount(i[near], minlength=pack.n) + np.bincount(j[near], minlength=pack.n)
+    return int(count.max())
+
+
+def contacts_at_rest(sim, material, system: System) -> System:
+    """Every contact of ``system`` (particle and wall) at rest at its present overlap.
+
+    The engine starts a contact that exists at t = 0 from a zero previous overlap, so its first
+    step would load it by the whole overlap. Here the previous overlap of every contact is set
+    to its present one (zero force, zero Kelvin displacements, zero shear history): the first
+    step sees du = 0, the overlap at t = 0 is the contact's force-free reference. The overlaps
+    are taken, in the engine's own layout, from one step of the engine from rest (positions do
+    not move in it: velocities and forces are zero); only its ``delta`` fields are kept.
+    """
+    stepped = jax.jit(sim.step)(prepare(sim.scene, material), system)
+    out = system._replace(contacts=system.contacts._replace(delta=stepped.contacts.delta))
+    if system.wall_contacts is not None:
+        wc = system.wall_contacts._replace(delta=stepped.wall_contacts.delta)
+        out = out._replace(wall_contacts=wc)
+    return out
+
+
+def build(cfg: dict, dtype=np.float64) -> Setup:
+    dim = check_dim(cfg)
+    load = cfg["load"]
+    mode, sigma, ramp = load["mode"], load["stress"], load["ramp"]
+    if cfg["contact"]["shear"] is None and mode == "shear":
+        raise ConfigError("load.mode = 'shear' needs a [contact.shear] law (the plates grip)")
+    if mode == "shear" and cfg["packing"]["overlaps"] == "remove":
+        raise ConfigError(
+            "load.mode = 'shear' needs packing.overlaps = 'keep': a stress-free packing without "
+            "overlaps has no contact with the plates, which could not grip it"
+        )
+    pack = packing_from_cfg(cfg)
+    b = bodies(pack.radius, cfg)
+    h0 = pack.height
+    lateral = pack.box[:-1]
+    area = float(np.prod(lateral)) if dim == 3 else float(lateral[0]) * b.thickness
+    r_mean = float(np.mean(pack.radius))
+    platen_mass = load["platen_mass"] or float(np.sum(b.mass)) * 2.0 * r_mean / h0
+    ez, ex = np.eye(dim)[-1], np.eye(dim)[0]
+    axis = ez if mode == "compression" else ex
+    top = PlaneWall(
+        normal=tuple(-ez),
+        origin=tuple(h0 * ez),
+        controlled=tuple(bool(v) for v in axis),
+        load=tuple((-sigma if mode == "compression" else sigma) * area * axis),
+        mass=platen_mass,
+    )
+    walls = (PlaneWall(normal=tuple(ez), origin=(0.0,) * dim), top)
+    material = material_from_cfg(cfg, walls=True)
+    nb = cfg["neighbors"]
+    skin = nb["skin"] * r_mean
+    shear = material.shear is not None
+    scene = Scene(
+        dim=dim,
+        box=tuple(float(x) for x in lateral) + (float(h0),),
+        periodic=(True,) * (dim - 1) + (False,),
+        radius=b.radius,
+        mass=b.mass,
+        inertia=b.inertia,
+        dt=cfg["time"]["dt"],
+        scheme=cfg["contact"]["scheme"],
+        rotation=bool(cfg["contact"]["rotation"] and shear),
+        shear=shear,
+        friction=shear and material.mu is not None,
+        wall_friction=shear and material.wall_mu is not None,
+        walls=walls,
+        load_ramp=ramp,
+        capacity=max(nb["capacity"], _capacity_needed(pack, skin) + 2),
+        skin=skin,
+        neighbor_method=nb["method"],
+        cell_capacity=nb["cell_capacity"] or None,
+    )
+    check_material(scene, material)
+    check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
+    sim = make_simulation(scene)
+    system = sim.init(jnp.asarray(pack.pos, dtype), jnp.zeros(pack.pos.shape, dtype), material)
+    if pack.overlaps == "keep":
+        system = contacts_at_rest(sim, material, system)
+    ref_overlap = float(jnp.max(system.contacts.delta)) / r_mean
+
+    def post(rec):
+        return {"creep": creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)}
+
+    measure = make_measure(scene, mode, h0)
+    every = cfg["time"]["record_every"]
+    return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg)
+
+
+def make_measure(scene: Scene, mode: str, h0: float):
+    """``measure(material, system)``: time, plate displacement and forces, energies, overlap."""
+    axis = 0 if mode == "shear" else scene.dim - 1
+    m_w = scene.walls[1].mass
+    r_mean = float(np.mean(scene.radius))
+
+    def measure(mat, s):
+        e = energies(scene, mat, s)
+        ke_plate = 0.5 * m_w * jnp.sum(s.walls.velocity[1] ** 2)
+        if mode == "shear":  # the plate starts at x = 0; the particles resist its motion
+            disp, force = s.walls.origin[1, 0], -s.wall_force[1, axis]
+        else:  # the particles push the platen up
+            disp = h0 - (s.walls.origin[1, -1] - s.walls.origin[0, -1])
+            force = s.wall_force[1, axis]
+        return {
+            "time": s.time,
+            "plate_displacement": disp,
+            "plate_force": force,
+            "plate_normal_force": s.wall_force[1, -1],
+            "kinetic_energy": e["kinetic"] + ke_plate,
+            "elastic_energy": e["elastic"],
+            "max_overlap": jnp.max(s.contacts.delta) / r_mean,
+        }
+
+    return measure
+
+
+def creep_group(rec, mode, sigma, ramp, area, height, pack, ref_overlap) -> dict:
+    """The ``/creep`` group from the records (NumPy)."""
+    t = np.asarray(rec["time"])
+    strain = np.asarray(rec["plate_displacement"]) / height
+    stress = sigma * np.asarray(ramp_factor(t / ramp)) if ramp > 0 else np.full_like(t, sigma)
+    ke, pe = np.asarray(rec["kinetic_energy"]), np.asarray(rec["elastic_energy"])
+    ratio = np.divide(ke, pe, out=np.full_like(ke, np.inf), where=pe > 0)
+    return {
+        "time": t,
+        "strain": strain,
+        "stress": stress,
+        "compliance": strain / sigma,
+        "measured_stress": np.asarray(rec["plate_force"]) / area,
+        "normal_stress": np.asarray(rec["plate_normal_force"]) / area,
+        "kinetic_to_elastic": ratio,
+        "max_relative_overlap": np.asarray(rec["max_overlap"]),
+        "mode": np.bytes_(mode),
+        "height": np.float64(height),
+        "area": np.float64(area),
+        "packing_fraction": np.float64(pack.fraction),
+        "reference_overlap": np.float64(ref_overlap),
+    }
+
+
+_BLOCKS: dict = {}
+
+
+def _block(sim, measure, record_every: int):
+    """``block(material, system) -> (system, one record)``, jitted once per simulation (kept
+    for the last few simulations of the process)."""
+    key = id(sim)
+    hit = _BLOCKS.get(key)
+    if hit is None or hit[0] is not sim or hit[1] is not measure or hit[2] != record_every:
+        if len(_BLOCKS) >= 8:
+            _BLOCKS.pop(next(iter(_BLOCKS)))
+        hit = (sim, measure, record_every, jax.jit(make_rollout(sim, measure, record_every, 1)))
+        _BLOCKS[key] = hit
+    return hit[3]
+
+
+def make_runner(setup: Setup):
+    """``run(material=None) -> /creep dict`` for ``setup`` (a ``creep_test`` build).
+
+    Runs ``setup.steps`` steps from ``setup.system`` one record at a time through a block
+    compiled once per setup, so a new material does not recompile, and applies
+    ``setup.post``. Raises RuntimeError if the neighbour buffer overflowed (raise
+    ``neighbors.capacity``). Not differentiable (a host loop); for gradients use
+    :func:`dem_jax.rollout.make_rollout` with ``setup.measure``.
+    """
+    block = _block(setup.sim, setup.measure, setup.record_every)
+    n_rec = setup.steps // setup.record_every
+
+    def run(material=None):
+        mat = setup.material if material is None else material
+        system, out = setup.system, []
+        for _ in range(n_rec):
+            system, rec = block(mat, system)
+            out.append(rec)
+        if bool(system.nbrs.overflow):
+            raise RuntimeError("neighbour buffer overflow: raise neighbors.capacity")
+        return setup.post(jax.tree_util.tree_map(lambda *x: np.concatenate(x), *out))["creep"]
+
+    return run
