@@ -203,6 +203,8 @@ def _stencil(grid: tuple[int, ...], periodic: tuple[bool, ...]) -> np.ndarray:
     A periodic axis with 2 cells needs offsets {0, 1} only (-1 is the same cell as +1), one cell
     needs {0}; a free axis with one cell needs {0}.
     """
+    if not grid:  # 1D: a single strip, the particle's own row
+        return np.zeros((1, 0), np.int32)
     per_axis = []
     for n, p in zip(grid, periodic, strict=True):
         if n == 1:

@@ -70,6 +70,7 @@ CASES = [
     pytest.param((1.4, 4.0, 2.0), (True, False, True), 120, (4,), id="3d-mixed-few-cells"),
     pytest.param((9.0, 8.0), (True, True), 400, (5, 6), id="2d-periodic"),
     pytest.param((1.5, 8.0), (True, False), 150, (7,), id="2d-2cells-free-last"),
+    pytest.param((20.0,), (True,), 60, (8,), id="1d-periodic"),
 ]
 
 
