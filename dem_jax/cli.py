@@ -20,9 +20,12 @@ def _run(args) -> int:
     from dem_jax import scenes
     from dem_jax.driver import run_config
 
+    from pathlib import Path
+
     cfg = scenes.load_config(args.config, args.set)
-    res = run_config(cfg, out=args.out)
-    summary = {"config": args.config, "out": args.out, "seconds": res["seconds"]}
+    out = args.out or Path(args.config).with_suffix(".h5").name
+    res = run_config(cfg, out=out)
+    summary = {"config": args.config, "out": str(out), "seconds": res["seconds"]}
     creep = res["groups"].get("creep")
     if creep is not None:
         summary["compliance_final_per_Pa"] = float(creep["compliance"][-1])
@@ -71,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scene config and write HDF5")
     r.add_argument("config", help="scene TOML (see configs/)")
-    r.add_argument("--out", default=None, help="output HDF5 file")
+    r.add_argument("--out", default=None, help="output HDF5 file (default: CONFIG name .h5)")
     r.add_argument(
         "--set",
         action="append",

@@ -18,8 +18,11 @@ Rules the source paper leaves open, decided here:
   stored shear force and Kelvin displacement vectors are projected onto the current contact
   plane and rescaled to their previous length, so the history turns with the contact.
 * Coulomb cap (optional, coefficient mu): when |f_t| > mu * f_n(applied), the contact slips: the
-  element's shear force is set to the cap along its own direction; the Kelvin displacements are
-  kept (the excess displacement is taken by slip). Without friction the shear force is uncapped.
+  element's shear force is set to the cap along its own direction, and the Kelvin displacements
+  keep the values of the step as computed (advanced under the uncapped trial force: they are
+  not re-driven by the capped force). Without friction the shear force is uncapped. Known
+  limitation: driving the Kelvin units by the capped force (a force-driven update on slip) is
+  the more physical rule and is not implemented yet.
 
 Sign convention: ``n`` points from body i to body j; the force on i is
 ``-f_n n + f_t`` where ``f_t`` is the shear element force for the displacement of j relative
