@@ -76,6 +76,9 @@ from dem_jax.simulate import (
 from dem_jax.walls import PlaneWall, ramp_factor
 
 MODES = ("compression", "shear")
+# default packing pressures (relative overlaps): the 2D packing, nearer isostatic, needs a
+# larger reference overlap for a linear shear response (25 -> 50 Pa: 2% at 5e-3, 8% at 3e-3)
+PRESSURE = {2: 5e-3, 3: 3e-3}
 
 
 def schema() -> dict:
@@ -91,7 +94,10 @@ def schema() -> dict:
             float, 0.0, nonneg=True, doc="solid fraction of the insertion (0: 0.30 3D, 0.45 2D)"
         ),
         "pressure": Field(
-            float, 3e-3, positive=True, doc="compression load P d^(dim-2)/k (relative overlap)"
+            float,
+            0.0,
+            nonneg=True,
+            doc="compression load P d^(dim-2)/k, a relative overlap (0: 3e-3 in 3D, 5e-3 in 2D)",
         ),
         "final_pressure": Field(
             float, 1e-5, positive=True, doc="overlaps = 'remove': unloaded to this pressure"
@@ -122,7 +128,7 @@ def packing_from_cfg(cfg: dict) -> pk.Packing:
             seed=p["seed"],
             aspect=p["aspect"],
             insert_fraction=p["insert_fraction"] or None,
-            pressure=p["pressure"],
+            pressure=p["pressure"] or PRESSURE[cfg["scene"]["dim"]],
             final_pressure=p["final_pressure"],
             overlaps=p["overlaps"],
             max_steps=p["max_steps"],
@@ -144,17 +150,46 @@ def contacts_at_rest(sim, material, system: System) -> System:
     """Every contact of ``system`` (particle and wall) at rest at its present overlap.
 
     The engine starts a contact that exists at t = 0 from a zero previous overlap, so its first
-    step would load it by the whole overlap. Here the previous overlap of every contact is set
-    to its present one (zero force, zero Kelvin displacements, zero shear history): the first
-    step sees du = 0, the overlap at t = 0 is the contact's force-free reference. The overlaps
-    are taken, in the engine's own layout, from one step of the engine from rest (positions do
-    not move in it: velocities and forces are zero); only its ``delta`` fields are kept.
+    step would load it by the whole overlap. Here the previous overlap (``ContactState.delta``)
+    of every contact is set to its present one, all other history staying zero (no force, no
+    Kelvin displacement, no shear history): the first step sees du = 0, the overlap at t = 0 is
+    the contact's force-free reference. The overlaps are computed on the host as the engine does
+    (r_i + r_j - |x_j - x_i|, minimum image; r - (x - origin) . normal for walls) in its
+    contact layout (slot-major ``(S, P)`` and ``(W, P)``, see :mod:`dem_jax.contacts`); a
+    layout that cannot be told from the shapes falls back to one jitted engine step from rest
+    (it does not move the particles), of which only the ``delta`` fields are kept.
     """
-    stepped = jax.jit(sim.step)(prepare(sim.scene, material), system)
-    out = system._replace(contacts=system.contacts._replace(delta=stepped.contacts.delta))
-    if system.wall_contacts is not None:
-        wc = system.wall_contacts._replace(delta=stepped.wall_contacts.delta)
-        out = out._replace(wall_contacts=wc)
+    scene = sim.scene
+    pos = np.asarray(system.pos, float)
+    rad = np.asarray(scene.radius, float)
+    idx = np.asarray(system.nbrs.idx)
+    n, slots = idx.shape
+    delta = system.contacts.delta
+    wall_delta = None if system.wall_contacts is None else system.wall_contacts.delta
+    w = len(scene.walls)
+    if n == slots or delta.shape != (slots, n) or (w and wall_delta.shape != (w, n)):
+        stepped = jax.jit(sim.step)(prepare(scene, material), system)
+        new_delta = stepped.contacts.delta
+        new_wall = None if w == 0 else stepped.wall_contacts.delta
+    else:
+        box = np.asarray(scene.box, float)
+        per = np.asarray(scene.periodic)
+        j = np.where(idx < n, idx, 0)
+        d = pos[j] - pos[:, None, :]  # (P, S, dim)
+        d = np.where(per, d - box * np.round(d / box), d)
+        ov = rad[:, None] + rad[j] - np.sqrt(np.sum(d * d, axis=-1))
+        ov = np.where((idx < n) & (ov > 0), ov, 0.0)
+        new_delta = jnp.asarray(ov.T, delta.dtype)
+        new_wall = None
+        if w:
+            origin = np.asarray(system.walls.origin, float)  # (W, dim)
+            normals = np.asarray([wall.normal for wall in scene.walls], float)
+            dist = np.einsum("wpd,wd->wp", pos[None] - origin[:, None], normals)
+            ov_w = rad[None, :] - dist
+            new_wall = jnp.asarray(np.where(ov_w > 0, ov_w, 0.0), wall_delta.dtype)
+    out = system._replace(contacts=system.contacts._replace(delta=new_delta))
+    if w:
+        out = out._replace(wall_contacts=system.wall_contacts._replace(delta=new_wall))
     return out
 
 

@@ -1,0 +1,167 @@
+"""The parallel-plate creep test (configs/creep_test.toml) on small samples, 2D and 3D.
+
+Small samples (120 spheres, 60 discs), a 0.02 s ramp and 0.05 s of creep keep the whole file
+near a minute on two busy cores; each setup compiles once and is reused for the creep and the
+elastic material (the material is a leaf). "After the transient" is t >= 1.5 ramp.
+"""
+
+from functools import cache
+
+import h5py
+import numpy as np
+import pytest
+
+from dem_jax import creep, scenes
+from dem_jax.config import ConfigError
+from dem_jax.driver import run_config
+from dem_jax.scenes import creep_test as ctm
+
+CONFIG = "configs/creep_test.toml"
+RAMP = 0.02
+SMALL = {
+    3: ["packing.n_particles=120", "load.stress=50"],
+    2: ["packing.n_particles=60", "load.stress=25"],
+}
+COMMON = ["time.duration=0.05", f"load.ramp={RAMP}"]
+CASES = [(3, "shear"), (3, "compression"), (2, "shear"), (2, "compression")]
+
+
+def config(dim, mode, *extra):
+    return scenes.load_config(
+        CONFIG, [f"scene.dim={dim}", f"load.mode={mode}", *SMALL[dim], *COMMON, *extra]
+    )
+
+
+@cache
+def setup(dim, mode, *extra):
+    return scenes.build(config(dim, mode, *extra))
+
+
+def _elastic(p):
+    """The same springs, dashpots 1e8 times stiffer: J = 1/k_M, no creep, no damping."""
+    return creep.CreepParams(
+        p.k_maxwell, p.c_maxwell * 1e8, p.k_kelvin, np.asarray(p.c_kelvin) * 1e8
+    )
+
+
+@cache
+def curves(dim, mode, *extra):
+    """(creep law, elastic contacts) /creep outputs of one setup."""
+    s = setup(dim, mode, *extra)
+    run = ctm.make_runner(s)
+    m = s.material
+    elastic = m._replace(
+        normal=_elastic(m.normal),
+        shear=_elastic(m.shear),
+        wall_normal=_elastic(m.wall_normal),
+        wall_shear=_elastic(m.wall_shear),
+    )
+    return run(), run(elastic)
+
+
+def _load_integral(params, t, ramp):
+    """U(t) = int_0^t J(t - s) r'(s) ds for the smoothstep ramp r (single contact, m/N)."""
+    x, w = np.polynomial.legendre.leggauss(64)
+    upper = np.minimum(t, ramp)
+    s = 0.5 * upper[:, None] * (x[None] + 1.0)
+    xi = s / ramp
+    jv = np.asarray(creep.compliance(params, np.maximum(t[:, None] - s, 0.0)))
+    return np.sum(0.5 * upper[:, None] * w[None] * 6.0 * xi * (1.0 - xi) / ramp * jv, axis=1)
+
+
+@pytest.mark.parametrize("dim, mode", CASES)
+def test_creep_curve(dim, mode):
+    c, _ = curves(dim, mode)
+    t, j = c["time"], c["compliance"]
+    assert c["mode"] == mode.encode()
+    late = t >= 1.5 * RAMP
+    assert late.sum() > 15 and np.all(np.isfinite(j))
+    # creep: the compliance increases after the ramp (sampled every 5 ms)
+    grid = j[late][::5]
+    assert np.all(np.diff(grid) > 0), grid
+    # force balance: the particles' force on the plate equals the applied load (few %)
+    np.testing.assert_allclose(c["measured_stress"][late], c["stress"][late], rtol=0.03)
+    # quasi-static: the kinetic energy (particles + plate) is a small fraction of the elastic
+    assert np.max(c["kinetic_to_elastic"][late]) < 1e-2
+    # no stored force at t = 0, and the load adds < 1% of the radius to the overlaps
+    assert abs(c["measured_stress"][0]) < 0.02 * c["stress"][-1]
+    assert np.max(c["max_relative_overlap"]) - c["reference_overlap"] < 0.01
+
+
+@pytest.mark.parametrize("dim, mode", CASES)
+def test_elastic_constant_and_creep_follows_the_contact_law(dim, mode):
+    """Elastic contacts: the compliance is constant after the transient (the means of the last
+    two 10 ms windows within 1%). Creep law: it grows, and since every contact (particle or
+    wall, normal or shear) has the same creep function shape (shear = half the normal law),
+    linear viscoelastic correspondence predicts J_creep(t) / J_elastic = k_M U(t), U the
+    single-contact response to the load ramp: within 1% in compression, 5% in shear (contacts
+    turn and open under shear)."""
+    c, e = curves(dim, mode)
+    t = c["time"]
+    w1, w2 = (t > 0.03) & (t <= 0.04), t > 0.04
+    je = e["compliance"]
+    assert je[w2].mean() == pytest.approx(je[w1].mean(), rel=0.01)
+    assert e["compliance"][-1] > 0
+    jc = c["compliance"]
+    assert jc[w2].mean() > 1.02 * jc[w1].mean()
+    law = setup(dim, mode).material.normal
+    predicted = float(law.k_maxwell) * _load_integral(law, t[w2], RAMP)
+    ratio = jc[w2] / je[w2].mean()
+    tol = 0.01 if mode == "compression" else 0.05
+    np.testing.assert_allclose(ratio, predicted, rtol=tol)
+
+
+@pytest.mark.parametrize("mode", ["shear", "compression"])
+def test_linear_in_the_stress(mode):
+    """Doubling the stress leaves the compliance unchanged (2D: 25 -> 50 Pa): within 3% in
+    shear, 0.5% in compression, after the transient."""
+    c1, _ = curves(2, mode)
+    s2 = setup(2, mode, "load.stress=50")
+    c2 = ctm.make_runner(s2)()
+    late = c1["time"] >= 1.5 * RAMP
+    tol = 0.03 if mode == "shear" else 0.005
+    np.testing.assert_allclose(c2["compliance"][late], c1["compliance"][late], rtol=tol)
+
+
+def test_mass_scaling_shows_in_the_inertia_indicator():
+    """100 x the mass (and 10 x the step) makes the slowest mode 10 x slower: the 0.02 s ramp
+    is no longer quasi-static and the kinetic/elastic ratio after it is orders of magnitude
+    above that of the unscaled run."""
+    c1, _ = curves(2, "compression")
+    s = setup(2, "compression", "time.mass_scaling=100", "time.dt=8e-5", "time.record_every=13")
+    c = ctm.make_runner(s)()
+    late1, late = c1["time"] >= 1.5 * RAMP, c["time"] >= 1.5 * RAMP
+    assert np.max(c["kinetic_to_elastic"][late]) > 100 * np.max(c1["kinetic_to_elastic"][late1])
+
+
+def test_driver_writes_the_creep_group(tmp_path):
+    """``dem-jax run`` path: a short compression run on a packing without overlaps
+    (packing.overlaps = 'remove', the same packing as tests/test_packing.py)."""
+    cfg = scenes.load_config(
+        CONFIG,
+        [
+            "scene.dim=2",
+            "packing.n_particles=60",
+            "packing.overlaps=remove",
+            "load.mode=compression",
+            "load.stress=25",
+            "time.duration=0.005",
+            "load.ramp=0.002",
+        ],
+    )
+    out = tmp_path / "creep.h5"
+    res = run_config(cfg, out=str(out))
+    with h5py.File(out) as fh:
+        g = fh["creep"]
+        assert g["mode"][()] == b"compression"
+        assert g["reference_overlap"][()] == 0.0  # no overlaps: no contact at t = 0
+        for k in ("time", "strain", "stress", "compliance", "measured_stress"):
+            assert g[k].shape == res["groups"]["creep"]["time"].shape
+        assert np.all(g["compliance"][-5:] > 0)
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match="packing.overlaps"):
+        scenes.build(config(2, "shear", "packing.overlaps=remove"))
+    with pytest.raises(ConfigError, match="load.mode"):
+        config(2, "torsion")
