@@ -24,8 +24,10 @@ overlaps are made force-free:
   contacts included, starts *at rest at its present overlap* (:func:`contacts_at_rest`): its
   overlap at t = 0 is its force-free reference, so the whole contact network exists at t = 0
   and carries no force; the plates grip from the start. This is the per-contact equivalent of
-  the uniform shrink, and the response is linear at small strain (tested): doubling the stress
-  leaves the compliance within ~1% (compression) and ~3% (shear) in the shipped config. The
+  the uniform shrink, and the response is linear at small strain (tested): in the shipped
+  config (400 spheres) 50 -> 100 Pa changes the compression compliance by 0.4%, 25 -> 50 Pa
+  the shear compliance by 0.3% (50 -> 100 Pa: 18%, contacts in extension open once the shear
+  strain nears the reference overlap / diameter, ~3e-3). The
   reference overlaps are geometry, not load (``/creep/reference_overlap``); what the load adds
   is recorded in ``/creep/max_relative_overlap`` minus it.
 * ``"remove"``: radii shrunk, no overlaps (:func:`dem_jax.packing.make_packing`): no contact
