@@ -3,6 +3,7 @@ them in chunks (bounded memory, progress, neighbour-capacity overflow recovery).
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from collections.abc import Callable
@@ -49,13 +50,26 @@ def make_rollout(
     return rollout
 
 
-def grow(sim: Simulation, system: System, capacity: int) -> tuple[Simulation, System]:
-    """A simulation with ``capacity`` slots and the system moved onto it, history kept."""
-    new_sim = make_simulation(sim.scene.replace(capacity=capacity))
+def grow(
+    sim: Simulation, system: System, capacity: int, cell_capacity: int | None = None
+) -> tuple[Simulation, System]:
+    """A simulation with ``capacity`` slots (and ``cell_capacity`` strip slots, if given) and
+    the system moved onto it, history kept."""
+    scene = sim.scene.replace(capacity=capacity)
+    if cell_capacity is not None:
+        scene = scene.replace(cell_capacity=cell_capacity)
+    new_sim = make_simulation(scene)
     rad = jnp.asarray(sim.scene.radius, system.pos.dtype)
     nbrs = new_sim.neighbor_fns.allocate(system.pos, rad)
     cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, sim.scene.n)
     return new_sim, system._replace(nbrs=nbrs, contacts=cs)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(sim: Simulation, measure: Callable, record_every: int, length: int):
+    """One compiled rollout per (simulation, measure, record interval, chunk length), kept
+    across calls of :func:`run` (a fit that reruns a scene compiles once)."""
+    return jax.jit(make_rollout(sim, measure, record_every, length))
 
 
 class Progress:
@@ -106,24 +120,27 @@ def run(
     n_records = n_steps // record_every
     chunk = min(n_records, chunk_records or max(1, min(n_records, 200)))
     bar = Progress(n_steps, progress)
-    compiled: dict = {}
     out: list = []
     done, grown = 0, 0
     while done < n_records:
         length = min(chunk, n_records - done)
-        key = (id(sim), length)
-        if key not in compiled:
-            compiled[key] = jax.jit(make_rollout(sim, measure, record_every, length))
-        new_system, rec = compiled[key](material, system)
+        new_system, rec = _jitted(sim, measure, record_every, length)(material, system)
         if bool(new_system.nbrs.overflow):
-            cap = sim.scene.capacity
+            nb = new_system.nbrs
+            cap, ccap = sim.scene.capacity, int(nb.cell_capacity)
+            cells = int(nb.max_cell_count) > ccap  # a cell strip overflowed, not (only) a row
             if on_overflow != "grow" or grown >= max_grow:
-                raise CapacityError(
-                    f"neighbour buffer overflow: a particle has more candidate neighbours than "
-                    f"neighbors.capacity = {cap}; raise neighbors.capacity (or enable growth)"
+                what = (
+                    f"a cell strip holds more particles than its {ccap} slots; raise "
+                    "neighbors.cell_capacity (0: sized from the data)"
+                    if cells
+                    else f"a particle has more candidate neighbours than neighbors.capacity = "
+                    f"{cap}; raise neighbors.capacity"
                 )
-            seen = int(getattr(new_system.nbrs, "max_count", 0))
-            sim, system = grow(sim, system, max(2 * cap, seen + 2))
+                raise CapacityError(f"neighbour buffer overflow: {what} (or on_overflow = 'grow')")
+            new_ccap = max(2 * ccap, int(nb.max_cell_count) + 2) if cells else None
+            # max_count is a lower bound after a strip overflow: grow the slots too
+            sim, system = grow(sim, system, max(2 * cap, int(nb.max_count) + 2), new_ccap)
             grown += 1
             continue
         system, done = new_system, done + length

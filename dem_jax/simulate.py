@@ -62,6 +62,11 @@ class Scene:
     gravity: (dim,) m/s^2 or None. walls: plane walls. load_ramp: s, the loads ramp over it.
     capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
     parameters. neighbor_method: "cell" | "all_pairs".
+    damping: background viscous damping rate gamma, 1/s (0: none, compiled away): a drag
+    -gamma m v on every particle (and -gamma I omega, and on load-controlled walls), integrated
+    implicitly (trapezoidal) in the two kicks, so it never limits the step. For quasi-static
+    creep runs with mass scaling: it removes the elastic ringing of the packing; it resists
+    the creep itself by a force gamma m v, negligible when the creep velocities are small.
     """
 
     dim: int
@@ -84,6 +89,7 @@ class Scene:
     heterogeneous: bool = False
     neighbor_method: str = "cell"
     cell_capacity: int | None = None
+    damping: float = 0.0
 
     @property
     def n(self) -> int:
@@ -242,9 +248,9 @@ def check_dt(scene: Scene, material: Material, allow_unstable: bool = False) -> 
 
 
 class Simulation(NamedTuple):
-    """Pure functions of one scene: ``init(pos, vel, omega=None) -> System``;
-    ``step(prepared, system) -> system``; ``forces(prepared, system) -> dict`` of per-contact
-    diagnostics at the current state (no state change)."""
+    """Pure functions of one scene: ``init(pos, vel, material, omega=None) -> System`` (host
+    side: allocates the neighbour list); ``step(prepared, system) -> system``; the neighbour
+    functions (:func:`dem_jax.neighbors.neighbor_list`)."""
 
     scene: Scene
     init: object
@@ -344,13 +350,15 @@ def make_simulation(scene: Scene) -> Simulation:
         mass = jnp.asarray(scene.mass, dtype)
         inv_m = 1.0 / mass[:, None]
         g = 0.0 if gravity is None else gravity.astype(dtype)
-        v_half = sys.vel + 0.5 * dt * (sys.force * inv_m + g)
+        keep = 1.0 - 0.5 * dt * scene.damping  # trapezoidal drag: first half of the kick
+        v_half = (keep * sys.vel if scene.damping else sys.vel) + 0.5 * dt * (sys.force * inv_m + g)
         pos = wrap(sys.pos + dt * v_half)
         w_half = None
         if scene.rotation:
             inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
             inv_i = inv_i[:, None] if dim == 3 else inv_i
-            w_half = sys.omega + 0.5 * dt * sys.torque * inv_i
+            w_old = keep * sys.omega if scene.damping else sys.omega
+            w_half = w_old + 0.5 * dt * sys.torque * inv_i
         t_new = sys.time + dt
 
         nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
@@ -392,7 +400,9 @@ def make_simulation(scene: Scene) -> Simulation:
 
         wcs, wst, wf = None, None, None
         if walls:
-            wst = wl.advance(walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp)
+            wst = wl.advance(
+                walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp, scene.damping
+            )
             ov, nw, vw = wl.geometry(walls, wst, pos_t, rad)
             v_rel_w = vw - vel_t[:, None, :]
             if scene.rotation:
@@ -420,6 +430,9 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.rotation:
             torque = torque.T if dim == 3 else torque
             omega = w_half + 0.5 * dt * torque * inv_i
+        if scene.damping:  # second half of the trapezoidal drag, implicit
+            vel = vel / (1.0 + 0.5 * dt * scene.damping)
+            omega = None if omega is None else omega / (1.0 + 0.5 * dt * scene.damping)
         return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new)
 
     return Simulation(scene, init, step, nfns)

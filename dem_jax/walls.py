@@ -93,11 +93,14 @@ def ramp_factor(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def advance(walls: tuple[PlaneWall, ...], state: WallState, force_on_walls, t, dt, ramp):
+def advance(
+    walls: tuple[PlaneWall, ...], state: WallState, force_on_walls, t, dt, ramp, damping=0.0
+):
     """One step of the walls: positions by their velocity, controlled components by the load.
 
     force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
-    velocity is updated first, then the position), consistent with the particles' leapfrog.
+    velocity is updated first, then the position), consistent with the particles' leapfrog;
+    ``damping`` (1/s) is the scene's background drag on the controlled components.
     """
     ctrl = jnp.asarray([w.controlled for w in walls])
     if bool(np.any([w.controlled for w in walls])):
@@ -105,7 +108,10 @@ def advance(walls: tuple[PlaneWall, ...], state: WallState, force_on_walls, t, d
         mass = jnp.asarray([w.mass for w in walls], state.velocity.dtype)[:, None]
         factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
         acc = (load * factor + force_on_walls) / mass
-        vel = jnp.where(ctrl, state.velocity + dt * acc, state.velocity)
+        v = state.velocity + dt * acc
+        if damping:  # the scene's background drag, implicit
+            v = (v - 0.5 * dt * damping * state.velocity) / (1.0 + 0.5 * dt * damping)
+        vel = jnp.where(ctrl, v, state.velocity)
     else:
         vel = state.velocity
     return WallState(state.origin + dt * vel, vel)

@@ -24,8 +24,10 @@ Pipeline (:func:`fit_dem`):
    one time constant 20% off, LM converges in a handful of iterations.
 
 The loss is the mean squared relative residual D_sim(t_k + t_r/2) / D_data(t_k) - 1 over the
-data points with t_k >= t_r (t_r: the scene's load ramp; the smoothstep ramp delays the
-response by t_r/2 to first order).
+data points with t_k >= 2 t_r (t_r: the scene's load ramp; the smoothstep ramp delays the
+response by t_r/2 to first order, and the packing settles within about one more t_r). Data
+before 2 t_r are not fitted: choose the ramp (and the mass scaling that sets it) from the
+earliest time that matters.
 
 Reduced parameter set (documented choice): the free parameters are the normal law's
 k_maxwell, c_maxwell, k_kelvin[i], c_kelvin[i] (any subset, ``free``); the shear law is tied
@@ -155,7 +157,7 @@ def make_problem(
         raise ValueError(f"fit.free: unknown parameter {bad[0]!r}; choose from {list(NAMES)}")
     free_mask = np.isin(names, list(free))
     theta0 = _theta(guess)
-    mask = t_data >= ramp
+    mask = t_data >= 2.0 * ramp  # past the ramp and its settling
     n_rec = setup.steps // setup.record_every
     roll = make_rollout(setup.sim, setup.measure, setup.record_every, n_rec, checkpoint)
     t_query = jnp.asarray(t_data + 0.5 * ramp)
@@ -470,7 +472,7 @@ def fit_dem(
     from dem_jax.config import apply_overrides
 
     ramp = float(apply_overrides(scene_raw, overrides).get("load", {}).get("ramp", 0.0))
-    keep = t_data >= ramp  # the points the loss uses
+    keep = t_data >= 2.0 * ramp  # the points the loss uses
     bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
     radius = float(scene_raw.get("particles", {}).get("radius", 1e-3))
     guess = contact_from_bulk(bulk, 2.0 * radius)

@@ -288,3 +288,29 @@ def test_unused_physics_compiles_away():
         if name == "normal":
             assert s0.contacts.shear is None and s0.omega is None  # nothing allocated
     assert sizes["normal"] < 0.7 * sizes["full"], sizes
+
+
+def test_background_damping_decays_a_free_particle_exponentially():
+    """Drag -gamma m v, trapezoidal in time: v_n = v_0 ((1 - g dt/2) / (1 + g dt/2))^n, which
+    is e^(-gamma t) to O((gamma dt)^3) per step; without contacts nothing else acts."""
+    pos = np.array([[0.005, 0.005, 0.005], [0.015, 0.015, 0.015]])
+    vel = np.array([[0.1, -0.2, 0.05], [0.0, 0.0, 0.0]])
+    gamma, dt = 50.0, 1e-4
+    scene = _scene(
+        pos,
+        (0.02,) * 3,
+        (True,) * 3,
+        dt=dt,
+        capacity=4,
+        skin=0.1 * R,
+        shear=False,
+        rotation=False,
+        damping=gamma,
+    )
+    mat = Material(normal=P_N)
+    sim = make_simulation(scene)
+    _, rec = _records(sim, mat, sim.init(pos, vel, mat), 400, 100, lambda m, s: {"v": s.vel[0]})
+    n = np.arange(1, 5) * 100
+    factor = ((1 - 0.5 * gamma * dt) / (1 + 0.5 * gamma * dt)) ** n
+    np.testing.assert_allclose(np.asarray(rec["v"]), factor[:, None] * vel[0], rtol=1e-12)
+    np.testing.assert_allclose(factor, np.exp(-gamma * dt * n), rtol=1e-4)

@@ -46,6 +46,7 @@ def base_schema() -> dict:
             "steps": Field(int, 0, nonneg=True),
             "record_every": Field(int, 100, positive=True),
             "mass_scaling": Field(float, 1.0, positive=True),
+            "damping": Field(float, 0.0, nonneg=True, doc="background drag rate, 1/s (0: none)"),
             "allow_unstable_dt": Field(bool, False),
         },
         "contact": {

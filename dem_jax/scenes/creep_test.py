@@ -246,6 +246,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         skin=skin,
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
+        damping=cfg["time"]["damping"],
     )
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
@@ -260,7 +261,10 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
 
     measure = make_measure(scene, mode, h0)
     every = cfg["time"]["record_every"]
-    return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg)
+    def compliance(rec):  # traceable: what fitting.dem differentiates
+        return rec["plate_displacement"] / h0 / sigma
+
+    return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg, compliance)
 
 
 def make_measure(scene: Scene, mode: str, h0: float):

@@ -190,6 +190,7 @@ def _scene(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> 
         skin=nb["skin"] * float(np.mean(b.radius)),
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
+        damping=cfg["time"]["damping"],
         heterogeneous=heterogeneous,
     )
 
