@@ -314,3 +314,27 @@ def test_background_damping_decays_a_free_particle_exponentially():
     factor = ((1 - 0.5 * gamma * dt) / (1 + 0.5 * gamma * dt)) ** n
     np.testing.assert_allclose(np.asarray(rec["v"]), factor[:, None] * vel[0], rtol=1e-12)
     np.testing.assert_allclose(factor, np.exp(-gamma * dt * n), rtol=1e-4)
+
+
+def test_gravity_free_fall_is_exact():
+    """Velocity Verlet integrates a constant acceleration exactly: x = x0 + v0 t + g t^2 / 2."""
+    pos = np.array([[0.005, 0.005, 0.015], [0.015, 0.015, 0.005]])
+    vel = np.array([[0.01, 0.0, 0.02], [0.0, 0.0, 0.0]])
+    g = (0.0, 0.0, -9.81)
+    scene = _scene(
+        pos,
+        (0.02, 0.02, 0.04),
+        (True, True, False),
+        dt=1e-4,
+        capacity=4,
+        skin=0.1 * R,
+        shear=False,
+        rotation=False,
+        gravity=g,
+    )
+    mat = Material(normal=P_N)
+    sim = make_simulation(scene)
+    _, rec = _records(sim, mat, sim.init(pos, vel, mat), 100, 50, lambda m, s: {"x": s.pos})
+    t = np.array([50, 100])[:, None, None] * 1e-4
+    expect = pos[None] + vel[None] * t + 0.5 * np.asarray(g)[None, None] * t**2
+    np.testing.assert_allclose(np.asarray(rec["x"]), expect, rtol=0, atol=1e-15)

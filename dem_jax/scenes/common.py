@@ -34,6 +34,7 @@ def base_schema() -> dict:
             "dim": Field(int, 3, choices=None),
             "seed": Field(int, 0, nonneg=True),
             "description": Field(str, ""),
+            "gravity": Field("floats", None, doc="m/s^2, one entry per axis (absent: none)"),
         },
         "particles": {
             "radius": Field(float, 1e-3, positive=True, doc="m"),
@@ -199,7 +200,16 @@ def check_dim(cfg: dict) -> int:
     d = cfg["scene"]["dim"]
     if d not in (2, 3):
         raise ConfigError(f"scene.dim must be 2 or 3, got {d}")
+    g = cfg["scene"]["gravity"]
+    if g is not None and len(g) != d:
+        raise ConfigError(f"scene.gravity needs {d} entries for scene.dim = {d}, got {g}")
     return d
+
+
+def gravity(cfg: dict) -> tuple | None:
+    """scene.gravity as a tuple (None: no gravity, nothing compiled for it)."""
+    g = cfg["scene"]["gravity"]
+    return None if g is None else tuple(float(x) for x in g)
 
 
 def n_steps(cfg: dict) -> int:

@@ -65,6 +65,7 @@ from dem_jax import packing as pk
 from dem_jax.config import ConfigError, Field
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import base_schema, bodies, check_dim, material_from_cfg, n_steps
+from dem_jax.scenes.common import gravity as common_gravity
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import (
     Scene,
@@ -247,6 +248,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
         damping=cfg["time"]["damping"],
+        gravity=common_gravity(cfg),
     )
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
@@ -261,6 +263,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
 
     measure = make_measure(scene, mode, h0)
     every = cfg["time"]["record_every"]
+
     def compliance(rec):  # traceable: what fitting.dem differentiates
         return rec["plate_displacement"] / h0 / sigma
 

@@ -37,6 +37,7 @@ from dem_jax.scenes.common import (
     material_from_cfg,
     n_steps,
 )
+from dem_jax.scenes.common import gravity as common_gravity
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import Scene, check_dt, check_material, energies, make_simulation
 from dem_jax.walls import PlaneWall
@@ -163,7 +164,14 @@ def build_creep(cfg: dict) -> Setup:
         return (height - rec["height"]) / height / sigma
 
     return Setup(
-        sim, material, system, n_steps(cfg), cfg["time"]["record_every"], measure, post, cfg,
+        sim,
+        material,
+        system,
+        n_steps(cfg),
+        cfg["time"]["record_every"],
+        measure,
+        post,
+        cfg,
         compliance,
     )
 
@@ -191,6 +199,7 @@ def _scene(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> 
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
         damping=cfg["time"]["damping"],
+        gravity=common_gravity(cfg),
         heterogeneous=heterogeneous,
     )
 
