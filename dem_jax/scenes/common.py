@@ -9,7 +9,7 @@ import numpy as np
 
 from dem_jax import creep
 from dem_jax.config import ConfigError, Field, Optional
-from dem_jax.simulate import Material
+from dem_jax.simulate import Material, Scene
 
 CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
 LINEAR_KEYS = ("k", "c")
@@ -220,3 +220,33 @@ def n_steps(cfg: dict) -> int:
     if steps <= 0:
         raise ConfigError("set time.duration (s) or time.steps")
     return int(math.ceil(steps / k) * k)
+
+
+def scene_from_cfg(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> Scene:
+    """The static :class:`Scene` of a resolved config: features from the material (shear,
+    friction), neighbour settings, time step, damping, gravity, the load ramp."""
+    nb = cfg["neighbors"]
+    shear = material.shear is not None
+    return Scene(
+        dim=dim,
+        box=tuple(float(x) for x in box),
+        periodic=tuple(periodic),
+        radius=b.radius,
+        mass=b.mass,
+        inertia=b.inertia,
+        dt=cfg["time"]["dt"],
+        scheme=cfg["contact"]["scheme"],
+        rotation=bool(cfg["contact"]["rotation"] and shear),
+        shear=shear,
+        friction=shear and material.mu is not None,
+        wall_friction=shear and bool(walls) and material.wall_mu is not None,
+        walls=walls,
+        load_ramp=cfg.get("load", {}).get("ramp", 0.0),
+        capacity=nb["capacity"],
+        skin=nb["skin"] * float(np.mean(b.radius)),
+        neighbor_method=nb["method"],
+        cell_capacity=nb["cell_capacity"] or None,
+        damping=cfg["time"]["damping"],
+        gravity=gravity(cfg),
+        heterogeneous=heterogeneous,
+    )

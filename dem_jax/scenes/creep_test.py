@@ -64,8 +64,14 @@ import numpy as np
 from dem_jax import packing as pk
 from dem_jax.config import ConfigError, Field
 from dem_jax.rollout import make_rollout
-from dem_jax.scenes.common import base_schema, bodies, check_dim, material_from_cfg, n_steps
-from dem_jax.scenes.common import gravity as common_gravity
+from dem_jax.scenes.common import (
+    base_schema,
+    bodies,
+    check_dim,
+    material_from_cfg,
+    n_steps,
+    scene_from_cfg,
+)
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import (
     Scene,
@@ -225,31 +231,9 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
     )
     walls = (PlaneWall(normal=tuple(ez), origin=(0.0,) * dim), top)
     material = material_from_cfg(cfg, walls=True)
-    nb = cfg["neighbors"]
-    skin = nb["skin"] * r_mean
-    shear = material.shear is not None
-    scene = Scene(
-        dim=dim,
-        box=tuple(float(x) for x in lateral) + (float(h0),),
-        periodic=(True,) * (dim - 1) + (False,),
-        radius=b.radius,
-        mass=b.mass,
-        inertia=b.inertia,
-        dt=cfg["time"]["dt"],
-        scheme=cfg["contact"]["scheme"],
-        rotation=bool(cfg["contact"]["rotation"] and shear),
-        shear=shear,
-        friction=shear and material.mu is not None,
-        wall_friction=shear and material.wall_mu is not None,
-        walls=walls,
-        load_ramp=ramp,
-        capacity=max(nb["capacity"], _capacity_needed(pack, skin) + 2),
-        skin=skin,
-        neighbor_method=nb["method"],
-        cell_capacity=nb["cell_capacity"] or None,
-        damping=cfg["time"]["damping"],
-        gravity=common_gravity(cfg),
-    )
+    box = tuple(float(x) for x in lateral) + (float(h0),)
+    scene = scene_from_cfg(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material)
+    scene = scene.replace(capacity=max(scene.capacity, _capacity_needed(pack, scene.skin) + 2))
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)

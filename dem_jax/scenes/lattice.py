@@ -36,10 +36,10 @@ from dem_jax.scenes.common import (
     check_dim,
     material_from_cfg,
     n_steps,
+    scene_from_cfg,
 )
-from dem_jax.scenes.common import gravity as common_gravity
 from dem_jax.scenes.setup import Setup
-from dem_jax.simulate import Scene, check_dt, check_material, energies, make_simulation
+from dem_jax.simulate import check_dt, check_material, energies, make_simulation
 from dem_jax.walls import PlaneWall
 
 
@@ -123,7 +123,7 @@ def build_creep(cfg: dict) -> Setup:
         ),
     )
     material, het = apply_field(material_from_cfg(cfg, walls=True), cfg, len(pos))
-    scene = _scene(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material, het)
+    scene = scene_from_cfg(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material, het)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)
@@ -176,34 +176,6 @@ def build_creep(cfg: dict) -> Setup:
     )
 
 
-def _scene(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> Scene:
-    nb = cfg["neighbors"]
-    shear = material.shear is not None
-    return Scene(
-        dim=dim,
-        box=tuple(float(x) for x in box),
-        periodic=tuple(periodic),
-        radius=b.radius,
-        mass=b.mass,
-        inertia=b.inertia,
-        dt=cfg["time"]["dt"],
-        scheme=cfg["contact"]["scheme"],
-        rotation=bool(cfg["contact"]["rotation"] and shear),
-        shear=shear,
-        friction=shear and material.mu is not None,
-        wall_friction=shear and bool(walls) and material.wall_mu is not None,
-        walls=walls,
-        load_ramp=cfg.get("load", {}).get("ramp", 0.0),
-        capacity=nb["capacity"],
-        skin=nb["skin"] * float(np.mean(b.radius)),
-        neighbor_method=nb["method"],
-        cell_capacity=nb["cell_capacity"] or None,
-        damping=cfg["time"]["damping"],
-        gravity=common_gravity(cfg),
-        heterogeneous=heterogeneous,
-    )
-
-
 def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     if cfg["scene"]["dim"] != 3:
         raise ConfigError("lattice_bench is a 3D scene (scene.dim = 3)")
@@ -216,7 +188,7 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     vel = np.random.default_rng(cfg["scene"]["seed"]).uniform(-v0, v0, size=pos.shape)
     b = bodies(np.full(len(pos), r), cfg)
     material, het = apply_field(material_from_cfg(cfg, walls=False), cfg, len(pos))
-    scene = _scene(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het)
+    scene = scene_from_cfg(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)
