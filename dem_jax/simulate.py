@@ -423,6 +423,7 @@ def make_simulation(scene: Scene) -> Simulation:
             if scene.rotation:
                 torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=-2)
             wcs, wf = rw.state, -jnp.sum(rw.force, axis=-1).T
+            wst = wl.record_torque(walls, wst, pos_t, rad, ov, nw, rw.force)
 
         force = force.T  # (P, dim)
         vel = v_half + 0.5 * dt * (force * inv_m + g)
@@ -449,23 +450,34 @@ def _spring_energy(params, state: creep.CreepState, vector: bool):
     uk2 = [ct.dot(uk[i], uk[i]) if vector else uk[i] ** 2 for i in range(uk.shape[0])]
     if isinstance(params, creep.LinearParams):
         return jnp.sum(0.5 * params.k * uk2[0])
-    kk = jnp.asarray(params.k_kelvin)
-    e = f2 / (2.0 * params.k_maxwell) + sum(0.5 * kk[i] * uk2[i] for i in range(len(uk2)))
+    kk = jnp.asarray(params.k_kelvin)  # (N,) shared or (S, P, N) per slot
+    e = f2 / (2.0 * params.k_maxwell) + sum(0.5 * kk[..., i] * uk2[i] for i in range(len(uk2)))
     return jnp.sum(e)
 
 
 def energies(scene: Scene, material: Material, sys: System) -> dict:
     """Kinetic (translation + rotation) and elastic (spring) energy, J. Particle pairs are stored
-    from both sides, so their spring energy is halved. Uniform materials only."""
+    from both sides, so their spring energy is halved. Per-particle fields are mixed per slot
+    as in the step (empty slots hold zero state, so their mixed values do not matter)."""
     mass = jnp.asarray(scene.mass, sys.pos.dtype)
     ke = 0.5 * jnp.sum(mass[:, None] * sys.vel**2)
     if scene.rotation:
         inertia = jnp.asarray(scene.inertia, sys.pos.dtype)
         w2 = jnp.sum(sys.omega**2, axis=-1) if scene.dim == 3 else sys.omega**2
         ke = ke + 0.5 * jnp.sum(inertia * w2)
-    pe = 0.5 * _spring_energy(material.normal, sys.contacts.normal, False)
+    normal, shear = material.normal, material.shear
+    if scene.heterogeneous:  # per-particle fields: the per-slot mixed values
+        jt = sys.nbrs.idx.T
+        j = jnp.where(jt < scene.n, jt, 0)
+
+        def mix(p):
+            return jax.tree_util.tree_map(lambda a: _harmonic(a[None, :], a[j]), p)
+
+        normal = mix(normal)
+        shear = mix(shear) if scene.shear else None
+    pe = 0.5 * _spring_energy(normal, sys.contacts.normal, False)
     if scene.shear:
-        pe = pe + 0.5 * _spring_energy(material.shear, sys.contacts.shear, True)
+        pe = pe + 0.5 * _spring_energy(shear, sys.contacts.shear, True)
     if scene.walls:
         pe = pe + _spring_energy(material.wall_normal, sys.wall_contacts.normal, False)
         if scene.shear:

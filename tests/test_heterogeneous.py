@@ -98,3 +98,20 @@ def test_softer_particles_creep_more_and_gradients_split_by_the_mixing_rule():
         )
     ) / (2 * eps)
     np.testing.assert_allclose(gk[i], fd, rtol=1e-5)
+
+
+def test_energies_accept_a_per_particle_field():
+    from dem_jax.simulate import energies
+
+    cfg, setup = _setup()
+    n = setup.sim.scene.n
+    het = setup.sim.scene.replace(heterogeneous=True)
+    sim, roll = _roll(setup, het)
+    mat_h = setup.material._replace(normal=_per_particle(setup.material.normal, n))
+    s_h, _ = jax.jit(roll)(mat_h, setup.system)
+    _, roll_u = _roll(setup, setup.sim.scene)
+    s_u, _ = jax.jit(roll_u)(setup.material, setup.system)
+    e_h = energies(het, mat_h, s_h)
+    e_u = energies(setup.sim.scene, setup.material, s_u)
+    assert float(e_u["elastic"]) > 0
+    np.testing.assert_allclose(float(e_h["elastic"]), float(e_u["elastic"]), rtol=1e-9)
