@@ -17,10 +17,10 @@ def _set_dtype(dtype: str) -> None:
 
 def _run(args) -> int:
     _set_dtype(args.dtype)
+    from pathlib import Path
+
     from dem_jax import scenes
     from dem_jax.driver import run_config
-
-    from pathlib import Path
 
     cfg = scenes.load_config(args.config, args.set)
     out = args.out or Path(args.config).with_suffix(".h5").name
