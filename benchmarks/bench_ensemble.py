@@ -1,0 +1,135 @@
+"""Ensemble throughput: B small lattice_creep members vmapped on one device vs one by one.
+
+    python benchmarks/bench_ensemble.py [--steps 1000] [--sizes 1,8,64] [--out FILE.md]
+
+Scene: configs/lattice_creep.toml with lattice.counts = [3, 3, 3] (27 spheres, 2 walls),
+``--steps`` steps, a record every 50. Members differ in contact.normal.k_maxwell. Both modes
+are timed after a warm-up run (compilation excluded), float64, one device:
+  vmapped     dem_jax.ensemble.run_batch: one compiled program for the B members;
+  sequential  dem_jax.rollout.run per member (one compiled program, reused B times).
+Throughput = B * steps / seconds (member-steps/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from dem_jax import ensemble, scenes  # noqa: E402
+from dem_jax.config import apply_overrides, load_toml  # noqa: E402
+from dem_jax.rollout import run  # noqa: E402
+
+
+def _setup(b: int, steps: int):
+    raw = apply_overrides(
+        load_toml("configs/lattice_creep.toml"),
+        ["lattice.counts=[3, 3, 3]", f"time.steps={steps}", "time.record_every=50"],
+    )
+    values = ",".join(f"{1e3 * (1 + 0.5 * i / max(b - 1, 1)):.6g}" for i in range(b))
+    cfgs = ensemble.member_configs(
+        raw, ensemble.parse_sweep([f"contact.normal.k_maxwell={values}"])
+    )
+    setup = scenes.build(cfgs[0])
+    return setup, ensemble.member_materials(cfgs, setup.sim)
+
+
+def _time(fn, repeat: int = 2) -> float:
+    fn()  # warm-up (compiles)
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench(b: int, steps: int) -> dict:
+    setup, mats = _setup(b, steps)
+    args = (setup.steps, setup.record_every, setup.measure)
+    chunk = setup.steps // setup.record_every
+
+    def vmapped():
+        s, rec, _, _ = ensemble.run_batch(setup.sim, mats, setup.system, *args, chunk_records=chunk)
+        jax.block_until_ready(s.pos)
+
+    def sequential():
+        for i in range(b):
+            s, _, _ = run(
+                setup.sim, ensemble.member(mats, i), setup.system, *args, chunk_records=chunk
+            )
+        jax.block_until_ready(s.pos)
+
+    tv, ts = _time(vmapped), _time(sequential)
+    return {"B": b, "vmapped_s": tv, "sequential_s": ts, "steps": setup.steps}
+
+
+def _machine() -> str:
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg()
+    return (
+        f"nproc {os.cpu_count()}, {cpu}, {platform.system()} {platform.machine()}, "
+        f"jax {jax.__version__} ({jax.devices()[0].platform}, {jax.device_count()} device), "
+        f"load average at start {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--sizes", default="1,8,64")
+    ap.add_argument("--out", default=None, help="write a markdown table here")
+    a = ap.parse_args()
+    machine = _machine()
+    rows = [bench(int(b), a.steps) for b in a.sizes.split(",")]
+    end_load = os.getloadavg()[0]
+    lines = [
+        "| B | vmapped (s) | sequential (s) | vmapped member-steps/s | sequential member-steps/s"
+        " | speed-up |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        n = r["B"] * r["steps"]
+        lines.append(
+            f"| {r['B']} | {r['vmapped_s']:.3f} | {r['sequential_s']:.3f} | "
+            f"{n / r['vmapped_s']:,.0f} | {n / r['sequential_s']:,.0f} | "
+            f"{r['sequential_s'] / r['vmapped_s']:.2f} |"
+        )
+    table = "\n".join(lines)
+    print(machine)
+    print(table)
+    if a.out:
+        try:
+            rev = subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+            ).stdout.strip()
+        except OSError:
+            rev = "?"
+        with open(a.out, "w") as fh:
+            fh.write(
+                "# Ensemble throughput (vmapped batch vs members one by one)\n\n"
+                f"Command: `python benchmarks/bench_ensemble.py --steps {a.steps} "
+                f"--sizes {a.sizes} --out {a.out}` (commit {rev})\n\n"
+                f"Machine: {machine}; load average at the end {end_load:.2f}.\n\n"
+                "Scene: lattice_creep, lattice.counts = [3, 3, 3] (27 spheres, 2 walls), "
+                f"{rows[0]['steps']} steps, a record every 50, float64; members differ in "
+                "contact.normal.k_maxwell. Best of 2 timed runs after a warm-up (compilation "
+                "excluded); one device.\n\n" + table + "\n"
+            )
+
+
+if __name__ == "__main__":
+    main()

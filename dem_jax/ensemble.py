@@ -1,0 +1,518 @@
+"""Ensembles: B simulations that differ in contact parameters, run as one vmapped program.
+
+The scene (:class:`dem_jax.simulate.Scene`: shapes, capacity, dt, features) is static and
+shared; the members differ only in their :class:`dem_jax.simulate.Material`, whose array leaves
+get a leading ensemble axis (B, ...). :func:`ensemble_rollout` is ``jax.vmap`` of
+:func:`dem_jax.rollout.make_rollout` over that axis; :func:`run_batch` is the host driver (jit-
+compiled chunks, overflow growth, optional sharding); :func:`run_ensemble` is the
+``dem-jax run CONFIG --sweep key=v1,v2,...`` entry point (one HDF5, leading ensemble axis).
+
+Sweeps
+------
+``--sweep contact.normal.k_maxwell=1e3,2e3`` (repeatable; several sweeps make their Cartesian
+product, the first sweep varying slowest). Values use TOML syntax, split at top-level commas, so
+a list-valued key reads ``--sweep "contact.normal.k_kelvin=[2e3,5e3],[3e3,6e3]"``. Only material
+keys may be swept: ``contact.normal.*``, ``contact.shear.*``, ``contact.wall.*`` and
+``contact.friction`` (the Coulomb coefficient); any other key (geometry, dt, capacity, the
+scheme, ``contact.field``) changes the compiled program or the initial state and is refused with
+an error naming it. Every member must give the same material structure (same number of Kelvin
+units, friction present in all or none) and pass the scene's dt stability check.
+
+Overflow under vmap
+-------------------
+The members share one initial system (built once from the base config; the creep scenes'
+initial state does not depend on the contact parameters) and one static neighbour capacity.
+Inside the batch the system is batched (each member moves differently), so the sticky overflow
+flag is per member: after every chunk the host reads the (B,) flags, reports the overflowing
+members by index (a warning and ``info["overflows"]``), grows every member's starting state of
+that chunk to the larger capacity (:func:`dem_jax.rollout.grow`, one capacity for all, sized
+from the largest candidate count of any member) and re-runs the whole chunk for the batch.
+Members that did not overflow give the same numbers as before: a larger buffer does not change
+the contacts found.
+
+Note on cost: under ``vmap`` the neighbour-rebuild ``lax.cond`` of the step becomes a
+``select`` (its predicate is per member), so a batched step evaluates the rebuild branch every
+step. See ``benchmarks/results/ensemble.md`` for what this costs.
+
+Sharding
+--------
+With ``shard=True`` (or a :class:`jax.sharding.Mesh`) the ensemble axis of the materials and
+systems is placed with ``NamedSharding(Mesh(devices, ("ensemble",)), PartitionSpec("ensemble"))``
+over all visible devices (:func:`ensemble_mesh`); ``jit`` then partitions the vmapped rollout
+along that axis (members are independent: no communication but the final gather of records).
+B must be a multiple of the device count: ``pad=True`` (the default of :func:`run_batch`) pads
+with copies of member 0 and drops them again; ``pad=False`` raises. Tested on the CPU with
+``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (``tests/test_ensemble.py``).
+
+Several GPUs / hosts (NOT TESTED HERE: this project has been run on CPUs only)
+--------------------------------------------------------------------------------
+Install the CUDA build of jax: ``pip install -U "jax[cuda12]"`` (then ``python -c "import jax;
+print(jax.devices())"`` lists the GPUs). One host, several GPUs: nothing else is needed,
+``ensemble_mesh()`` takes every visible GPU (restrict with ``CUDA_VISIBLE_DEVICES=0,1``).
+Several hosts: start the same command on every host, each process calling, before any other
+jax use::
+
+    import jax
+    jax.distributed.initialize(
+        coordinator_address="HOST0:1234",  # or env JAX_COORDINATOR_ADDRESS
+        num_processes=N,                   # or env JAX_NUM_PROCESSES
+        process_id=I,                      # or env JAX_PROCESS_ID (0 .. N-1)
+    )
+
+(under SLURM or Open MPI ``jax.distributed.initialize()`` with no arguments reads them from
+the scheduler's environment). ``jax.devices()`` then lists the devices of all hosts and
+``ensemble_mesh()`` spans them; each process must build the same batch (same config and
+sweep). The records come back through ``np.asarray`` of a globally sharded array, which needs
+every shard addressable: on several hosts gather first with
+``jax.experimental.multihost_utils.process_allgather`` and write the HDF5 from process 0 only.
+That gather and the multi-host write are not implemented here.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import warnings
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from dem_jax import scenes
+from dem_jax.config import ConfigError, parse_override
+from dem_jax.rollout import CapacityError, Progress, grow, make_rollout
+from dem_jax.scenes.common import apply_field, material_from_cfg
+from dem_jax.simulate import Material, Simulation, System, check_dt, check_material
+
+AXIS = "ensemble"
+MATERIAL_PREFIXES = ("contact.normal.", "contact.shear.", "contact.wall.")
+MATERIAL_KEYS = ("contact.friction",)
+
+
+# --------------------------------------------------------------------------- pytree helpers
+
+
+def stack(trees: Sequence) -> object:
+    """Stack PyTrees of identical structure on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *trees)
+
+
+def member(tree, i: int):
+    """Member ``i`` of a batched PyTree."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def broadcast(tree, b: int):
+    """A shared PyTree repeated ``b`` times on a new leading axis."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), tree)
+
+
+def _pad(tree, n: int):
+    """Append ``n`` copies of member 0."""
+    if n == 0:
+        return tree
+    return jax.tree_util.tree_map(
+        lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (n,) + x.shape[1:])]), tree
+    )
+
+
+# --------------------------------------------------------------------------- the program
+
+
+def ensemble_rollout(
+    sim: Simulation,
+    measure: Callable,
+    record_every: int,
+    n_records: int,
+    system_axis: int | None = None,
+    checkpoint: bool = False,
+):
+    """``rollout(materials, system) -> (systems, records)``, both with a leading ensemble axis.
+
+    ``materials``: a :class:`Material` whose leaves carry a leading axis (B, ...) (see
+    :func:`stack`). ``system``: shared by every member (``system_axis=None``) or batched
+    (``system_axis=0``). The member function is :func:`dem_jax.rollout.make_rollout`; records
+    are (B, n_records, ...). Not jitted: wrap in ``jax.jit`` (or use :func:`run_batch`).
+    """
+    one = make_rollout(sim, measure, record_every, n_records, checkpoint)
+    return jax.vmap(one, in_axes=(0, system_axis))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(sim: Simulation, measure: Callable, record_every: int, length: int):
+    return jax.jit(ensemble_rollout(sim, measure, record_every, length, system_axis=0))
+
+
+def ensemble_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named ``"ensemble"`` over ``devices`` (default: all of ``jax.devices()``)."""
+    devs = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devs), (AXIS,))
+
+
+def shard(tree, mesh: Mesh):
+    """Place a batched PyTree with its leading axis split over ``mesh``'s ensemble axis."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(AXIS)))
+
+
+def _grow_batched(sim: Simulation, systems: System, b: int, capacity: int, cell_capacity: int):
+    """Every member of a batched system moved onto ``capacity`` slots (one shape for all)."""
+    new_sim, out = None, []
+    for i in range(b):
+        s_i, m_i = grow(sim, member(systems, i), capacity, cell_capacity)
+        new_sim = new_sim or s_i
+        out.append(m_i)
+    return new_sim, stack(out)
+
+
+def run_batch(
+    sim: Simulation,
+    materials: Material,
+    system: System,
+    n_steps: int,
+    record_every: int,
+    measure: Callable,
+    chunk_records: int | None = None,
+    on_overflow: str = "grow",
+    max_grow: int = 6,
+    shard_over: bool | Mesh = False,
+    pad: bool = True,
+    system_batched: bool = False,
+    progress: bool | None = None,
+):
+    """Run a batch of B members for ``n_steps`` in jit-compiled chunks (cf. ``rollout.run``).
+
+    materials: batched :class:`Material` (leading B). system: shared (default) or batched
+    (``system_batched=True``). ``shard_over``: False (one device), True (all devices, see
+    :func:`ensemble_mesh`) or a mesh. Overflow: see the module docstring.
+
+    Returns (systems, records, sim, info): batched final systems and NumPy records (B, T, ...)
+    with padding removed, the (possibly grown) simulation, and ``info`` with ``overflows``
+    (a list of {"record": first record of the chunk, "members": [indices], "capacity": new})
+    and ``padded`` (members added for the device count).
+    """
+    if n_steps % record_every:
+        raise ValueError(f"steps ({n_steps}) must be a multiple of record_every ({record_every})")
+    leaves = jax.tree_util.tree_leaves(materials)
+    b = int(jnp.shape(leaves[0])[0])
+    systems = system if system_batched else broadcast(system, b)
+    mesh = ensemble_mesh() if shard_over is True else (shard_over or None)
+    n_pad = 0
+    if mesh is not None:
+        n_dev = mesh.devices.size
+        n_pad = (-b) % n_dev
+        if n_pad and not pad:
+            raise ValueError(
+                f"the ensemble has {b} members, not a multiple of the {n_dev} devices it is "
+                f"sharded over; use a multiple of {n_dev} or pad=True"
+            )
+        materials, systems = shard(_pad(materials, n_pad), mesh), shard(_pad(systems, n_pad), mesh)
+    n_records = n_steps // record_every
+    chunk = min(n_records, chunk_records or max(1, min(n_records, 200)))
+    bar = Progress(n_steps, progress)
+    out: list = []
+    info: dict = {"overflows": [], "padded": n_pad}
+    done, grown = 0, 0
+    while done < n_records:
+        length = min(chunk, n_records - done)
+        new_sys, rec = _jitted(sim, measure, record_every, length)(materials, systems)
+        flags = np.asarray(new_sys.nbrs.overflow)[:b]
+        if flags.any():
+            nb = new_sys.nbrs
+            bad = [int(i) for i in np.flatnonzero(flags)]
+            cap, ccap = sim.scene.capacity, int(nb.cell_capacity)
+            max_cell = int(np.max(nb.max_cell_count))
+            cells = max_cell > ccap
+            if on_overflow != "grow" or grown >= max_grow:
+                raise CapacityError(
+                    f"neighbour buffer overflow in ensemble member(s) {bad} (capacity {cap}, "
+                    f"cell_capacity {ccap}); raise neighbors.capacity / neighbors.cell_capacity "
+                    "(or on_overflow = 'grow')"
+                )
+            new_ccap = max(2 * ccap, max_cell + 2) if cells else ccap
+            new_cap = max(2 * cap, int(np.max(nb.max_count)) + 2)
+            warnings.warn(
+                f"ensemble member(s) {bad} overflowed the neighbour buffer (capacity {cap}); "
+                f"re-running records {done}..{done + length} of the batch with capacity "
+                f"{new_cap}",
+                stacklevel=2,
+            )
+            info["overflows"].append({"record": done, "members": bad, "capacity": new_cap})
+            sim, systems = _grow_batched(sim, systems, b + n_pad, new_cap, new_ccap or None)
+            if mesh is not None:
+                systems = shard(systems, mesh)
+            grown += 1
+            continue
+        systems, done = new_sys, done + length
+        out.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:b], rec))
+        bar.update(done * record_every)
+    records = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *out)
+    if n_pad:
+        systems = jax.tree_util.tree_map(lambda x: x[:b], systems)
+    return systems, records, sim, info
+
+
+# --------------------------------------------------------------------------- sweeps
+
+
+def _split_top(raw: str) -> list[str]:
+    """Split at commas outside brackets / quotes."""
+    parts, depth, cur, quote = [], 0, [], None
+    for ch in raw:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+            continue
+        cur.append(ch)
+    parts.append("".join(cur))
+    return [p.strip() for p in parts]
+
+
+def is_material_key(key: str) -> bool:
+    return key in MATERIAL_KEYS or key.startswith(MATERIAL_PREFIXES)
+
+
+def parse_sweep(items: Sequence[str]) -> list[tuple[str, list]]:
+    """``["key=v1,v2", ...]`` -> [(key, [v1, v2]), ...] (TOML values), material keys only."""
+    out = []
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--sweep expects key.path=v1,v2,..., got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not is_material_key(key):
+            raise ConfigError(
+                f"--sweep {key}: only contact parameters can be swept in one batch "
+                f"({', '.join(p + '*' for p in MATERIAL_PREFIXES)}, {', '.join(MATERIAL_KEYS)}); "
+                f"{key} changes the scene or its initial state (run separate configs instead)"
+            )
+        if key in [k for k, _ in out]:
+            raise ConfigError(f"--sweep {key} is given twice")
+        parts = _split_top(raw)
+        if not parts or any(not p for p in parts):
+            raise ConfigError(f"--sweep {key}: empty value in {raw!r}")
+        values = [parse_override(f"{key}={p}")[1] for p in parts]
+        out.append((key, values))
+    if not out:
+        raise ConfigError("--sweep: no sweep given")
+    return out
+
+
+def sweep_points(sweeps: list[tuple[str, list]]) -> list[tuple]:
+    """The Cartesian product of the sweeps' values (first sweep slowest)."""
+    return list(itertools.product(*[v for _, v in sweeps]))
+
+
+def _toml(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, str):
+        return '"' + v.replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def member_configs(raw: dict, sweeps: list[tuple[str, list]]) -> list[dict]:
+    """Resolved configs of every member: ``raw`` (an unresolved config dict, overrides already
+    applied) with each sweep point set."""
+    from dem_jax.config import apply_overrides
+
+    keys = [k for k, _ in sweeps]
+    return [
+        scenes.resolve_config(
+            apply_overrides(raw, [f"{k}={_toml(v)}" for k, v in zip(keys, point, strict=True)])
+        )
+        for point in sweep_points(sweeps)
+    ]
+
+
+def member_materials(cfgs: list[dict], sim: Simulation) -> Material:
+    """The batched material of ``cfgs`` for the (shared) scene of ``sim``: same structure for
+    every member, each checked against the scene (parameters, dt stability)."""
+    scene = sim.scene
+    mats = []
+    for i, cfg in enumerate(cfgs):
+        m, _ = apply_field(material_from_cfg(cfg, walls=bool(scene.walls)), cfg, scene.n)
+        try:
+            check_material(scene, m)
+            check_dt(scene, m, cfg["time"]["allow_unstable_dt"])
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"ensemble member {i}: {e}") from None
+        mats.append(jax.tree_util.tree_map(lambda x: np.asarray(x, float), m))
+    ref = jax.tree_util.tree_structure(mats[0])
+    shapes0 = [np.shape(x) for x in jax.tree_util.tree_leaves(mats[0])]
+    for i, m in enumerate(mats[1:], 1):
+        same = jax.tree_util.tree_structure(m) == ref and shapes0 == [
+            np.shape(x) for x in jax.tree_util.tree_leaves(m)
+        ]
+        if not same:
+            raise ConfigError(
+                f"ensemble member {i} has a different contact law structure from member 0 "
+                "(number of Kelvin units, or friction set in one but not the other); every "
+                "member of one batch must have the same"
+            )
+    return stack(mats)
+
+
+def _lattice_analytic(cfg: dict, material: Material, t):
+    """/creep/analytic_compliance of a lattice_creep member (its own contact parameters)."""
+    from dem_jax.scenes import lattice
+
+    dim, r = cfg["scene"]["dim"], cfg["particles"]["radius"]
+    a = 2.0 * r * (1.0 + cfg["lattice"]["gap"])
+    n_z = cfg["lattice"]["counts"][-1]
+    thick = cfg["particles"]["thickness"] or 2.0 * r
+    area_col = a ** (dim - 1) if dim == 3 else a * thick
+    return lattice.analytic_compliance(
+        material, n_z, area_col, 2.0 * r * n_z, t, cfg["load"]["ramp"]
+    )
+
+
+# --------------------------------------------------------------------------- CLI entry point
+
+
+def add_run_arguments(parser) -> None:
+    """``--sweep`` and ``--shard`` for the ``dem-jax run`` parser."""
+    parser.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="KEY.PATH=V1,V2,...",
+        help="run an ensemble over contact parameters (repeatable: Cartesian product); one "
+        "HDF5 with a leading ensemble axis",
+    )
+    parser.add_argument(
+        "--shard",
+        action="store_true",
+        help="with --sweep: shard the ensemble axis over all JAX devices",
+    )
+
+
+def run_ensemble(
+    raw: dict,
+    sweep: Sequence[str],
+    out: str | None = None,
+    shard_over: bool | Mesh = False,
+    progress: bool | None = None,
+) -> dict:
+    """Build the scene of ``raw`` once, run every sweep member as one batch, write ``out``.
+
+    raw: the unresolved config dict (``apply_overrides(load_toml(path), --set)``).
+    HDF5 layout: attributes ``config`` (JSON of member 0), ``ensemble_size``,
+    ``ensemble_keys`` (JSON list), ``wall_seconds``, ``capacity_final``, ``overflows`` (JSON);
+    ``/sweep/<key>`` the value of each swept key per member (B, ...) and ``/sweep/member``;
+    ``/frames/<name>`` (B, records, ...); scene groups such as ``/creep/<name>`` (B, ...).
+    Returns {"records", "groups", "sim", "systems", "configs", "seconds", "info"}.
+    """
+    import json
+    import time
+
+    from dem_jax.output import atomic_h5, write_config
+
+    sweeps = parse_sweep(sweep)
+    cfgs = member_configs(raw, sweeps)
+    setup = scenes.build(cfgs[0])
+    materials = member_materials(cfgs, setup.sim)
+    frames = cfgs[0]["output"]["frames"]
+
+    def measure(mat, s):
+        m = setup.measure(mat, s)
+        m["overlap_max"] = jnp.max(s.contacts.delta)
+        if frames:
+            m["positions"], m["velocities"] = s.pos, s.vel
+        return m
+
+    t0 = time.perf_counter()
+    systems, rec, sim, info = run_batch(
+        setup.sim,
+        materials,
+        setup.system,
+        setup.steps,
+        setup.record_every,
+        measure,
+        chunk_records=cfgs[0]["output"]["chunk_records"],
+        on_overflow=cfgs[0]["neighbors"]["on_overflow"],
+        shard_over=shard_over,
+        progress=progress,
+    )
+    jax.block_until_ready(systems.pos)
+    wall = time.perf_counter() - t0
+    b = len(cfgs)
+    per_member = []
+    for i in range(b):
+        g = setup.post(member(rec, i))
+        if cfgs[0]["scene"]["kind"] == "lattice_creep" and "creep" in g:
+            g["creep"]["analytic_compliance"] = _lattice_analytic(
+                cfgs[i], member(materials, i), g["creep"]["time"]
+            )
+        per_member.append(g)
+    groups = {
+        name: {k: np.stack([np.asarray(pm[name][k]) for pm in per_member]) for k in data}
+        for name, data in per_member[0].items()
+    }
+    points = sweep_points(sweeps)
+    if out:
+        with atomic_h5(out) as fh:
+            write_config(fh, cfgs[0])
+            fh.attrs["ensemble_size"] = b
+            fh.attrs["ensemble_keys"] = json.dumps([k for k, _ in sweeps])
+            fh.attrs["wall_seconds"] = wall
+            fh.attrs["capacity_final"] = sim.scene.capacity
+            fh.attrs["overflows"] = json.dumps(info["overflows"])
+            sw = fh.create_group("sweep")
+            sw.create_dataset("member", data=np.arange(b))
+            for j, (k, _) in enumerate(sweeps):
+                sw.create_dataset(k, data=np.asarray([p[j] for p in points], float))
+            g = fh.create_group("frames")
+            for k, v in rec.items():
+                g.create_dataset(k, data=np.asarray(v))
+            for name, data in groups.items():
+                gg = fh.create_group(name)
+                for k, v in data.items():
+                    gg.create_dataset(k, data=v)
+    return {
+        "records": rec,
+        "groups": groups,
+        "sim": sim,
+        "systems": systems,
+        "configs": cfgs,
+        "points": points,
+        "seconds": wall,
+        "info": info,
+    }
+
+
+def run_from_args(args) -> int:
+    """``dem-jax run CONFIG --sweep ...``: run the ensemble, print a JSON summary line.
+
+    ``args``: the ``run`` namespace (config, set, out, sweep, shard; dtype already applied).
+    """
+    import json
+    from pathlib import Path
+
+    from dem_jax.config import apply_overrides, load_toml
+
+    raw = apply_overrides(load_toml(args.config), args.set)
+    out = args.out or Path(args.config).with_suffix(".h5").name
+    res = run_ensemble(raw, args.sweep, out=out, shard_over=bool(args.shard))
+    summary = {
+        "config": args.config,
+        "out": str(out),
+        "ensemble_size": len(res["configs"]),
+        "devices": jax.device_count() if args.shard else 1,
+        "seconds": res["seconds"],
+        "overflows": res["info"]["overflows"],
+    }
+    creep = res["groups"].get("creep")
+    if creep is not None:
+        summary["compliance_final_per_Pa"] = [float(x) for x in creep["compliance"][:, -1]]
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,234 @@
+"""Ensembles (dem_jax.ensemble): sweeps, the vmapped batch against its members one by one,
+overflow under vmap, sharding over 4 host devices, the HDF5 layout."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax import creep, ensemble, scenes
+from dem_jax.config import ConfigError, apply_overrides, load_toml
+from dem_jax.driver import run_config
+from dem_jax.rollout import CapacityError, run
+from dem_jax.simulate import Material, Scene, make_simulation
+
+CONFIG = "configs/lattice_creep.toml"
+SMALL = ["lattice.counts=[3, 3, 3]", "time.duration=0.01", "time.record_every=50"]
+SWEEP = ["contact.normal.k_maxwell=1e3,2e3", "contact.normal.c_kelvin=[20.0,500.0],[40.0,300.0]"]
+
+
+def _raw(extra=()):
+    return apply_overrides(load_toml(CONFIG), SMALL + list(extra))
+
+
+def test_sweep_parsing_product_and_errors():
+    sw = ensemble.parse_sweep(SWEEP)
+    assert sw == [
+        ("contact.normal.k_maxwell", [1e3, 2e3]),
+        ("contact.normal.c_kelvin", [[20.0, 500.0], [40.0, 300.0]]),
+    ]
+    pts = ensemble.sweep_points(sw)
+    assert pts[1] == (1e3, [40.0, 300.0]) and pts[2] == (2e3, [20.0, 500.0]) and len(pts) == 4
+    cfgs = ensemble.member_configs(_raw(), sw)
+    assert [c["contact"]["normal"]["k_maxwell"] for c in cfgs] == [1e3, 1e3, 2e3, 2e3]
+    assert cfgs[3]["contact"]["normal"]["c_kelvin"] == [40.0, 300.0]
+    for bad in ("time.dt=1e-5,2e-5", "neighbors.capacity=6,8", "contact.scheme=linear,trapezoid"):
+        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+            ensemble.parse_sweep([bad])
+    with pytest.raises(ConfigError, match="twice"):
+        ensemble.parse_sweep(["contact.friction=0.1", "contact.friction=0.2"])
+    # a different number of Kelvin units cannot share one compiled program
+    setup = scenes.build(cfgs[0])
+    two = ensemble.member_configs(
+        _raw(), ensemble.parse_sweep(["contact.normal.k_kelvin=[2e3,5e3],[2e3]"])
+    )
+    for c in two:
+        c["contact"]["normal"]["c_kelvin"] = c["contact"]["normal"]["c_kelvin"][
+            : len(c["contact"]["normal"]["k_kelvin"])
+        ]
+    with pytest.raises(ConfigError, match="member 1 has a different contact law structure"):
+        ensemble.member_materials(two, setup.sim)
+    # each member is checked against the scene's stable step, by index
+    stiff = ensemble.member_configs(
+        _raw(), ensemble.parse_sweep(["contact.normal.k_maxwell=1e3,1e7"])
+    )
+    with pytest.raises(ConfigError, match="member 1: time.dt"):
+        ensemble.member_materials(stiff, setup.sim)
+
+
+def test_batch_equals_members_run_one_by_one():
+    """float64: the vmapped batch reproduces each member's own rollout to round-off."""
+    cfgs = ensemble.member_configs(_raw(), ensemble.parse_sweep(SWEEP))
+    setup = scenes.build(cfgs[0])
+    mats = ensemble.member_materials(cfgs, setup.sim)
+    systems, rec, _, info = ensemble.run_batch(
+        setup.sim, mats, setup.system, setup.steps, setup.record_every, setup.measure,
+        chunk_records=3,
+    )  # fmt: skip
+    assert info == {"overflows": [], "padded": 0}
+    assert rec["height"].shape == (4, setup.steps // setup.record_every)
+    for i in range(4):
+        s_i, r_i, _ = run(
+            setup.sim, ensemble.member(mats, i), setup.system, setup.steps, setup.record_every,
+            setup.measure, chunk_records=3,
+        )  # fmt: skip
+        for k in rec:
+            np.testing.assert_allclose(rec[k][i], r_i[k], rtol=1e-12, atol=1e-300, err_msg=k)
+        np.testing.assert_allclose(systems.pos[i], s_i.pos, rtol=1e-13)
+    # the members differ (the batch is not one member repeated)
+    assert np.ptp(rec["height"][:, -1]) > 1e-3 * setup.cfg["particles"]["radius"]
+
+
+def _converging(capacity):
+    """4^3 spheres converging on the centre (as in test_engine): neighbour counts rise."""
+    r = 1e-3
+    spacing, n = 2.6 * r, 4
+    g = (np.arange(n) + 0.5) * spacing
+    pos = np.stack([x.ravel() for x in np.meshgrid(g, g, g, indexing="ij")], axis=-1)
+    pos = pos + np.random.default_rng(0).uniform(-0.1 * r, 0.1 * r, pos.shape)
+    vel = -60.0 * (pos - pos.mean(axis=0))
+    rad = np.full(len(pos), r)
+    m = 1000.0 * 4 / 3 * np.pi * rad**3
+    scene = Scene(
+        dim=3, box=(n * spacing,) * 3, periodic=(True,) * 3, radius=rad, mass=m,
+        inertia=0.4 * m * rad**2, dt=5e-6, capacity=capacity, skin=0.4 * r, shear=False,
+        rotation=False,
+    )  # fmt: skip
+    return pos, vel, scene
+
+
+def test_overflow_is_reported_by_member_and_grown():
+    p = [creep.CreepParams(k, k, [2e3, 5e3], [20.0, 500.0]) for k in (1e3, 3e3)]
+    mats = ensemble.stack([Material(normal=q) for q in p])
+    pos, vel, scene = _converging(capacity=2)
+    sim = make_simulation(scene)
+    s0 = sim.init(pos, vel, ensemble.member(mats, 0))
+
+    def measure(m, s):
+        return {"f": jnp.sum(jnp.maximum(s.contacts.normal.f, 0))}
+
+    with pytest.raises(CapacityError, match=r"member\(s\) \[0, 1\]"):
+        ensemble.run_batch(sim, mats, s0, 600, 50, measure, on_overflow="error")
+    with pytest.warns(UserWarning, match=r"member\(s\) \[0, 1\] overflowed"):
+        _, rec, sim2, info = ensemble.run_batch(sim, mats, s0, 600, 50, measure, chunk_records=2)
+    assert sim2.scene.capacity > 2 and info["overflows"]
+    assert info["overflows"][0]["members"] == [0, 1]
+    assert info["overflows"][-1]["record"] > 0  # grown from a batched mid-run state
+    assert np.all(rec["f"][:, -1] > 0)
+    pos, vel, big = _converging(capacity=16)
+    simb = make_simulation(big)
+    for i in range(2):
+        mi = ensemble.member(mats, i)
+        _, ref, _ = run(simb, mi, simb.init(pos, vel, mi), 600, 50, measure)
+        np.testing.assert_allclose(rec["f"][i], ref["f"], rtol=1e-12)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import json, jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from dem_jax import ensemble, scenes
+    from dem_jax.config import apply_overrides, load_toml
+    from dem_jax.rollout import run
+    assert jax.device_count() == 4, jax.devices()
+    raw = apply_overrides(load_toml("{config}"), {small!r})
+    sweeps = ensemble.parse_sweep({sweep!r})
+    cfgs = ensemble.member_configs(raw, sweeps)
+    setup = scenes.build(cfgs[0])
+    mats = ensemble.member_materials(cfgs, setup.sim)
+    b = len(cfgs)
+    args = (setup.sim, mats, setup.system, setup.steps, setup.record_every, setup.measure)
+    out = {{"b": b}}
+    systems, rec, _, info = ensemble.run_batch(*args, chunk_records=3, shard_over=True)
+    out["padded"] = info["padded"]
+    out["devices"] = len(systems.pos.sharding.device_set)
+    err = 0.0
+    for i in range(b):
+        _, r_i, _ = run(setup.sim, ensemble.member(mats, i), setup.system, setup.steps,
+                        setup.record_every, setup.measure, chunk_records=3)
+        for k in rec:
+            a, r = np.asarray(rec[k][i]), np.asarray(r_i[k])
+            err = max(err, float(np.max(np.abs(a - r) / np.maximum(np.abs(r), 1e-300))))
+    out["max_rel_err"] = err
+    try:
+        ensemble.run_batch(*args, shard_over=True, pad=False)
+        out["pad_error"] = None
+    except ValueError as e:
+        out["pad_error"] = str(e)
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def test_sharded_over_4_host_devices_equals_members(n_members=6):
+    """4 forced host devices: the sharded batch (6 members: padded to 8) equals the members run
+    one by one with rollout.run, to round-off."""
+    values = ",".join(f"{1e3 * (1 + 0.25 * i):g}" for i in range(n_members))
+    code = SHARDED.format(config=CONFIG, small=SMALL, sweep=[f"contact.normal.k_maxwell={values}"])
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env["JAX_PLATFORMS"] = "cpu"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    out = json.loads(line[len("RESULT ") :])
+    assert out["b"] == n_members and out["devices"] == 4
+    assert out["padded"] == (-n_members) % 4
+    assert out["max_rel_err"] < 1e-12, out
+    if n_members % 4:
+        assert "not a multiple of the 4 devices" in out["pad_error"]
+    else:
+        assert out["pad_error"] is None
+
+
+def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path):
+    path = tmp_path / "ens.h5"
+    res = ensemble.run_ensemble(_raw(), SWEEP[:1], out=str(path))
+    n_rec = res["records"]["time"].shape[1]
+    with h5py.File(path, "r") as fh:
+        assert fh.attrs["ensemble_size"] == 2
+        assert json.loads(fh.attrs["ensemble_keys"]) == ["contact.normal.k_maxwell"]
+        np.testing.assert_array_equal(fh["sweep/contact.normal.k_maxwell"][()], [1e3, 2e3])
+        assert fh["frames/positions"].shape == (2, n_rec, 27, 3)
+        assert fh["creep/compliance"].shape == (2, n_rec)
+        comp, analytic = fh["creep/compliance"][()], fh["creep/analytic_compliance"][()]
+    # member 1 against its own single run: same curve and its own closed form
+    one = run_config(
+        scenes.resolve_config(apply_overrides(_raw(), ["contact.normal.k_maxwell=2e3"]))
+    )
+    np.testing.assert_allclose(comp[1], one["groups"]["creep"]["compliance"], rtol=1e-10)
+    np.testing.assert_allclose(
+        analytic[1], one["groups"]["creep"]["analytic_compliance"], rtol=1e-12
+    )
+    assert not np.allclose(analytic[0], analytic[1])
+
+
+def test_cli_hook_arguments_and_run(tmp_path, capsys):
+    """The functions the ``dem-jax run`` parser calls for ``--sweep`` (see dem_jax/cli.py)."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("config")
+    ap.add_argument("--out")
+    ap.add_argument("--set", action="append", default=[])
+    ensemble.add_run_arguments(ap)
+    out = tmp_path / "cli.h5"
+    args = ap.parse_args(
+        [CONFIG, "--out", str(out), "--sweep", "contact.normal.c_maxwell=1e3,2e3"]
+        + sum((["--set", s] for s in SMALL), [])
+    )
+    assert args.sweep == ["contact.normal.c_maxwell=1e3,2e3"] and not args.shard
+    assert ensemble.run_from_args(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["ensemble_size"] == 2 and len(summary["compliance_final_per_Pa"]) == 2
+    with h5py.File(out, "r") as fh:
+        assert fh["creep/compliance"].shape[0] == 2
