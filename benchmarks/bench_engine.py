@@ -1,0 +1,1443 @@
+"""Forward throughput of the DEM engine on the benchmark lattice scene, and a profile of its step.
+
+Throughput (default mode): the scene of ``dem-jax bench lattice`` (:func:`dem_jax.bench.
+bench_config`, n^3 spheres, creep normal + shear, Coulomb cap, rotation, periodic), timed like
+:func:`dem_jax.bench.run_bench` (one ``make_rollout(sim, measure, steps, 1)`` jit-compiled once,
+compile time apart) but each configuration compiled once and run ``--repeats`` times, the
+repeats of all configurations interleaved (round r runs every configuration once: ABAB...).
+Float64 and float32 run in two worker processes (``jax_enable_x64`` is process-wide, as in the
+CLI); the driver sends one run at a time, so the workers never compete for the cores.
+
+Sections of the results:
+
+* ``scaling``: n in ``--sizes`` (and ``--extra-sizes`` with ``--extra-steps`` steps and
+  ``--extra-repeats`` repeats, trapezoid only) x dtype x scheme; the log-log slope of seconds
+  per step vs particles (linear cost: slope ~1).
+* ``physics``: "model only what a scene requires": the same lattice with normal-only contacts
+  (the ``[contact.shear]`` table removed: no shear state, no rotation, no Coulomb cap) vs the
+  full physics, same n, ``--variant-steps`` steps (a normal-only simple-cubic lattice is
+  unstable over long runs), capacity 12 for both (and the full physics at the default 8).
+* ``neighbors``: skin 0.1 R (default) vs ``neighbors.skin = 0``. With skin 0 the engine's
+  ``maybe_rebuild`` test is ``max |x - x_ref|^2 > 0``: it rebuilds (cell search + history
+  re-match by partner id) at every step in which any particle moved at all, i.e. every step here.
+
+Profile (``--profile``): pieces of one step at ``--profile-n`` in isolation (jit'ed
+micro-benchmarks on a live state), the whole step, and counts from the compiled HLO of the
+rollout's loop body; the generated tables go between the markers of
+``benchmarks/results/engine_profile.md`` (the text around them is kept).
+
+Usage:
+    python benchmarks/bench_engine.py                       # scaling + physics + neighbors
+    python benchmarks/bench_engine.py --sections scaling --sizes 30 46 --steps 100 --merge
+    python benchmarks/bench_engine.py --profile
+
+Writes ``benchmarks/results/engine_throughput.csv`` and ``.md`` (``--merge`` keeps the rows of
+earlier runs that this run did not re-measure; every row carries its command, date and load).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import math
+import os
+import platform
+import re
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+ROOT = Path(__file__).resolve().parent.parent
+FIELDS = [
+    "section",
+    "variant",
+    "n",
+    "particles",
+    "dtype",
+    "scheme",
+    "steps",
+    "capacity",
+    "skin_R",
+    "repeats",
+    "compile_s",
+    "median_s",
+    "min_s",
+    "particle_steps_per_s",
+    "particle_steps_per_s_best",
+    "contact_updates_per_s",
+    "contacts_per_particle",
+    "n_builds",
+    "mean_normal_force_final",
+    "date",
+    "load_start",
+    "load_end",
+    "command",
+]
+MAIN_SIZES = (10, 16, 20, 24)  # the sizes of the "main" slope (same steps); "all" adds the rest
+PROFILE_BEGIN = "<!-- bench_engine --profile: generated, begin -->"
+PROFILE_END = "<!-- bench_engine --profile: generated, end -->"
+
+
+# ----------------------------------------------------------------------------- machine
+
+
+def loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "unknown"
+
+
+def machine_info() -> dict:
+    import jax
+    import numpy as np
+
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": cpu,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
+
+
+def command_line() -> str:
+    return "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+
+
+# ----------------------------------------------------------------------------- worker side
+
+
+def _worker_config(spec: dict) -> dict:
+    """The bench lattice config of a run spec (``bench_config`` plus the variants)."""
+    import tomllib
+
+    from dem_jax import scenes
+    from dem_jax.bench import BENCH_TOML
+    from dem_jax.config import apply_overrides
+
+    raw = tomllib.loads(BENCH_TOML)
+    raw["lattice"]["n"] = spec["n"]
+    raw["time"]["steps"] = spec["steps"]
+    raw["time"]["record_every"] = spec["steps"]
+    raw["contact"]["scheme"] = spec["scheme"]
+    raw["neighbors"]["capacity"] = spec["capacity"]
+    raw["neighbors"]["skin"] = spec["skin_R"]
+    if spec.get("normal_only"):
+        del raw["contact"]["shear"]  # no shear law: no shear state, rotation or Coulomb cap
+    return scenes.resolve_config(apply_overrides(raw, spec.get("set")))
+
+
+def _measure(mat, s):
+    """The records of :func:`dem_jax.bench.run_bench`, plus the number of neighbour builds."""
+    import jax.numpy as jnp
+
+    act = s.contacts.delta > 0
+    fn = jnp.where(act, jnp.maximum(s.contacts.normal.f, 0.0), 0.0)
+    return {
+        "mean_normal_force": jnp.sum(fn) / jnp.maximum(jnp.sum(act), 1),
+        "contacts": jnp.sum(act),
+        "overflow": s.nbrs.overflow,
+        "n_builds": s.nbrs.n_builds,
+    }
+
+
+class Worker:
+    """Compiles and runs benchmark configurations of one dtype (in its own process)."""
+
+    def __init__(self, dtype: str):
+        import jax
+
+        jax.config.update("jax_enable_x64", dtype == "float64")
+        self.dtype = dtype
+        self.cache: dict = {}
+        self.profile_cache: dict = {}
+        jax.jit(lambda x: x + 1)(1.0).block_until_ready()  # JAX start-up outside the timings
+
+    def run(self, spec: dict) -> dict:
+        import jax
+        import numpy as np
+
+        from dem_jax import scenes
+        from dem_jax.rollout import make_rollout
+
+        key = json.dumps(spec, sort_keys=True)
+        if key not in self.cache:
+            cfg = _worker_config(spec)
+            setup = scenes.build(cfg, dtype=np.float64 if self.dtype == "float64" else np.float32)
+            fn = jax.jit(make_rollout(setup.sim, _measure, setup.steps, 1))
+            t0 = time.perf_counter()
+            compiled = fn.lower(setup.material, setup.system).compile()
+            self.cache[key] = (compiled, setup, time.perf_counter() - t0)
+        compiled, setup, t_compile = self.cache[key]
+        t0 = time.perf_counter()
+        system, rec = compiled(setup.material, setup.system)
+        jax.block_until_ready(system.pos)
+        seconds = time.perf_counter() - t0
+        if bool(rec["overflow"][-1]):
+            raise RuntimeError(f"neighbour overflow in {spec}; raise neighbors.capacity")
+        p = setup.sim.scene.n
+        return {
+            "particles": p,
+            "seconds": seconds,
+            "compile_s": t_compile,
+            "contacts": int(rec["contacts"][-1]),
+            "n_builds": int(rec["n_builds"][-1]),
+            "mean_normal_force_final": float(rec["mean_normal_force"][-1]),
+        }
+
+    def handle(self, msg: dict) -> dict:
+        if msg["cmd"] == "run":
+            return self.run(msg["spec"])
+        if msg["cmd"] == "piece":
+            return profile_piece(self, msg["n"], msg["name"], msg["target_s"])
+        if msg["cmd"] == "hlo":
+            return hlo_report(msg["n"], msg["steps"], msg.get("dump"))
+        if msg["cmd"] == "proto":
+            return proto_report(self, msg["n"], msg.get("dump"))
+        raise ValueError(f"unknown command {msg['cmd']!r}")
+
+
+def worker_main(dtype: str) -> None:
+    w = Worker(dtype)
+    out = sys.stdout
+    sys.stdout = sys.stderr  # stray prints must not corrupt the protocol
+    out.write("READY\n")
+    out.flush()
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        try:
+            res = {"ok": True, "result": w.handle(json.loads(line))}
+        except Exception as exc:  # reported to the driver, which raises
+            res = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        out.write(json.dumps(res) + "\n")
+        out.flush()
+
+
+class WorkerPool:
+    """One worker process per dtype; ``call(dtype, msg)`` runs one command and waits."""
+
+    def __init__(self, dtypes):
+        self.procs = {}
+        for dt in dtypes:
+            self.procs[dt] = subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), "--worker", dt],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                cwd=str(ROOT),
+            )
+        for dt, p in self.procs.items():
+            line = p.stdout.readline()
+            if line.strip() != "READY":
+                raise RuntimeError(f"worker {dt} failed to start: {line!r}")
+
+    def call(self, dtype: str, msg: dict) -> dict:
+        p = self.procs[dtype]
+        p.stdin.write(json.dumps(msg) + "\n")
+        p.stdin.flush()
+        line = p.stdout.readline()
+        if not line:
+            raise RuntimeError(f"worker {dtype} died")
+        res = json.loads(line)
+        if not res["ok"]:
+            raise RuntimeError(f"worker {dtype}: {res['error']}")
+        return res["result"]
+
+    def close(self):
+        for p in self.procs.values():
+            p.stdin.close()
+        for p in self.procs.values():
+            p.wait(timeout=60)
+
+
+# ----------------------------------------------------------------------------- throughput
+
+
+def _spec(n, steps, scheme="trapezoid", capacity=8, skin_R=0.1, normal_only=False):
+    return {
+        "n": n,
+        "steps": steps,
+        "scheme": scheme,
+        "capacity": capacity,
+        "skin_R": skin_R,
+        "normal_only": normal_only,
+    }
+
+
+def plan(args) -> list[tuple[str, str, str, dict, int]]:
+    """(section, variant, dtype, spec, repeats) of every configuration to time."""
+    out = []
+    if "scaling" in args.sections:
+        for n in args.sizes:
+            for dt in args.dtypes:
+                for sc in args.schemes:
+                    out.append(("scaling", "full", dt, _spec(n, args.steps, sc), args.repeats))
+        for n in args.extra_sizes:
+            for dt in args.dtypes:
+                spec = _spec(n, args.extra_steps, "trapezoid")
+                out.append(("scaling", "full", dt, spec, args.extra_repeats))
+    n, st = args.variant_n, args.variant_steps
+    if "physics" in args.sections:
+        for dt in args.dtypes:
+            out.append(
+                (
+                    "physics",
+                    "normal-only cap12",
+                    dt,
+                    _spec(n, st, capacity=12, normal_only=True),
+                    args.repeats,
+                )
+            )
+            out.append(("physics", "full cap12", dt, _spec(n, st, capacity=12), args.repeats))
+            out.append(("physics", "full cap8", dt, _spec(n, st), args.repeats))
+    if "neighbors" in args.sections:
+        for dt in args.dtypes:
+            out.append(("neighbors", "skin 0.1R", dt, _spec(n, st), args.repeats))
+            out.append(("neighbors", "skin 0", dt, _spec(n, st, skin_R=0.0), args.repeats))
+    return out
+
+
+def run_throughput(args) -> list[dict]:
+    configs = plan(args)
+    load_start = loadavg()
+    date = datetime.datetime.now().isoformat(timespec="seconds")
+    pool = WorkerPool(sorted({c[2] for c in configs}))
+    times: dict[int, list] = {i: [] for i in range(len(configs))}
+    info: dict[int, dict] = {}
+    try:
+        for r in range(max(c[4] for c in configs)):
+            for i, (section, variant, dt, spec, reps) in enumerate(configs):
+                if r >= reps:
+                    continue
+                res = pool.call(dt, {"cmd": "run", "spec": spec})
+                times[i].append(res["seconds"])
+                info[i] = res
+                print(
+                    f"round {r} {section:9s} {variant:18s} n={spec['n']:3d} {dt} "
+                    f"{spec['scheme']:11s} {res['seconds']:8.3f} s  builds {res['n_builds']}",
+                    flush=True,
+                )
+    finally:
+        pool.close()
+    load_end = loadavg()
+    cmd = command_line()
+    rows = []
+    for i, (section, variant, dt, spec, _reps) in enumerate(configs):
+        res, ts = info[i], times[i]
+        p, steps = res["particles"], spec["steps"]
+        med, best = statistics.median(ts), min(ts)
+        rows.append(
+            {
+                "section": section,
+                "variant": variant,
+                "n": spec["n"],
+                "particles": p,
+                "dtype": dt,
+                "scheme": spec["scheme"],
+                "steps": steps,
+                "capacity": spec["capacity"],
+                "skin_R": spec["skin_R"],
+                "repeats": len(ts),
+                "compile_s": round(res["compile_s"], 3),
+                "median_s": round(med, 4),
+                "min_s": round(best, 4),
+                "particle_steps_per_s": float(f"{p * steps / med:.4g}"),
+                "particle_steps_per_s_best": float(f"{p * steps / best:.4g}"),
+                "contact_updates_per_s": float(f"{res['contacts'] / 2 * steps / med:.4g}"),
+                "contacts_per_particle": round(res["contacts"] / p, 3),
+                "n_builds": res["n_builds"],
+                "mean_normal_force_final": res["mean_normal_force_final"],
+                "date": date,
+                "load_start": load_start,
+                "load_end": load_end,
+                "command": cmd,
+            }
+        )
+    return rows
+
+
+def _key(r):
+    return (r["section"], r["variant"], int(r["n"]), r["dtype"], r["scheme"], int(r["steps"]))
+
+
+def read_csv(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def slope(rows) -> float | None:
+    """Least-squares slope of log(seconds per step) vs log(particles)."""
+    pts = [
+        (math.log(float(r["particles"])), math.log(float(r["median_s"]) / float(r["steps"])))
+        for r in rows
+    ]
+    if len({x for x, _ in pts}) < 2:
+        return None
+    mx = sum(x for x, _ in pts) / len(pts)
+    my = sum(y for _, y in pts) / len(pts)
+    sxx = sum((x - mx) ** 2 for x, _ in pts)
+    return sum((x - mx) * (y - my) for x, y in pts) / sxx
+
+
+def _g(x, fmt=".3g"):
+    return format(float(x), fmt)
+
+
+def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
+    md = [
+        "# Engine forward throughput (benchmark lattice scene)",
+        "",
+        "Scene of `dem-jax bench lattice` (n^3 spheres R = 1 mm, simple cubic at 0.99 x 2R,",
+        "periodic, 6 contacts per particle, creep normal + shear with 2 Kelvin units, Coulomb",
+        "mu = 0.5, rotation, dt = 1e-5 s, capacity 8, skin 0.1 R). Timed as",
+        "`dem_jax.bench.run_bench` does (one `make_rollout(sim, measure, steps, 1)`, jit-compiled",
+        "once, compile apart), but each configuration compiled once and run `repeats` times, the",
+        "repeats of all configurations interleaved (ABAB); float64 and float32 in two worker",
+        "processes (x64 is process-wide). particle-steps/s and contact updates/s (active pairs,",
+        "each once, x steps / s) from the median; `best` from the fastest run.",
+        "Produced by `benchmarks/bench_engine.py`.",
+        "",
+        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']} "
+        f"({info['backend']}), numpy {info['numpy']}, Python {info['python']}",
+    ]
+    runs = {}
+    for r in rows:
+        runs.setdefault((r["command"], r["date"]), r)
+    for (cmd, date), r in runs.items():
+        md.append(
+            f"- run {date}: `{cmd}`; load average at start {r['load_start']}, "
+            f"at end {r['load_end']}"
+        )
+    md += [
+        "- The machine (2 cores) was shared with other jobs during these runs: expect +-20 %",
+        "  between runs and occasional 1.8x swings; compare rows of one run (same date).",
+        "",
+        "## Scaling",
+        "",
+        "| n | particles | dtype | scheme | steps | particle-steps/s | best | contact updates/s "
+        "| median s | min s | compile s | builds |",
+        "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    sc = [r for r in rows if r["section"] == "scaling"]
+    sc.sort(key=lambda r: (r["dtype"], r["scheme"], int(r["n"])))
+    for r in sc:
+        md.append(
+            f"| {r['n']} | {r['particles']} | {r['dtype']} | {r['scheme']} | {r['steps']} | "
+            f"{_g(r['particle_steps_per_s'])} | {_g(r['particle_steps_per_s_best'])} | "
+            f"{_g(r['contact_updates_per_s'])} | {_g(r['median_s'], '.4f')} | "
+            f"{_g(r['min_s'], '.4f')} | {_g(r['compile_s'], '.2f')} | {r['n_builds']} |"
+        )
+    md += [
+        "",
+        "Log-log slope of (median seconds / step) vs particles (1 = linear cost):",
+        "",
+        "| dtype | scheme | sizes | slope |",
+        "|---|---|---|---:|",
+    ]
+    groups = {}
+    for r in sc:
+        groups.setdefault((r["dtype"], r["scheme"]), []).append(r)
+    for (dt, scheme), g in sorted(groups.items()):
+        main = [r for r in g if int(r["n"]) in main_sizes]
+        for label, sel in (("main", main), ("all", g)):
+            s = slope(sel)
+            if s is None or (label == "all" and len(sel) == len(main)):
+                continue
+            ns = ", ".join(str(r["n"]) for r in sel)
+            md.append(f"| {dt} | {scheme} | n = {ns} | {s:.2f} |")
+
+    def ratio_table(section, base, title, note):
+        sel = [r for r in rows if r["section"] == section]
+        if not sel:
+            return []
+        out = [
+            "",
+            f"## {title}",
+            "",
+            note,
+            "",
+            "| variant | dtype | n | steps | capacity | skin / R | particle-steps/s | best | "
+            f"median s | min s | builds | speed-up vs {base} (median; min) |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in sorted(sel, key=lambda r: (r["dtype"], r["variant"])):
+            ref = [b for b in sel if b["variant"] == base and b["dtype"] == r["dtype"]]
+            sp = ""
+            if ref:
+                b = ref[0]
+                sp = (
+                    f"{float(b['median_s']) / float(r['median_s']):.2f}; "
+                    f"{float(b['min_s']) / float(r['min_s']):.2f}"
+                )
+            out.append(
+                f"| {r['variant']} | {r['dtype']} | {r['n']} | {r['steps']} | {r['capacity']} | "
+                f"{r['skin_R']} | {_g(r['particle_steps_per_s'])} | "
+                f"{_g(r['particle_steps_per_s_best'])} | {_g(r['median_s'], '.4f')} | "
+                f"{_g(r['min_s'], '.4f')} | {r['n_builds']} | {sp} |"
+            )
+        return out
+
+    md += ratio_table(
+        "physics",
+        "full cap12",
+        "Model only what a scene requires: normal-only vs full physics",
+        "normal-only: the `[contact.shear]` table removed from the config dict, so the scene has "
+        "no shear state,\nno rotation and no Coulomb cap (the compiled step does none of it). "
+        "Few steps and capacity 12:\na frictionless simple-cubic lattice is unstable over long "
+        "runs. `full cap8` is the default capacity\n(the cost of 4 more, mostly empty, slots).",
+    )
+    md += ratio_table(
+        "neighbors",
+        "skin 0",
+        "Neighbour policy: Verlet skin vs rebuilding every step",
+        "skin 0: `neighbors.skin = 0`; `maybe_rebuild` then rebuilds whenever any particle "
+        "moved at all (here:\nevery step, `builds` = steps + 1 with the allocation), each "
+        "rebuild a cell search plus the\nhistory re-match by partner id (`remap_contacts`). "
+        "skin 0.1 R: no rebuild in these runs\n(`builds` = 1, the allocation); the displacement "
+        "check runs every step.",
+    )
+    return "\n".join(md) + "\n"
+
+
+# ----------------------------------------------------------------------------- profile
+
+
+def _live_state(n: int):
+    """Bench setup at n, advanced 20 steps (contacts carry history), and its prepared material."""
+    import jax
+    import numpy as np
+
+    from dem_jax import scenes
+    from dem_jax.bench import bench_config
+    from dem_jax.rollout import make_rollout
+    from dem_jax.simulate import prepare
+
+    x64 = jax.config.jax_enable_x64
+    setup = scenes.build(bench_config(n, 20), dtype=np.float64 if x64 else np.float32)
+    sys_, _ = jax.jit(make_rollout(setup.sim, lambda m, s: (), 20, 1))(setup.material, setup.system)
+    prep = jax.jit(lambda m: prepare(setup.sim.scene, m))(setup.material)
+    return setup, jax.block_until_ready(sys_), prep
+
+
+def profile_pieces(setup, sys0, prep) -> dict:
+    """name -> (function, args): the pieces of ``simulate.make_simulation.step`` in isolation.
+
+    The code mirrors the step (benchmark scene: 3D, periodic, rotation, shear, Coulomb cap,
+    uniform material); each piece takes the arrays the previous pieces produced, precomputed.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dem_jax import contacts as ct
+    from dem_jax import creep
+    from dem_jax.neighbors import _materialize
+    from dem_jax.rollout import make_rollout
+    from dem_jax.simulate import remap_contacts
+    from dem_jax.space import displacement_fn, wrap_fn
+
+    sim = setup.sim
+    scene = sim.scene
+    dim, dt, p_count = scene.dim, scene.dt, scene.n
+    dtype = sys0.pos.dtype
+    rad = jnp.asarray(scene.radius).astype(dtype)
+    disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
+    wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
+    box = np.asarray(scene.box, float)
+    mass = jnp.asarray(scene.mass, dtype)
+    inv_m = 1.0 / mass[:, None]
+    inv_i = (1.0 / jnp.asarray(scene.inertia, dtype))[:, None]
+
+    def min_image(d):
+        comps = []
+        for c in range(dim):
+            dc = d[c]
+            if scene.periodic[c]:
+                dc = dc - box[c] * jnp.round(dc * (1.0 / box[c]))
+            comps.append(dc)
+        return comps
+
+    def integrate_first(pos, vel, force, omega, torque):
+        v_half = vel + 0.5 * dt * (force * inv_m)
+        return wrap(pos + dt * v_half), v_half, omega + 0.5 * dt * torque * inv_i
+
+    def integrate_second(v_half, w_half, force_t, torque_t):
+        force = force_t.T
+        return force, v_half + 0.5 * dt * force * inv_m, w_half + 0.5 * dt * torque_t.T * inv_i
+
+    def check(pos, ref_pos):
+        d = disp(ref_pos, pos)
+        return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+
+    def rebuild(pos, nbrs):
+        return sim.neighbor_fns.build(pos, rad, nbrs)
+
+    def remap(old_idx, new_idx, cs):
+        return remap_contacts(old_idx, new_idx, cs, p_count)
+
+    def maybe_rebuild(pos, nbrs, cs):  # the step's check + cond (the branch not taken here)
+        need = check(pos, nbrs.ref_pos)
+
+        def rb(args):
+            nb, c = args
+            new = rebuild(pos, nb)
+            return new, remap(nb.idx, new.idx, c)
+
+        return jax.lax.cond(need, rb, lambda a: a, (nbrs, cs))
+
+    def gathers(idx, pos, v_half, w_half):
+        jt = idx.T
+        valid = jt < p_count
+        j = jnp.where(valid, jt, 0)
+        return valid, j, pos.T[:, j], v_half.T[:, j], w_half.T[:, j], rad[j]
+
+    def geometry(valid, pos_j, pos, r_j):
+        d = min_image(pos_j - pos.T[:, None, :])
+        dist2 = sum(dc * dc for dc in d)
+        ok = valid & (dist2 > 0)
+        inv_dist = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
+        n = jnp.stack([dc * inv_dist for dc in d])
+        overlap = jnp.where(ok, rad[None, :] + r_j - dist2 * inv_dist, 0.0)
+        return n, overlap, ok & (overlap > 0)
+
+    def rel_velocity(vel_j, w_j, v_half, w_half, n, overlap, r_j):
+        v_rel = vel_j - v_half.T[:, None, :]
+        arm_i = (rad[None, :] - 0.5 * overlap) * n
+        arm_j = (r_j - 0.5 * overlap) * n
+        w_i = w_half.T[:, None, :]
+        return v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j), arm_i
+
+    def normal_creep(delta, normal, overlap, active, n):
+        delta = jnp.where(active, delta, 0.0)
+        normal = ct.reset(normal, active)
+        du_n = jnp.where(active, overlap - delta, 0.0)
+        normal, f_n = creep.step(prep.normal, normal, du_n)
+        f_applied = jnp.where(active, jnp.maximum(f_n, 0.0), 0.0)
+        return normal, f_applied, -f_applied * n
+
+    def projection(shear, active, n):
+        shear = ct.reset(shear, active)
+        return creep.CreepState(ct._to_plane(shear.f, n), ct._to_plane(shear.u_k, n))
+
+    def shear_creep(old, v_rel, n):
+        v_t = v_rel - ct.dot(v_rel, n) * n
+        return creep.step(prep.shear, old, v_t * dt)
+
+    def coulomb(f_t, f_applied):
+        cap = prep.mu * f_applied
+        mag2 = ct.dot(f_t, f_t)
+        slip = mag2 > cap * cap
+        return f_t * jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0)
+
+    def write_back(overlap, normal, f_t, u_k, active):
+        return ct.reset(
+            ct.ContactState(jnp.where(active, overlap, 0.0), normal, creep.CreepState(f_t, u_k)),
+            active,
+        )
+
+    def reduction(force_n, f_t, arm_i, active):
+        f_t = jnp.where(active, f_t, 0.0)
+        return jnp.sum(force_n + f_t, axis=1), jnp.sum(ct.cross(arm_i, f_t), axis=-2)
+
+    def pair_law(cs, n, overlap, v_rel, active):
+        return ct.pair_law(prep.normal, prep.shear, cs, n, overlap, v_rel, active, dt, prep.mu)
+
+    def step(s):
+        return sim.step(prep, s)
+
+    roll = make_rollout(sim, lambda m, s: (), 20, 1)
+
+    def steps20(mat, s):
+        return roll(mat, s)[0]
+
+    # ---- prototypes of optimisations (not in the engine): the step rebuilt from the pieces
+    slots = sys0.nbrs.idx.shape[1]
+
+    def gathers_1d(idx, pos, v_half, w_half):
+        """Slot-major 1-D gathers per component (flat (S * P,) indices) instead of row gathers."""
+        jt = idx.T
+        valid = jt < p_count
+        j = jnp.where(valid, jt, 0)
+        jf = j.reshape(-1)
+
+        def take(x):  # x (P,) -> (S, P)
+            return x.at[jf].get(mode="promise_in_bounds").reshape(j.shape)
+
+        def comps(a):
+            return jnp.stack([take(a[:, c]) for c in range(a.shape[1])])
+
+        return valid, j, comps(pos), comps(v_half), comps(w_half), take(rad)
+
+    def proto_step(s, gather_1d=False, materialize=False, unrolled=False):
+        pos, v_half, w_half = integrate_first(s.pos, s.vel, s.force, s.omega, s.torque)
+        nbrs, cs = maybe_rebuild(pos, s.nbrs, s.contacts)
+        g = gathers_1d if gather_1d else gathers
+        valid, j, pos_j, vel_j, w_j, r_j = g(nbrs.idx, pos, v_half, w_half)
+        n, overlap, active = geometry(valid, pos_j, pos, r_j)
+        if materialize:
+            n, overlap, active = _materialize(n, overlap, active)
+        v_rel, arm_i = rel_velocity(vel_j, w_j, v_half, w_half, n, overlap, r_j)
+        if materialize:
+            v_rel, arm_i = _materialize(v_rel, arm_i)
+        res = ct.pair_law(prep.normal, prep.shear, cs, n, overlap, v_rel, active, dt, prep.mu)
+        if unrolled:
+            force_t = sum(res.force[:, k] for k in range(slots))
+            torque_t = sum(ct.cross(arm_i[:, k], res.f_t[:, k]) for k in range(slots))
+        else:
+            force_t = jnp.sum(res.force, axis=1)
+            torque_t = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)
+        force, vel, omega = integrate_second(v_half, w_half, force_t, torque_t)
+        return s._replace(
+            pos=pos,
+            vel=vel,
+            force=force,
+            omega=omega,
+            torque=torque_t.T,
+            contacts=res.state,
+            nbrs=nbrs,
+            time=s.time + dt,
+        )
+
+    def proto20(**flags):
+        def run(s):
+            return jax.lax.scan(lambda c, _: (proto_step(c, **flags), None), s, None, 20)[0]
+
+        return run
+
+    # The chain of intermediates, evaluated once (jit'ed) to feed the pieces.
+    jj = jax.jit
+    s = sys0
+    pos, v_half, w_half = jj(integrate_first)(s.pos, s.vel, s.force, s.omega, s.torque)
+    cs = s.contacts
+    valid, j, pos_j, vel_j, w_j, r_j = jj(gathers)(s.nbrs.idx, pos, v_half, w_half)
+    n, overlap, active = jj(geometry)(valid, pos_j, pos, r_j)
+    v_rel, arm_i = jj(rel_velocity)(vel_j, w_j, v_half, w_half, n, overlap, r_j)
+    normal, f_applied, force_n = jj(normal_creep)(cs.delta, cs.normal, overlap, active, n)
+    old = jj(projection)(cs.shear, active, n)
+    shear, f_t = jj(shear_creep)(old, v_rel, n)
+    f_cap = jj(coulomb)(f_t, f_applied)
+    force_t, torque_t = jj(reduction)(force_n, f_cap, arm_i, active)
+    new_nbrs = jj(rebuild)(pos, s.nbrs)
+    # half-list cost estimate: the scatter-add that would give each partner its reaction
+    half_j = jnp.where(s.nbrs.idx > jnp.arange(p_count)[:, None], s.nbrs.idx, p_count).T
+
+    def scatter_half(hj, f_t, t_t):
+        """Add S * P / 2 pair forces and torques onto the partners (P, 3) by scatter-add."""
+        keep = hj < p_count
+        jh = jnp.where(keep, hj, 0).reshape(-1)
+        f = jnp.where(keep[None], jnp.broadcast_to(f_t[:, None, :], (3,) + hj.shape), 0.0)
+        t = jnp.where(keep[None], jnp.broadcast_to(t_t[:, None, :], (3,) + hj.shape), 0.0)
+        f = f.reshape(3, -1).T
+        t = t.reshape(3, -1).T
+        zero = jnp.zeros((p_count, 3), f.dtype)
+        return zero.at[jh].add(f, mode="promise_in_bounds"), zero.at[jh].add(
+            t, mode="promise_in_bounds"
+        )
+
+    tri_a = jnp.ones(TRIAD_ELEMENTS, dtype)
+    tri_b = jnp.full(TRIAD_ELEMENTS, 0.5, dtype)
+    return {
+        TRIAD: (lambda a, b: 1.5 * a + b, (tri_a, tri_b)),
+        "integrate: kick + drift (+ spin kick)": (
+            integrate_first,
+            (s.pos, s.vel, s.force, s.omega, s.torque),
+        ),
+        "maybe_rebuild: displacement check only": (check, (pos, s.nbrs.ref_pos)),
+        "maybe_rebuild: check + cond (not taken)": (maybe_rebuild, (pos, s.nbrs, cs)),
+        "neighbour rebuild (cell search)": (rebuild, (pos, s.nbrs)),
+        "history re-match (remap_contacts)": (remap, (s.nbrs.idx, new_nbrs.idx, cs)),
+        "rebuild + re-match (taken branch)": (
+            lambda p, nb, c: (lambda new: (new, remap(nb.idx, new.idx, c)))(rebuild(p, nb)),
+            (pos, s.nbrs, cs),
+        ),
+        "gathers of neighbour data (pos, vel, spin, radius)": (
+            gathers,
+            (s.nbrs.idx, pos, v_half, w_half),
+        ),
+        "geometry + minimum image (n, overlap, active)": (geometry, (valid, pos_j, pos, r_j)),
+        "relative velocity at the contact point (spin)": (
+            rel_velocity,
+            (vel_j, w_j, v_half, w_half, n, overlap, r_j),
+        ),
+        "normal creep step (reset, du_n, step, f_applied)": (
+            normal_creep,
+            (cs.delta, cs.normal, overlap, active, n),
+        ),
+        "shear history reset + projection to the plane": (projection, (cs.shear, active, n)),
+        "shear creep step (v_t, step)": (shear_creep, (old, v_rel, n)),
+        "Coulomb cap": (coulomb, (f_t, f_applied)),
+        "state write-back (reset of the new state)": (
+            write_back,
+            (overlap, normal, f_cap, shear.u_k, active),
+        ),
+        "force + torque reduction over slots": (reduction, (force_n, f_cap, arm_i, active)),
+        "integrate: final kick": (integrate_second, (v_half, w_half, force_t, torque_t)),
+        "pair_law as one function (normal..write-back)": (
+            pair_law,
+            (cs, n, overlap, v_rel, active),
+        ),
+        "whole step, one call (jit(sim.step))": (step, (s,)),
+        "whole step in the rollout (scan of 20) / 20": (steps20, (setup.material, s)),
+        PROTO + "the engine's step rebuilt from the pieces": (proto20(), (s,)),
+        PROTO + "1-D slot-major gathers": (proto20(gather_1d=True), (s,)),
+        PROTO + "materialised geometry (n, overlap, active, v_rel, arm)": (
+            proto20(materialize=True),
+            (s,),
+        ),
+        PROTO + "slot sums written out": (proto20(unrolled=True), (s,)),
+        PROTO + "1-D gathers + materialised geometry": (
+            proto20(gather_1d=True, materialize=True),
+            (s,),
+        ),
+        SCATTER: (scatter_half, (half_j, force_t, torque_t)),
+    }
+
+
+def profile_piece(worker: Worker, n: int, name: str, target_s: float) -> dict:
+    import jax
+
+    entry = _profile_entry(worker, n)
+    fn, args = entry["pieces"][name]
+    if name not in entry["compiled"]:
+        t0 = time.perf_counter()
+        c = jax.jit(fn).lower(*args).compile()
+        jax.block_until_ready(c(*args))
+        entry["compiled"][name] = (c, time.perf_counter() - t0)
+    c, t_c = entry["compiled"][name]
+    t0 = time.perf_counter()
+    jax.block_until_ready(c(*args))
+    first = time.perf_counter() - t0
+    calls = max(3, min(200, int(target_s / max(first, 1e-6))))
+    ts = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        jax.block_until_ready(c(*args))
+        ts.append(time.perf_counter() - t0)
+    scale = 20.0 if "/ 20" in name else 1.0
+    m = c.memory_analysis()
+    return {
+        "io_bytes": (m.argument_size_in_bytes + m.output_size_in_bytes) / scale,
+        "median_ms": 1e3 * statistics.median(ts) / scale,
+        "min_ms": 1e3 * min(ts) / scale,
+        "calls": calls,
+        "compile_s": t_c,
+    }
+
+
+# HLO text of XLA:CPU: computations "%name (params) -> type {", instructions
+# "  [ROOT] %name = type opcode(operands), attrs".
+_COMP = re.compile(r"^(ENTRY )?%(\S+) \((.*)\) -> (.*) \{\s*$")
+_INSTR = re.compile(r"^\s+(?:ROOT )?%(\S+) = (.*)$")
+_BYTES = {
+    "f64": 8,
+    "s64": 8,
+    "u64": 8,
+    "f32": 4,
+    "s32": 4,
+    "u32": 4,
+    "pred": 1,
+    "f16": 2,
+    "bf16": 2,
+    "s8": 1,
+    "u8": 1,
+    "s16": 2,
+    "u16": 2,
+}
+
+
+_SHAPE = r"\b(" + "|".join(_BYTES) + r")\[([\d,]*)\]"
+
+
+def _shape_bytes(text: str) -> int:
+    total = 0
+    for dt, dims in re.findall(_SHAPE, text):
+        size = 1
+        for d in filter(None, dims.split(",")):
+            size *= int(d)
+        total += _BYTES[dt] * size
+    return total
+
+
+def _split_type(rest: str) -> tuple[str, str]:
+    """'type opcode(...)...' -> (type, remainder starting at the opcode)."""
+    if rest.startswith("("):
+        depth = 0
+        for i, ch in enumerate(rest):
+            depth += ch == "("
+            depth -= ch == ")"
+            if depth == 0:
+                return rest[: i + 1], rest[i + 1 :].lstrip()
+    ty, _, tail = rest.partition(" ")
+    return ty, tail
+
+
+def parse_hlo(text: str) -> tuple[dict, str]:
+    """{computation: {"params": str, "instrs": [(name, opcode, type, line)]}}, entry name."""
+    comps, cur, entry = {}, None, None
+    for line in text.splitlines():
+        m = _COMP.match(line)
+        if m:
+            cur = m.group(2)
+            comps[cur] = {"params": m.group(3), "instrs": []}
+            if m.group(1):
+                entry = cur
+            continue
+        if cur is None:
+            continue
+        if line.startswith("}"):
+            cur = None
+            continue
+        m = _INSTR.match(line)
+        if m:
+            ty, tail = _split_type(m.group(2))
+            opcode = tail.split("(", 1)[0].strip()
+            comps[cur]["instrs"].append((m.group(1), opcode, ty, line))
+    return comps, entry
+
+
+def _called(line: str, key: str) -> list[str]:
+    m = re.search(key + r"=\{?([^}\s,]+(?:, %[^}\s,]+)*)\}?", line)
+    return [c.strip().lstrip("%") for c in m.group(1).split(",")] if m else []
+
+
+def _fused_opcodes(comps, name, seen=None) -> dict:
+    """Opcode histogram inside a fused computation (and the fusions nested in it)."""
+    hist: dict = {}
+    for _, op, _, line in comps.get(name, {"instrs": []})["instrs"]:
+        hist[op] = hist.get(op, 0) + 1
+        for sub in _called(line, "calls"):
+            for k, v in _fused_opcodes(comps, sub).items():
+                hist[k] = hist.get(k, 0) + v
+    return hist
+
+
+def loop_stats(comps: dict, body: str) -> dict:
+    """Kernels of one while body: top-level opcodes, opcodes inside its fusions, bytes."""
+    top, inner, kinds = {}, {}, {}
+    out_b = in_b = 0
+    conds = []
+    for _, op, ty, line in comps[body]["instrs"]:
+        top[op] = top.get(op, 0) + 1
+        if op in ("parameter", "get-tuple-element", "tuple", "constant", "bitcast"):
+            continue
+        out_b += _shape_bytes(ty)
+        if op == "fusion":
+            k = re.search(r"kind=(\w+)", line)
+            kinds[k.group(1) if k else "?"] = kinds.get(k.group(1) if k else "?", 0) + 1
+            for sub in _called(line, "calls"):
+                in_b += _shape_bytes(comps[sub]["params"])
+                for kk, v in _fused_opcodes(comps, sub).items():
+                    inner[kk] = inner.get(kk, 0) + v
+        if op == "conditional":
+            conds.append(
+                _called(line, "branch_computations")
+                or _called(line, "true_computation") + _called(line, "false_computation")
+            )
+    return {
+        "top": top,
+        "inner": inner,
+        "fusion_kinds": kinds,
+        "out_bytes": out_b,
+        "fusion_in_bytes": in_b,
+        "conditionals": conds,
+    }
+
+
+def analyse_hlo(text: str, steps: int, particles: int, slots: int) -> dict:
+    """Loop-body statistics of a compiled rollout (the while loop with ``steps`` trips)."""
+    comps, entry = parse_hlo(text)
+    whiles = []
+
+    def visit(name, depth):
+        for _, op, _, line in comps[name]["instrs"]:
+            if op == "while":
+                body = _called(line, "body")[0]
+                trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                whiles.append((body, int(trip.group(1)) if trip else None, depth))
+                visit(body, depth + 1)
+            for sub in (
+                _called(line, "branch_computations")
+                + _called(line, "true_computation")
+                + _called(line, "false_computation")
+            ):
+                visit(sub, depth + 1)
+
+    visit(entry, 0)
+    body = next((b for b, t, _ in whiles if t == steps), None)
+    if body is None:  # the biggest loop body
+        body = max(whiles, key=lambda w: len(comps[w[0]]["instrs"]))[0]
+    st = loop_stats(comps, body)
+    # fusions that read slot-sized gathered arrays, and that recompute the minimum image
+    ps = f"[{particles * slots}"
+    reading, rounding = 0, 0
+    for _, op, _, line in comps[body]["instrs"]:
+        if op != "fusion":
+            continue
+        sub = _called(line, "calls")[0]
+        reading += ps in comps[sub]["params"]
+        rounding += any(k.startswith("round-nearest") for k in _fused_opcodes(comps, sub))
+    st["fusions_reading_gathered"] = reading
+    st["fusions_with_round"] = rounding
+    branches = []
+    for br in st["conditionals"]:
+        branches.append([{"name": b, **loop_stats(comps, b)} for b in br])
+    return {
+        "particles": particles,
+        "steps": steps,
+        "loop_body": body,
+        "whiles": whiles,
+        "body": st,
+        "branches": branches,
+        "hlo_lines": len(text.splitlines()),
+    }
+
+
+def hlo_report(n: int, steps: int, dump: str | None) -> dict:
+    """The engine's rollout of ``steps`` steps at n, compiled; its loop body analysed."""
+    import jax
+
+    from dem_jax.rollout import make_rollout
+
+    setup, sys0, _ = _live_state(n)
+    fn = jax.jit(make_rollout(setup.sim, lambda m, s: (), steps, 1))
+    text = fn.lower(setup.material, sys0).compile().as_text()
+    if dump:
+        Path(dump).write_text(text)
+    return analyse_hlo(text, steps, setup.sim.scene.n, sys0.nbrs.idx.shape[1])
+
+
+def _profile_entry(worker: Worker, n: int) -> dict:
+    if n not in worker.profile_cache:
+        setup, sys0, prep = _live_state(n)
+        worker.profile_cache[n] = {
+            "pieces": profile_pieces(setup, sys0, prep),
+            "compiled": {},
+            "sys0": sys0,
+            "radius": setup.sim.scene.radius,
+        }
+    return worker.profile_cache[n]
+
+
+def proto_report(worker: Worker, n: int, dump: str | None) -> dict:
+    """HLO of the combined prototype's loop, and every prototype's agreement with the
+    engine after 20 steps (max |difference| / max |value| of force, velocity, position)."""
+    import jax
+    import numpy as np
+
+    e = _profile_entry(worker, n)
+    fn, args = e["pieces"][PROTO + "1-D gathers + materialised geometry"]
+    text = jax.jit(fn).lower(*args).compile().as_text()
+    if dump:
+        Path(dump).write_text(text)
+    sys0 = e["sys0"]
+    out = analyse_hlo(text, 20, sys0.pos.shape[0], sys0.nbrs.idx.shape[1])
+    ref_fn, ref_args = e["pieces"][RSTEP]
+    ref = jax.jit(ref_fn)(*ref_args)
+
+    def mean_fn(s):
+        act = np.asarray(s.contacts.delta) > 0
+        return float(np.sum(np.where(act, np.maximum(np.asarray(s.contacts.normal.f), 0), 0)))
+
+    r_mean = float(np.mean(np.asarray(e["radius"])))
+    agree = {}
+    for name in PROTOS:
+        f, a = e["pieces"][name]
+        got = jax.jit(f)(*a)
+        agree[name] = {
+            "mean_fn": abs(mean_fn(got) / mean_fn(ref) - 1.0),
+            "pos": float(np.max(np.abs(np.asarray(got.pos) - np.asarray(ref.pos)))) / r_mean,
+        }
+    out["agreement"] = agree
+    return out
+
+
+def run_profile(args) -> None:
+    load_start = loadavg()
+    date = datetime.datetime.now().isoformat(timespec="seconds")
+    pool = WorkerPool(args.dtypes)
+    res: dict = {}
+    try:
+        # piece names from a throw-away call (cheap: the state is cached in the worker)
+        first = "whole step, one call (jit(sim.step))"
+        for dt in args.dtypes:
+            pool.call(dt, {"cmd": "piece", "n": args.profile_n, "name": first, "target_s": 0.05})
+        for r in range(args.repeats):
+            for name in PIECE_ORDER + PROTOS:
+                for dt in args.dtypes:
+                    out = pool.call(
+                        dt,
+                        {
+                            "cmd": "piece",
+                            "n": args.profile_n,
+                            "name": name,
+                            "target_s": args.piece_seconds,
+                        },
+                    )
+                    res.setdefault((name, dt), []).append(out)
+                    print(f"round {r} {dt} {name:55s} {out['median_ms']:9.3f} ms", flush=True)
+        hlo = {}
+        for dt in args.dtypes:
+            hlo[dt] = pool.call(
+                dt,
+                {
+                    "cmd": "hlo",
+                    "n": args.profile_n,
+                    "steps": 50,
+                    "dump": args.hlo_dump and f"{args.hlo_dump}.{dt}.hlo",
+                },
+            )
+            hlo[dt]["proto"] = pool.call(
+                dt,
+                {
+                    "cmd": "proto",
+                    "n": args.profile_n,
+                    "dump": args.hlo_dump and f"{args.hlo_dump}.proto.{dt}.hlo",
+                },
+            )
+    finally:
+        pool.close()
+    load_end = loadavg()
+    info = machine_info()
+    text = profile_md(res, hlo, args, info, date, load_start, load_end)
+    path = args.out / "engine_profile.md"
+    old = path.read_text() if path.exists() else ""
+    block = f"{PROFILE_BEGIN}\n{text}{PROFILE_END}"
+    if PROFILE_BEGIN in old and PROFILE_END in old:
+        a, rest = old.split(PROFILE_BEGIN, 1)
+        _, b = rest.split(PROFILE_END, 1)
+        new = a + block + b
+    else:
+        new = "# Engine profile\n\n" + block + "\n" + old
+    path.write_text(new)
+    if args.raw:
+        raw = {"pieces": {f"{k[0]} | {k[1]}": v for k, v in res.items()}, "hlo": hlo}
+        Path(args.raw).write_text(json.dumps(raw, indent=1))
+    print(f"wrote {path}")
+
+
+PROTO = "prototype (scan of 20) / 20: "
+SCATTER = "half-list estimate: scatter-add of pair force + torque onto partners"
+RSTEP = "whole step in the rollout (scan of 20) / 20"
+TRIAD = "reference: triad 1.5 a + b over 2^23 elements"
+TRIAD_ELEMENTS = 2**23
+PIECE_ORDER = [
+    TRIAD,
+    "integrate: kick + drift (+ spin kick)",
+    "maybe_rebuild: displacement check only",
+    "maybe_rebuild: check + cond (not taken)",
+    "gathers of neighbour data (pos, vel, spin, radius)",
+    "geometry + minimum image (n, overlap, active)",
+    "relative velocity at the contact point (spin)",
+    "normal creep step (reset, du_n, step, f_applied)",
+    "shear history reset + projection to the plane",
+    "shear creep step (v_t, step)",
+    "Coulomb cap",
+    "state write-back (reset of the new state)",
+    "force + torque reduction over slots",
+    "integrate: final kick",
+    "pair_law as one function (normal..write-back)",
+    "whole step, one call (jit(sim.step))",
+    "whole step in the rollout (scan of 20) / 20",
+    "neighbour rebuild (cell search)",
+    "history re-match (remap_contacts)",
+    "rebuild + re-match (taken branch)",
+    SCATTER,
+]
+PROTOS = [
+    PROTO + "the engine's step rebuilt from the pieces",
+    PROTO + "1-D slot-major gathers",
+    PROTO + "materialised geometry (n, overlap, active, v_rel, arm)",
+    PROTO + "slot sums written out",
+    PROTO + "1-D gathers + materialised geometry",
+]
+# the pieces that make up one step without a rebuild (summed in the table)
+STEP_PIECES = PIECE_ORDER[1:2] + PIECE_ORDER[3:14]
+
+
+def _agree(ag) -> str:
+    return "" if ag is None else f"{ag['mean_fn']:.0e}; {ag['pos']:.0e}"
+
+
+_SKIP = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+
+
+def _kernels(h) -> int:
+    return sum(v for k, v in h["body"]["top"].items() if k not in _SKIP)
+
+
+def _traffic(h) -> int:
+    """Bytes per step of the loop body: kernel outputs written + fusion parameters read."""
+    return h["body"]["out_bytes"] + h["body"]["fusion_in_bytes"]
+
+
+def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
+    dts = args.dtypes
+    med = {k: statistics.median(x["median_ms"] for x in v) for k, v in res.items()}
+    best = {k: min(x["min_ms"] for x in v) for k, v in res.items()}
+    p = hlo[dts[0]]["particles"]
+    lines = [
+        f"Generated by `{command_line()}` on {date}; load average at start {load_start}, at "
+        f"end {load_end}; nproc = {info['nproc']}, CPU: {info['cpu']}, jax {info['jax']} "
+        f"({info['backend']}).",
+        "",
+        f"### Pieces of one step in isolation (n = {args.profile_n}, {p} particles, 8 slots)",
+        "",
+        "Each piece jit-compiled on its own and called on precomputed inputs from a live state "
+        "(20 steps into the run);\nms per call: median over rounds of the per-round median "
+        f"(rounds interleaved over pieces and dtypes, {args.repeats} rounds), and the minimum. "
+        "`share` is\nthe median over the whole step in the rollout. MB in+out: the piece's "
+        "arguments + outputs (`memory_analysis`),\nthe least traffic it can have; GB/s: that "
+        "over the min time (the triad's is the machine's streaming rate).",
+        "",
+        "| piece | "
+        + " | ".join(f"{d} ms | {d} min | {d} share | {d} MB in+out | {d} GB/s" for d in dts)
+        + " |",
+        "|---|" + "---:|---:|---:|---:|---:|" * len(dts),
+    ]
+    io = {k: v[-1]["io_bytes"] for k, v in res.items()}
+    whole = {d: med[(RSTEP, d)] for d in dts}
+    for name in PIECE_ORDER:
+        cells = []
+        for d in dts:
+            cells.append(
+                f"{med[(name, d)]:.3f} | {best[(name, d)]:.3f} | "
+                f"{100 * med[(name, d)] / whole[d]:.0f}% | {io[(name, d)] / 1e6:.2f} | "
+                f"{io[(name, d)] / 1e6 / best[(name, d)]:.1f}"
+            )
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    cells = []
+    for d in dts:
+        s = sum(med[(k, d)] for k in STEP_PIECES)
+        sb = sum(best[(k, d)] for k in STEP_PIECES)
+        mb = sum(io[(k, d)] for k in STEP_PIECES) / 1e6
+        cells.append(f"{s:.3f} | {sb:.3f} | {100 * s / whole[d]:.0f}% | {mb:.2f} | {mb / sb:.1f}")
+    lines.append("| sum of the pieces of a step without rebuild | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "### Compiled loop body (XLA:CPU HLO of the rollout, 50 steps)",
+        "",
+        "Counts over the while body of the step loop (`known_trip_count` 50): top-level "
+        "instructions (each fusion\nor unfused op is one kernel / one pass over memory), the "
+        "ops inside its fusions, and the bytes\nwritten by the kernels (outputs) and read by "
+        "the fusions (parameters) per step.",
+        "",
+        "| | " + " | ".join(dts) + " |",
+        "|---|" + "---:|" * len(dts),
+    ]
+
+    def row(label, f):
+        lines.append(f"| {label} | " + " | ".join(str(f(hlo[d])) for d in dts) + " |")
+
+    def top(h, op):
+        return h["body"]["top"].get(op, 0)
+
+    def inner(h, op):
+        return h["body"]["inner"].get(op, 0)
+
+    skip = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+    row("kernels (top-level ops, less parameter/tuple/constant/bitcast)", _kernels)
+    row("fusions", lambda h: top(h, "fusion"))
+    row(
+        "fusion kinds",
+        lambda h: ", ".join(f"{k} {v}" for k, v in sorted(h["body"]["fusion_kinds"].items())),
+    )
+    for op in (
+        "copy",
+        "transpose",
+        "gather",
+        "scatter",
+        "reduce",
+        "conditional",
+        "sort",
+        "custom-call",
+    ):
+        row(f"unfused `{op}`", lambda h, op=op: top(h, op))
+    for op in (
+        "gather",
+        "transpose",
+        "copy",
+        "reduce",
+        "dynamic-slice",
+        "concatenate",
+        "broadcast",
+        "select",
+    ):
+        row(f"`{op}` inside fusions", lambda h, op=op: inner(h, op))
+    row(
+        "fusions reading gathered (slot-sized) neighbour data",
+        lambda h: h["body"]["fusions_reading_gathered"],
+    )
+    row(
+        "fusions recomputing the minimum image (contain round-nearest)",
+        lambda h: h["body"]["fusions_with_round"],
+    )
+    row("MB written per step (kernel outputs)", lambda h: f"{h['body']['out_bytes'] / 1e6:.1f}")
+    row(
+        "MB read per step by fusions (parameters)",
+        lambda h: f"{h['body']['fusion_in_bytes'] / 1e6:.1f}",
+    )
+    lines.append(
+        "| GB/s of the step at that traffic (read + written / min step time) | "
+        + " | ".join(f"{_traffic(hlo[d]) / 1e6 / best[(RSTEP, d)]:.1f}" for d in dts)
+        + " |"
+    )
+    for i in range(len(hlo[dts[0]]["branches"])):
+        for bi in range(len(hlo[dts[0]]["branches"][i])):
+            row(
+                f"conditional {i} branch {bi}: kernels / fusions / gathers in fusions / sorts",
+                lambda h, i=i, bi=bi: "{} / {} / {} / {}".format(
+                    sum(v for k, v in h["branches"][i][bi]["top"].items() if k not in skip),
+                    h["branches"][i][bi]["top"].get("fusion", 0),
+                    h["branches"][i][bi]["inner"].get("gather", 0),
+                    h["branches"][i][bi]["top"].get("sort", 0)
+                    + h["branches"][i][bi]["inner"].get("sort", 0),
+                ),
+            )
+    lines += [
+        "",
+        "The same counts for the prototype with 1-D gathers + materialised geometry (below; "
+        "its loop of 20 steps): "
+        + "; ".join(
+            f"{d}: {_kernels(hlo[d]['proto'])} kernels, "
+            f"{hlo[d]['proto']['body']['top'].get('fusion', 0)} fusions, "
+            f"{hlo[d]['proto']['body']['inner'].get('transpose', 0)} transposes and "
+            f"{hlo[d]['proto']['body']['inner'].get('gather', 0)} gathers in fusions, "
+            f"{hlo[d]['proto']['body']['fusions_reading_gathered']} fusions reading gathered "
+            f"data, {hlo[d]['proto']['body']['fusions_with_round']} with a minimum image, "
+            f"{_traffic(hlo[d]['proto']) / 1e6:.1f} MB per step"
+            for d in dts
+        )
+        + ".",
+        "",
+        "### Prototypes (measurements of proposals; NOT in the engine)",
+        "",
+        "The step rebuilt from the pieces above (same physics), in a `lax.scan` of 20 steps, "
+        "with one change each\n(and the two that help, together): "
+        "1-D slot-major gathers: `x[:, c].at[j.ravel()].get()` per component instead of the row "
+        "gather `x.T[:, j]`\n(XLA turns that into a particle-major `(P*S, 3)` gather read "
+        "transposed by every consumer);\n"
+        "materialised geometry: `n, overlap, active, v_rel, arm` stored once "
+        "(`neighbors._materialize`, a no-op scatter)\ninstead of recomputed in every consumer "
+        "fusion; slot sums written out: `sum(x[:, k] for k in range(S))` instead\nof "
+        "`jnp.sum(x, axis=1)` (a reduction kernel). `agreement` after 20 steps vs the engine's "
+        "rollout: relative\ndifference of the mean applied normal force; max |position "
+        "difference| / R. (Net particle forces are\nsums of six nearly cancelling contact "
+        "forces, so they show rounding differences ~100x amplified.)",
+        "",
+        "| prototype | "
+        + " | ".join(f"{d} ms | {d} min | {d} x engine (median; min) | {d} agreement" for d in dts)
+        + " |",
+        "|---|" + "---:|---:|---:|---:|" * len(dts),
+    ]
+    for name in [RSTEP] + PROTOS:
+        cells = []
+        for d in dts:
+            ag = hlo[d]["proto"]["agreement"].get(name)
+            cells.append(
+                f"{med[(name, d)]:.3f} | {best[(name, d)]:.3f} | "
+                f"{med[(RSTEP, d)] / med[(name, d)]:.2f}; {best[(RSTEP, d)] / best[(name, d)]:.2f}"
+                f" | {_agree(ag)}"
+            )
+        label = "the engine (rollout)" if name == RSTEP else name[len(PROTO) :]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for d in dts:
+        top_ops = ", ".join(
+            f"{k} {v}" for k, v in sorted(hlo[d]["body"]["top"].items(), key=lambda kv: -kv[1])
+        )
+        lines.append(f"- {d} top-level opcodes of the loop body: {top_ops}")
+    lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--worker", choices=("float32", "float64"), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--sections",
+        nargs="+",
+        default=["scaling", "physics", "neighbors"],
+        choices=("scaling", "physics", "neighbors"),
+    )
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 16, 20, 24])
+    ap.add_argument("--steps", type=int, default=200, help="steps per run (scaling)")
+    ap.add_argument(
+        "--extra-sizes",
+        type=int,
+        nargs="*",
+        default=[],
+        help="larger n, trapezoid only, --extra-steps steps, --extra-repeats runs",
+    )
+    ap.add_argument("--extra-steps", type=int, default=100)
+    ap.add_argument("--extra-repeats", type=int, default=2)
+    ap.add_argument(
+        "--dtypes", nargs="+", default=["float64", "float32"], choices=("float64", "float32")
+    )
+    ap.add_argument(
+        "--schemes",
+        nargs="+",
+        default=["trapezoid", "exponential"],
+        choices=("trapezoid", "exponential"),
+    )
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per configuration")
+    ap.add_argument("--variant-n", type=int, default=20, help="n of the physics/neighbors runs")
+    ap.add_argument("--variant-steps", type=int, default=200)
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the rows of the existing CSV that this run does not re-measure",
+    )
+    ap.add_argument("--profile", action="store_true", help="profile one step (engine_profile.md)")
+    ap.add_argument("--profile-n", type=int, default=20)
+    ap.add_argument(
+        "--piece-seconds", type=float, default=0.3, help="time per piece per round (profile)"
+    )
+    ap.add_argument("--hlo-dump", default=None, help="write the loop HLO to PREFIX.<dtype>.hlo")
+    ap.add_argument("--raw", default=None, help="also write the raw profile numbers (JSON) here")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
+    args = ap.parse_args(argv)
+
+    if args.worker:
+        worker_main(args.worker)
+        return
+    if args.profile:
+        run_profile(args)
+        return
+    rows = run_throughput(args)
+    path = args.out / "engine_throughput.csv"
+    if args.merge:
+        new = {_key(r) for r in rows}
+        rows = [r for r in read_csv(path) if _key(r) not in new] + rows
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    (args.out / "engine_throughput.md").write_text(throughput_md(rows, machine_info()))
+    print(f"wrote {path} and {args.out / 'engine_throughput.md'}")
+
+
+if __name__ == "__main__":
+    main()
