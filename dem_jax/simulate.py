@@ -27,6 +27,7 @@ from dem_jax import contacts as ct
 from dem_jax import creep
 from dem_jax import walls as wl
 from dem_jax.neighbors import NeighborList, neighbor_list
+from dem_jax.neighbors import _materialize as materialize
 from dem_jax.space import displacement_fn, wrap_fn
 
 
@@ -385,6 +386,11 @@ def make_simulation(scene: Scene) -> Simulation:
             arm_i = (r_i - 0.5 * overlap) * n
             arm_j = (r_j - 0.5 * overlap) * n
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
+        # Store the shared geometry once: XLA:CPU would otherwise recompute it inside each of
+        # the ~20 fusions that read it (benchmarks/results/engine_profile.md: 1.7-3.3x).
+        n, overlap, active, v_rel = materialize(n, overlap, active, v_rel)
+        if scene.rotation:
+            arm_i = materialize(arm_i)
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j)
             ctt = slot_coeffs(prep.shear, j) if scene.shear else None

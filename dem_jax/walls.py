@@ -1,4 +1,5 @@
-"""Plane walls: fixed, moving at a prescribed velocity, or platens driven by a prescribed load.
+"""Rigid walls: planes (fixed, moving at a prescribed velocity, or platens driven by a prescribed
+load) and curved walls with a prescribed rotation (cylinders, pins).
 
 A plane wall w is the set {x : (x - origin_w) . normal_w = 0}; ``normal`` points into the
 granular domain. Each velocity component of a wall is either prescribed (kept at its initial
@@ -7,8 +8,19 @@ load(t) = load_target * ramp_factor(t / ramp), a smoothstep
 (3x^2 - 2x^3) that reaches the target at t = ramp with zero slope, so the load excites little
 elastic ringing. A wall is, for the contact law, a body of zero radius
 and zero spin; wall contacts keep their creep history like particle contacts (one slot per
-particle and wall). Curved walls (cylinders, pins) slot in with the same ``geometry`` contract:
+particle and wall). Every wall kind has the same ``geometry`` contract:
 (overlap, unit normal from particle to wall, wall surface velocity) per particle.
+
+Curved walls (:class:`Cylinder`, :class:`Pin`) turn rigidly about their axis (z in 3D; the
+plane's normal in 2D) through their ``center`` at a prescribed angular velocity ``omega``
+(rad/s, counter-clockwise about +z); the wall state carries the angle turned, so the geometry
+is a pure function of the state. Their surface velocity is taken at the contact point the
+step uses for the particle's spin (the middle of the overlap, x + (r - overlap/2) n):
+v = v_origin + omega e_z x (point - axis), so the wall and the particle agree on the relative
+velocity of one point. :func:`record_torque` stores, per wall, the torque the particles exert
+on it about its axis, (point - axis) x (force on the wall) summed over its contacts
+(``WallState.torque``); the drive that holds omega feeds the power -torque * omega
+(:func:`drive_power`).
 """
 
 from __future__ import annotations
@@ -56,35 +68,248 @@ class PlaneWall:
             raise ValueError(f"a load-controlled wall needs mass > 0, got {self.mass}")
 
 
+class _Rotating:
+    """Shared parts of the curved walls: prescribed translation and rotation, never load-driven
+    (the attributes :func:`advance` reads of every wall)."""
+
+    mass = 1.0
+
+    @property
+    def origin(self):
+        return self.center
+
+    @property
+    def controlled(self):
+        return (False,) * len(self.center)
+
+    @property
+    def load(self):
+        return (0.0,) * len(self.center)
+
+    def _check_vectors(self, dim):
+        if dim not in (2, 3):
+            raise ValueError(f"{type(self).__name__}: 2 or 3 components, got {dim}")
+        for name in ("center", "velocity"):
+            v = getattr(self, name)
+            if v == ():
+                object.__setattr__(self, name, (0.0,) * dim)
+            elif len(v) != dim:
+                kind = type(self).__name__
+                raise ValueError(f"{kind} {name} must have {dim} components, got {v}")
+        if not self.radius > 0:
+            raise ValueError(f"{type(self).__name__} radius must be > 0, got {self.radius}")
+
+
+@dataclass(frozen=True)
+class Cylinder(_Rotating):
+    """A cylinder of axis e_z through ``center`` (3D; the z component of the centre is unused),
+    or a circle about ``center`` (2D).
+
+    radius: m. inside: True for a barrel (the particles are inside it), False for a shaft (the
+    particles are outside). omega: rad/s about +z (the surface moves at omega e_z x r).
+    center: (dim,) a point of the axis (its length sets the dimension). velocity: (dim,) m/s, a
+    prescribed translation.
+    """
+
+    radius: float
+    center: tuple
+    inside: bool = True
+    omega: float = 0.0
+    velocity: tuple = ()
+
+    def __post_init__(self):
+        self._check_vectors(len(self.center))
+
+
+@dataclass(frozen=True)
+class Pin(_Rotating):
+    """A capsule: the points within ``radius`` of the segment a-b (3D), or a disc of centre a
+    (2D), fixed to a rotor that turns about e_z through ``center`` at ``omega`` rad/s: at angle
+    theta its ends are center + R(theta) (a - center), likewise b.
+
+    a, b: (dim,) m, the segment's ends at t = 0 (b None: a sphere in 3D; 2D pins take no b).
+    radius: m. omega: rad/s (0: a fixed pin). center: (dim,) a point of the rotor axis, default
+    the origin. velocity: (dim,) m/s, a prescribed translation of the rotor.
+    """
+
+    a: tuple
+    radius: float
+    b: tuple | None = None
+    omega: float = 0.0
+    center: tuple = ()
+    velocity: tuple = ()
+
+    def __post_init__(self):
+        dim = len(self.a)
+        if self.center == ():
+            object.__setattr__(self, "center", (0.0,) * dim)
+        self._check_vectors(dim)
+        if self.b is not None:
+            if dim == 2:
+                raise ValueError("a 2D pin is a disc: give its centre a and no b")
+            if len(self.b) != dim:
+                raise ValueError(f"pin end b must have {dim} components, got {self.b}")
+            if np.allclose(self.a, self.b, rtol=0.0, atol=0.0):
+                object.__setattr__(self, "b", None)
+
+
 class WallState(NamedTuple):
-    """origin (W, dim) m, velocity (W, dim) m/s."""
+    """origin (W, dim) m (a curved wall's axis point), velocity (W, dim) m/s; with curved walls
+    also angle (W,) rad, the angle turned since t = 0 (wrapped to [0, 2 pi)), and torque (W,)
+    N m, the particles' torque on each wall about its axis at the last step (0 for planes).
+    Scenes of plane walls only carry None there (no extra leaf)."""
 
     origin: jax.Array
     velocity: jax.Array
+    angle: jax.Array | None = None
+    torque: jax.Array | None = None
 
 
-def init_walls(walls: tuple[PlaneWall, ...], dtype) -> WallState:
-    return WallState(
-        jnp.asarray([w.origin for w in walls], dtype).reshape(len(walls), -1),
-        jnp.asarray([w.velocity for w in walls], dtype).reshape(len(walls), -1),
-    )
+def _curved(walls) -> bool:
+    return any(not isinstance(w, PlaneWall) for w in walls)
 
 
-def geometry(walls: tuple[PlaneWall, ...], state: WallState, pos_t, radius):
-    """Per wall and particle (structure of arrays, ``pos_t`` (dim, P)): overlap (W, P) m, unit
-    normal from particle to wall (dim, W, P), wall velocity (dim, W, P) m/s."""
-    normals = np.asarray([w.normal for w in walls], float)  # (W, dim), static
+def _omegas(walls) -> np.ndarray:
+    return np.asarray([0.0 if isinstance(w, PlaneWall) else float(w.omega) for w in walls])
+
+
+def init_walls(walls: tuple, dtype) -> WallState:
+    origin = jnp.asarray([w.origin for w in walls], dtype).reshape(len(walls), -1)
+    velocity = jnp.asarray([w.velocity for w in walls], dtype).reshape(len(walls), -1)
+    if not _curved(walls):
+        return WallState(origin, velocity)
+    z = jnp.zeros((len(walls),), dtype)
+    return WallState(origin, velocity, z, z)
+
+
+def _plane_geometry(normals, origin, velocity, pos_t, radius):
+    """Planes (W of them, static ``normals`` (W, dim)): see :func:`geometry`."""
     dim = pos_t.shape[0]
     s = 0.0
     for c in range(dim):
         if np.any(normals[:, c] != 0):
             nc = jnp.asarray(normals[:, c], pos_t.dtype)[:, None]
-            s = s + (pos_t[c][None, :] - state.origin[:, c][:, None]) * nc
+            s = s + (pos_t[c][None, :] - origin[:, c][:, None]) * nc
     overlap = radius[None, :] - s
     shape = (dim,) + overlap.shape
     n = jnp.broadcast_to(jnp.asarray(-normals.T, pos_t.dtype)[:, :, None], shape)
-    v = jnp.broadcast_to(state.velocity.T[:, :, None], shape)
+    v = jnp.broadcast_to(velocity.T[:, :, None], shape)
     return overlap, n, v
+
+
+def _rotate(x, y, angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return c * x - s * y, s * x + c * y
+
+
+def pin_segment(wall: Pin, state: WallState, w: int):
+    """Ends (a, b) of pin ``w`` (its index in the walls) in ``state``, each (dim,); b is a for a
+    sphere or a 2D disc."""
+    origin = state.origin[w]
+    dtype = origin.dtype
+
+    def place(p0):
+        rel = jnp.asarray(p0, dtype) - jnp.asarray(wall.center, dtype)
+        x, y = _rotate(rel[0], rel[1], state.angle[w])
+        return jnp.concatenate([jnp.stack([x, y]) + origin[:2], rel[2:] + origin[2:]])
+
+    a = place(wall.a)
+    return a, (a if wall.b is None else place(wall.b))
+
+
+def _safe_unit(d, dist2):
+    """d / |d| over the leading axis (0 where |d| = 0) and |d|."""
+    ok = dist2 > 0
+    inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
+    return [dc * inv for dc in d], dist2 * inv
+
+
+def _curved_geometry(wall, state: WallState, w: int, pos_t, radius):
+    """One cylinder or pin: overlap (P,), normal (dim, P), surface velocity (dim, P)."""
+    dim = pos_t.shape[0]
+    origin = state.origin[w]
+    if isinstance(wall, Cylinder):
+        d = [pos_t[c] - origin[c] for c in range(2)]  # radial part, axis along z
+        e, rho = _safe_unit(d, d[0] * d[0] + d[1] * d[1])
+        if wall.inside:  # barrel: the wall lies outward
+            overlap = rho + radius - wall.radius
+            n = e
+        else:  # shaft: the wall lies toward the axis
+            overlap = wall.radius + radius - rho
+            n = [-ec for ec in e]
+        if dim == 3:
+            n = n + [jnp.zeros_like(rho)]
+    else:
+        a, b = pin_segment(wall, state, w)
+        if wall.b is None:
+            q = [a[c] for c in range(dim)]
+        else:
+            ab = b - a
+            ab2 = jnp.sum(ab * ab)
+            t = sum((pos_t[c] - a[c]) * ab[c] for c in range(dim)) / ab2
+            t = jnp.clip(t, 0.0, 1.0)
+            q = [a[c] + t * ab[c] for c in range(dim)]
+        d = [q[c] - pos_t[c] for c in range(dim)]  # particle -> axis of the capsule
+        n, dist = _safe_unit(d, sum(dc * dc for dc in d))
+        overlap = wall.radius + radius - dist
+    lever = radius - 0.5 * overlap
+    point = [pos_t[c] + lever * n[c] for c in range(2)]
+    rx, ry = point[0] - origin[0], point[1] - origin[1]
+    om = jnp.asarray(wall.omega, pos_t.dtype)
+    v = [origin_v + 0.0 * overlap for origin_v in state.velocity[w]]
+    v[0] = v[0] - om * ry
+    v[1] = v[1] + om * rx
+    return overlap, jnp.stack(n), jnp.stack(v)
+
+
+def geometry(walls: tuple, state: WallState, pos_t, radius):
+    """Per wall and particle (structure of arrays, ``pos_t`` (dim, P)): overlap (W, P) m, unit
+    normal from particle to wall (dim, W, P), wall surface velocity at the contact point
+    (dim, W, P) m/s."""
+    if not _curved(walls):
+        normals = np.asarray([w.normal for w in walls], float)  # (W, dim), static
+        return _plane_geometry(normals, state.origin, state.velocity, pos_t, radius)
+    planes = [i for i, w in enumerate(walls) if isinstance(w, PlaneWall)]
+    rows = {}
+    if planes:
+        normals = np.asarray([walls[i].normal for i in planes], float)
+        idx = np.asarray(planes)
+        ov, n, v = _plane_geometry(normals, state.origin[idx], state.velocity[idx], pos_t, radius)
+        for k, i in enumerate(planes):
+            rows[i] = (ov[k], n[:, k], v[:, k])
+    for i, w in enumerate(walls):
+        if i not in rows:
+            rows[i] = _curved_geometry(w, state, i, pos_t, radius)
+    ov, n, v = (jnp.stack([rows[i][k] for i in range(len(walls))], axis=-2) for k in range(3))
+    return ov, n, v
+
+
+def axial_torque(walls: tuple, state: WallState, pos_t, radius, overlap, normal, force):
+    """Torque (W,) N m the particles exert on each wall about its axis (e_z through its origin;
+    0 for planes): sum over particles of (contact point - axis) x (force on the wall), the
+    contact point x + (r - overlap/2) n. ``overlap``, ``normal``: from :func:`geometry`;
+    ``force`` (dim, W, P): the contact forces on the particles (their reaction acts on the
+    wall; zero where there is no contact)."""
+    lever = radius[None, :] - 0.5 * overlap
+    rx = pos_t[0][None, :] + lever * normal[0] - state.origin[:, 0][:, None]
+    ry = pos_t[1][None, :] + lever * normal[1] - state.origin[:, 1][:, None]
+    tq = jnp.sum(-(rx * force[1] - ry * force[0]), axis=-1)
+    curved = jnp.asarray([not isinstance(w, PlaneWall) for w in walls])
+    return jnp.where(curved, tq, 0.0)
+
+
+def record_torque(walls: tuple, state: WallState, pos_t, radius, overlap, normal, force):
+    """``state`` with ``torque`` from :func:`axial_torque` (unchanged for plane-only walls)."""
+    if state.torque is None:
+        return state
+    tq = axial_torque(walls, state, pos_t, radius, overlap, normal, force)
+    return state._replace(torque=tq)
+
+
+def drive_power(walls: tuple, state: WallState):
+    """Power (W,) W the drive of each wall feeds into the particles to hold its omega:
+    -torque * omega (0 for planes and fixed walls)."""
+    return -state.torque * jnp.asarray(_omegas(walls), state.torque.dtype)
 
 
 def ramp_factor(x):
@@ -93,9 +318,7 @@ def ramp_factor(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def advance(
-    walls: tuple[PlaneWall, ...], state: WallState, force_on_walls, t, dt, ramp, damping=0.0
-):
+def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping=0.0):
     """One step of the walls: positions by their velocity, controlled components by the load.
 
     force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
@@ -114,4 +337,8 @@ def advance(
         vel = jnp.where(ctrl, v, state.velocity)
     else:
         vel = state.velocity
-    return WallState(state.origin + dt * vel, vel)
+    angle = state.angle
+    if angle is not None:  # curved walls turn at their prescribed omega
+        om = jnp.asarray(_omegas(walls), angle.dtype)
+        angle = jnp.remainder(angle + dt * om, 2.0 * np.pi)
+    return WallState(state.origin + dt * vel, vel, angle, state.torque)
