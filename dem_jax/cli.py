@@ -17,6 +17,10 @@ def _set_dtype(dtype: str) -> None:
 
 def _run(args) -> int:
     _set_dtype(args.dtype)
+    if args.sweep:
+        from dem_jax.ensemble import run_from_args
+
+        return run_from_args(args)
     from pathlib import Path
 
     from dem_jax import scenes
@@ -83,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config value (TOML syntax), repeatable",
     )
     r.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    from dem_jax.ensemble import add_run_arguments
+
+    add_run_arguments(r)  # --sweep KEY=V1,V2,... (repeatable), --shard
     r.set_defaults(func=_run)
 
     b = sub.add_parser("bench", help="benchmark scene throughput (one JSON line)")
