@@ -21,15 +21,25 @@ Sections of the results:
   ``maybe_rebuild`` test is ``max |x - x_ref|^2 > 0``: it rebuilds (cell search + history
   re-match by partner id) at every step in which any particle moved at all, i.e. every step here.
 
+* ``engines``: the ``neighbors``/``physics`` default scene at each git revision of
+  ``--compare-engines`` (``dem_jax/`` and ``fitting/`` exported with ``git archive``; one worker
+  pair per revision), interleaved: a before/after of an engine change in one run.
+
+``--engine REV`` runs everything on the engine as committed at REV (the working tree of this
+shared checkout changes under other people's hands); every row records the engine it ran.
+
 Profile (``--profile``): pieces of one step at ``--profile-n`` in isolation (jit'ed
 micro-benchmarks on a live state), the whole step, and counts from the compiled HLO of the
 rollout's loop body; the generated tables go between the markers of
-``benchmarks/results/engine_profile.md`` (the text around them is kept).
+``benchmarks/results/engine_profile.md`` (the text around them is kept; ``--label`` names the
+block, one per label, e.g. one per engine revision). It also times prototypes of proposed
+optimisations (the step rebuilt from the pieces with one change each; not engine code).
 
 Usage:
     python benchmarks/bench_engine.py                       # scaling + physics + neighbors
     python benchmarks/bench_engine.py --sections scaling --sizes 30 46 --steps 100 --merge
-    python benchmarks/bench_engine.py --profile
+    python benchmarks/bench_engine.py --profile --engine HEAD --label HEAD
+    python benchmarks/bench_engine.py --sections engines --compare-engines 64651be HEAD --merge
 
 Writes ``benchmarks/results/engine_throughput.csv`` and ``.md`` (``--merge`` keeps the rows of
 earlier runs that this run did not re-measure; every row carries its command, date and load).
@@ -74,14 +84,22 @@ FIELDS = [
     "contacts_per_particle",
     "n_builds",
     "mean_normal_force_final",
+    "engine",
     "date",
     "load_start",
     "load_end",
     "command",
 ]
 MAIN_SIZES = (10, 16, 20, 24)  # the sizes of the "main" slope (same steps); "all" adds the rest
-PROFILE_BEGIN = "<!-- bench_engine --profile: generated, begin -->"
-PROFILE_END = "<!-- bench_engine --profile: generated, end -->"
+
+
+def _markers(label: str) -> tuple[str, str]:
+    """The comments that delimit a generated profile block in engine_profile.md."""
+    tag = f" {label}" if label else ""
+    return (
+        f"<!-- bench_engine --profile{tag}: generated, begin -->",
+        f"<!-- bench_engine --profile{tag}: generated, end -->",
+    )
 
 
 # ----------------------------------------------------------------------------- machine
@@ -114,6 +132,51 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "numpy": np.__version__,
     }
+
+
+def pin_engine(rev: str) -> tuple[Path, str]:
+    """Export ``dem_jax/`` and ``fitting/`` at git revision ``rev`` into a temporary folder
+    (to measure a committed engine while the working tree changes); returns (folder, sha)."""
+    import io
+    import tarfile
+    import tempfile
+
+    sha = _short(rev)
+    data = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", sha, "dem_jax", "fitting"],
+        capture_output=True,
+        check=True,
+    ).stdout
+    out = Path(tempfile.mkdtemp(prefix=f"dem_jax_{sha}_"))
+    with tarfile.open(fileobj=io.BytesIO(data)) as tf:
+        tf.extractall(out, filter="data")
+    return out, sha
+
+
+def _short(rev: str) -> str:
+    return subprocess.check_output(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", rev], text=True
+    ).strip()
+
+
+def engine_description() -> str:
+    """Which engine code runs: a pinned revision, or the working tree (HEAD + dirty flag)."""
+    pinned = os.environ.get("DEM_JAX_BENCH_ENGINE")
+    if pinned:
+        return pinned
+    try:
+        sha = subprocess.check_output(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], text=True
+        ).strip()
+        dirty = subprocess.check_output(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--", "dem_jax", "fitting"],
+            text=True,
+        ).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"working tree at {sha}" + (
+        " with uncommitted changes in dem_jax/fitting" if dirty else ""
+    )
 
 
 def command_line() -> str:
@@ -231,22 +294,33 @@ def worker_main(dtype: str) -> None:
 
 
 class WorkerPool:
-    """One worker process per dtype; ``call(dtype, msg)`` runs one command and waits."""
+    """One worker process per key ``dtype`` or ``dtype@REV`` (the engine as committed at git
+    REV); ``call(key, msg)`` runs one command and waits."""
 
-    def __init__(self, dtypes):
-        self.procs = {}
-        for dt in dtypes:
-            self.procs[dt] = subprocess.Popen(
+    def __init__(self, keys):
+        self.procs, self.engines = {}, {}
+        for key in keys:
+            dt, _, rev = key.partition("@")
+            env = os.environ.copy()
+            if rev:
+                folder, sha = pin_engine(rev)
+                env["PYTHONPATH"] = os.pathsep.join(
+                    [str(folder)] + [p for p in [env.get("PYTHONPATH")] if p]
+                )
+                env["DEM_JAX_BENCH_ENGINE"] = f"{sha} (git archive of {rev!r})"
+            self.engines[key] = env.get("DEM_JAX_BENCH_ENGINE") or engine_description()
+            self.procs[key] = subprocess.Popen(
                 [sys.executable, str(Path(__file__).resolve()), "--worker", dt],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,
                 cwd=str(ROOT),
+                env=env,
             )
-        for dt, p in self.procs.items():
+        for key, p in self.procs.items():
             line = p.stdout.readline()
             if line.strip() != "READY":
-                raise RuntimeError(f"worker {dt} failed to start: {line!r}")
+                raise RuntimeError(f"worker {key} failed to start: {line!r}")
 
     def call(self, dtype: str, msg: dict) -> dict:
         p = self.procs[dtype]
@@ -311,6 +385,11 @@ def plan(args) -> list[tuple[str, str, str, dict, int]]:
         for dt in args.dtypes:
             out.append(("neighbors", "skin 0.1R", dt, _spec(n, st), args.repeats))
             out.append(("neighbors", "skin 0", dt, _spec(n, st, skin_R=0.0), args.repeats))
+    if "engines" in args.sections:
+        for dt in args.dtypes:
+            for rev in args.compare_engines:
+                label = f"engine {_short(rev)}"
+                out.append(("engines", label, f"{dt}@{rev}", _spec(n, st), args.repeats))
     return out
 
 
@@ -323,14 +402,14 @@ def run_throughput(args) -> list[dict]:
     info: dict[int, dict] = {}
     try:
         for r in range(max(c[4] for c in configs)):
-            for i, (section, variant, dt, spec, reps) in enumerate(configs):
+            for i, (section, variant, key, spec, reps) in enumerate(configs):
                 if r >= reps:
                     continue
-                res = pool.call(dt, {"cmd": "run", "spec": spec})
+                res = pool.call(key, {"cmd": "run", "spec": spec})
                 times[i].append(res["seconds"])
                 info[i] = res
                 print(
-                    f"round {r} {section:9s} {variant:18s} n={spec['n']:3d} {dt} "
+                    f"round {r} {section:9s} {variant:18s} n={spec['n']:3d} {key} "
                     f"{spec['scheme']:11s} {res['seconds']:8.3f} s  builds {res['n_builds']}",
                     flush=True,
                 )
@@ -339,8 +418,9 @@ def run_throughput(args) -> list[dict]:
     load_end = loadavg()
     cmd = command_line()
     rows = []
-    for i, (section, variant, dt, spec, _reps) in enumerate(configs):
+    for i, (section, variant, key, spec, _reps) in enumerate(configs):
         res, ts = info[i], times[i]
+        dt = key.partition("@")[0]
         p, steps = res["particles"], spec["steps"]
         med, best = statistics.median(ts), min(ts)
         rows.append(
@@ -364,6 +444,7 @@ def run_throughput(args) -> list[dict]:
                 "contacts_per_particle": round(res["contacts"] / p, 3),
                 "n_builds": res["n_builds"],
                 "mean_normal_force_final": res["mean_normal_force_final"],
+                "engine": pool.engines[key],
                 "date": date,
                 "load_start": load_start,
                 "load_end": load_end,
@@ -384,11 +465,10 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
-def slope(rows) -> float | None:
+def slope(rows, key="median_s") -> float | None:
     """Least-squares slope of log(seconds per step) vs log(particles)."""
     pts = [
-        (math.log(float(r["particles"])), math.log(float(r["median_s"]) / float(r["steps"])))
-        for r in rows
+        (math.log(float(r["particles"])), math.log(float(r[key]) / float(r["steps"]))) for r in rows
     ]
     if len({x for x, _ in pts}) < 2:
         return None
@@ -400,6 +480,55 @@ def slope(rows) -> float | None:
 
 def _g(x, fmt=".3g"):
     return format(float(x), fmt)
+
+
+def reading(rows) -> list[str]:
+    """A few ratios computed from the rows (best runs), as text."""
+
+    def best(section, variant, dtype, n=None, scheme="trapezoid"):
+        for r in rows:
+            if (
+                r["section"] == section
+                and r["variant"] == variant
+                and r["dtype"] == dtype
+                and r["scheme"] == scheme
+                and (n is None or int(r["n"]) == n)
+            ):
+                return float(r["particle_steps_per_s_best"])
+        return None
+
+    out = ["", "Reading (ratios of the best runs):", ""]
+    f64, f32 = best("scaling", "full", "float64", 20), best("scaling", "full", "float32", 20)
+    if f64 and f32:
+        out.append(f"- float32 / float64 at n = 20 (trapezoid): {f32 / f64:.2f}x.")
+    for dt in ("float64", "float32"):
+        sc = [
+            r
+            for r in rows
+            if r["section"] == "scaling" and r["dtype"] == dt and r["scheme"] == "trapezoid"
+        ]
+        if len(sc) >= 2:
+            lo = min(sc, key=lambda r: int(r["particles"]))
+            hi = max(sc, key=lambda r: int(r["particles"]))
+            ratio = float(lo["particle_steps_per_s_best"]) / float(hi["particle_steps_per_s_best"])
+            out.append(
+                f"- {dt}: particle-steps/s at {lo['particles']} particles is {ratio:.1f}x that at "
+                f"{hi['particles']}: cost per particle grows with size (cache, not algorithm; "
+                "engine_profile.md)."
+            )
+    for dt in ("float64", "float32"):
+        a = best("physics", "normal-only cap12", dt)
+        b = best("physics", "full cap12", dt)
+        c = best("physics", "full cap8", dt)
+        if a and b:
+            out.append(
+                f"- {dt}: normal-only is {a / b:.1f}x the full physics at capacity 12"
+                + (f"; 12 slots cost {c / b:.2f}x the time of 8." if c else ".")
+            )
+        a, b = best("neighbors", "skin 0.1R", dt), best("neighbors", "skin 0", dt)
+        if a and b:
+            out.append(f"- {dt}: the 0.1 R skin is {a / b:.2f}x rebuilding every step (skin 0).")
+    return out if len(out) > 3 else []
 
 
 def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
@@ -424,8 +553,8 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
         runs.setdefault((r["command"], r["date"]), r)
     for (cmd, date), r in runs.items():
         md.append(
-            f"- run {date}: `{cmd}`; load average at start {r['load_start']}, "
-            f"at end {r['load_end']}"
+            f"- run {date}: `{cmd}`; engine: {r.get('engine') or 'unknown'}; load average at "
+            f"start {r['load_start']}, at end {r['load_end']}"
         )
     md += [
         "- The machine (2 cores) was shared with other jobs during these runs: expect +-20 %",
@@ -450,8 +579,8 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
         "",
         "Log-log slope of (median seconds / step) vs particles (1 = linear cost):",
         "",
-        "| dtype | scheme | sizes | slope |",
-        "|---|---|---|---:|",
+        "| dtype | scheme | sizes | slope (median) | slope (min) |",
+        "|---|---|---|---:|---:|",
     ]
     groups = {}
     for r in sc:
@@ -463,7 +592,7 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
             if s is None or (label == "all" and len(sel) == len(main)):
                 continue
             ns = ", ".join(str(r["n"]) for r in sel)
-            md.append(f"| {dt} | {scheme} | n = {ns} | {s:.2f} |")
+            md.append(f"| {dt} | {scheme} | n = {ns} | {s:.2f} | {slope(sel, 'min_s'):.2f} |")
 
     def ratio_table(section, base, title, note):
         sel = [r for r in rows if r["section"] == section]
@@ -496,6 +625,7 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
             )
         return out
 
+    md += reading(rows)
     md += ratio_table(
         "physics",
         "full cap12",
@@ -504,6 +634,13 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
         "no shear state,\nno rotation and no Coulomb cap (the compiled step does none of it). "
         "Few steps and capacity 12:\na frictionless simple-cubic lattice is unstable over long "
         "runs. `full cap8` is the default capacity\n(the cost of 4 more, mostly empty, slots).",
+    )
+    md += ratio_table(
+        "engines",
+        next((r["variant"] for r in rows if r["section"] == "engines"), ""),
+        "Engine revisions",
+        "The default scene at each git revision of `dem_jax/` (exported with `git archive`), "
+        "interleaved in one run.",
     )
     md += ratio_table(
         "neighbors",
@@ -1120,13 +1257,14 @@ def run_profile(args) -> None:
     text = profile_md(res, hlo, args, info, date, load_start, load_end)
     path = args.out / "engine_profile.md"
     old = path.read_text() if path.exists() else ""
-    block = f"{PROFILE_BEGIN}\n{text}{PROFILE_END}"
-    if PROFILE_BEGIN in old and PROFILE_END in old:
-        a, rest = old.split(PROFILE_BEGIN, 1)
-        _, b = rest.split(PROFILE_END, 1)
+    begin, end = _markers(args.label)
+    block = f"{begin}\n{text}{end}"
+    if begin in old and end in old:
+        a, rest = old.split(begin, 1)
+        _, b = rest.split(end, 1)
         new = a + block + b
     else:
-        new = "# Engine profile\n\n" + block + "\n" + old
+        new = (old or "# Engine profile\n") + "\n" + block + "\n"
     path.write_text(new)
     if args.raw:
         raw = {"pieces": {f"{k[0]} | {k[1]}": v for k, v in res.items()}, "hlo": hlo}
@@ -1195,7 +1333,8 @@ def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
     best = {k: min(x["min_ms"] for x in v) for k, v in res.items()}
     p = hlo[dts[0]]["particles"]
     lines = [
-        f"Generated by `{command_line()}` on {date}; load average at start {load_start}, at "
+        f"Generated by `{command_line()}` on {date} (engine: {engine_description()}); load "
+        f"average at start {load_start}, at "
         f"end {load_end}; nproc = {info['nproc']}, CPU: {info['cpu']}, jax {info['jax']} "
         f"({info['backend']}).",
         "",
@@ -1379,7 +1518,7 @@ def main(argv=None):
         "--sections",
         nargs="+",
         default=["scaling", "physics", "neighbors"],
-        choices=("scaling", "physics", "neighbors"),
+        choices=("scaling", "physics", "neighbors", "engines"),
     )
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 16, 20, 24])
     ap.add_argument("--steps", type=int, default=200, help="steps per run (scaling)")
@@ -1409,24 +1548,59 @@ def main(argv=None):
         action="store_true",
         help="keep the rows of the existing CSV that this run does not re-measure",
     )
+    ap.add_argument(
+        "--md-only", action="store_true", help="rewrite engine_throughput.md from the CSV"
+    )
     ap.add_argument("--profile", action="store_true", help="profile one step (engine_profile.md)")
     ap.add_argument("--profile-n", type=int, default=20)
     ap.add_argument(
         "--piece-seconds", type=float, default=0.3, help="time per piece per round (profile)"
     )
+    ap.add_argument(
+        "--label",
+        default="",
+        help="profile: name of the generated block in engine_profile.md (one per label)",
+    )
     ap.add_argument("--hlo-dump", default=None, help="write the loop HLO to PREFIX.<dtype>.hlo")
     ap.add_argument("--raw", default=None, help="also write the raw profile numbers (JSON) here")
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder for the results")
+    ap.add_argument(
+        "--compare-engines",
+        nargs="+",
+        default=["HEAD"],
+        metavar="REV",
+        help="section engines: the n = --variant-n scene at each git REV, interleaved",
+    )
+    ap.add_argument(
+        "--engine",
+        default=None,
+        metavar="REV",
+        help="measure dem_jax/ and fitting/ as committed at git REV (exported to a temporary "
+        "folder) instead of the working tree",
+    )
     args = ap.parse_args(argv)
 
     if args.worker:
         worker_main(args.worker)
         return
+    if args.engine and not os.environ.get("DEM_JAX_BENCH_ENGINE"):
+        folder, sha = pin_engine(args.engine)
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            [str(folder)] + [p for p in [os.environ.get("PYTHONPATH")] if p]
+        )
+        os.environ["DEM_JAX_BENCH_ENGINE"] = f"{sha} (git archive of {args.engine!r})"
+        os.execv(sys.executable, [sys.executable, str(Path(__file__).resolve())] + sys.argv[1:])
     if args.profile:
         run_profile(args)
         return
-    rows = run_throughput(args)
     path = args.out / "engine_throughput.csv"
+    if args.md_only:
+        (args.out / "engine_throughput.md").write_text(
+            throughput_md(read_csv(path), machine_info())
+        )
+        print(f"wrote {args.out / 'engine_throughput.md'} from {path}")
+        return
+    rows = run_throughput(args)
     if args.merge:
         new = {_key(r) for r in rows}
         rows = [r for r in read_csv(path) if _key(r) not in new] + rows

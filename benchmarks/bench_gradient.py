@@ -53,12 +53,60 @@ import os
 import platform
 import shlex
 import statistics
+import subprocess
 import sys
 import time
 import tomllib
 from pathlib import Path
 
-import jax
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _pin_engine_and_reexec() -> None:
+    """``--engine REV``: re-run this script on dem_jax/ and fitting/ as committed at git REV
+    (exported with ``git archive`` to a temporary folder put first on PYTHONPATH)."""
+    if "--engine" not in sys.argv or os.environ.get("DEM_JAX_BENCH_ENGINE"):
+        return
+    import io
+    import tarfile
+    import tempfile
+
+    rev = sys.argv[sys.argv.index("--engine") + 1]
+    git = ["git", "-C", str(ROOT)]
+    sha = subprocess.check_output(git + ["rev-parse", "--short", rev], text=True).strip()
+    data = subprocess.run(
+        git + ["archive", sha, "dem_jax", "fitting"], capture_output=True, check=True
+    ).stdout
+    out = Path(tempfile.mkdtemp(prefix=f"dem_jax_{sha}_"))
+    with tarfile.open(fileobj=io.BytesIO(data)) as tf:
+        tf.extractall(out, filter="data")
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        [str(out)] + [p for p in [os.environ.get("PYTHONPATH")] if p]
+    )
+    os.environ["DEM_JAX_BENCH_ENGINE"] = f"{sha} (git archive of {rev!r})"
+    os.execv(sys.executable, [sys.executable, str(Path(__file__).resolve())] + sys.argv[1:])
+
+
+def engine_description() -> str:
+    pinned = os.environ.get("DEM_JAX_BENCH_ENGINE")
+    if pinned:
+        return pinned
+    try:
+        git = ["git", "-C", str(ROOT)]
+        sha = subprocess.check_output(git + ["rev-parse", "--short", "HEAD"], text=True).strip()
+        dirty = subprocess.check_output(
+            git + ["status", "--porcelain", "--", "dem_jax", "fitting"], text=True
+        ).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"working tree at {sha}" + (
+        " with uncommitted changes in dem_jax/fitting" if dirty else ""
+    )
+
+
+_pin_engine_and_reexec()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # as the DEM fit (fitting/dem_cli.py)
 
@@ -68,7 +116,6 @@ import numpy as np  # noqa: E402
 from dem_jax import creep  # noqa: E402
 from fitting import dem  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIG = ROOT / "configs" / "lattice_creep.toml"
 DT = 2e-5
@@ -222,6 +269,12 @@ def main(argv=None):
     ap.add_argument("--ramp-fraction", type=float, default=0.2, help="load ramp / rollout time")
     ap.add_argument("--fixed-every", type=int, default=10, help="record_every of the fixed variant")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument(
+        "--engine",
+        default=None,
+        metavar="REV",
+        help="measure dem_jax/ and fitting/ as committed at git REV instead of the working tree",
+    )
     args = ap.parse_args(argv)
 
     load_start = loadavg()
@@ -329,7 +382,7 @@ def memory_model(rows) -> list[str]:
     return out
 
 
-def findings(rows) -> list[str]:
+def findings(rows, points: int) -> list[str]:
     by = {(r["steps"], r["variant"]): r for r in rows}
     steps = sorted({r["steps"] for r in rows})
     lo, hi = steps[0], steps[-1]
@@ -340,6 +393,9 @@ def findings(rows) -> list[str]:
 
     ck, no = by[(hi, "grad, checkpoint")], by[(hi, "grad, no checkpoint")]
     jf = by[(hi, "jacfwd")]
+    per_tangent = (jf["ratio_to_forward"] - 1) / 6
+    p_break = (ck["ratio_to_forward"] - 1) / per_tangent
+    n_res = points
     return [
         "",
         "Reading:",
@@ -360,7 +416,7 @@ def findings(rows) -> list[str]:
         f"- The forward-mode Jacobian of the residual vector (6 tangents) costs "
         f"{rng('jacfwd')}x one residual evaluation",
         f"  ({jf['ratio_to_forward']:.1f}x at {hi} steps: about "
-        f"{(jf['ratio_to_forward'] - 1) / 6:.2f} forward per tangent on top of the primal) "
+        f"{per_tangent:.2f} forward per tangent on top of the primal) "
         "and its memory does",
         f"  not depend on the rollout length ({jf['temp_MB']:.2f} MB). One Levenberg–Marquardt "
         "iteration (a Jacobian and",
@@ -369,10 +425,14 @@ def findings(rows) -> list[str]:
         f"{ck['ratio_to_forward']:.1f} for one reverse-mode gradient",
         "  step of L-BFGS/Adam, which needs many more iterations (fitting/dem.py: 40 L-BFGS "
         "iterations vs a handful",
-        "  of LM ones on the lattice test problem). With 6 parameters forward mode is the "
-        "right choice; reverse mode wins",
-        "  once the parameter count is well above the ~5x ratio (e.g. per-particle fields, "
-        "`fitting.dem.sensitivity`).",
+        "  of LM ones on the lattice test problem).",
+        f"- Per gradient, reverse mode ({ck['ratio_to_forward']:.1f}x, whatever the parameter "
+        f"count p) beats forward mode (~1 + {per_tangent:.2f} p) once",
+        f"  p > ~{p_break:.0f}; but LM needs the Jacobian of all {n_res} residuals, which "
+        f"reverse mode would build from {n_res} backward passes.",
+        "  With 6 parameters forward mode is the right choice for the default fit; reverse mode "
+        "is the tool for many",
+        "  parameters and one scalar (per-particle fields: `fitting.dem.sensitivity`).",
     ]
 
 
@@ -393,7 +453,8 @@ def write_md(args, rows, checks, date, load_start, load_end) -> None:
         "Produced by `benchmarks/bench_gradient.py`; see its docstring for the variants.",
         "",
         f"- command: `{cmd}`",
-        f"- date: {date}; load average at start {load_start}, at end {load_end}",
+        f"- date: {date}; load average at start {load_start}, at end {load_end}; engine: "
+        f"{engine_description()}",
         f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']} "
         f"({info['backend']}), numpy {info['numpy']}, Python {info['python']}",
         "- times: compiled once, then "
@@ -443,7 +504,7 @@ def write_md(args, rows, checks, date, load_start, load_end) -> None:
             f"| {v} | {'' if bm is None else f'{bm:.2f}'} | {'' if bt is None else f'{bt:.2f}'} |"
         )
     md += memory_model(rows)
-    md += findings(rows)
+    md += findings(rows, args.points)
     md += ["", "Cross-checks (relative to max |gradient|):", ""]
     for s, c in checks.items():
         md.append(
