@@ -193,8 +193,13 @@ def test_cli_default_fit(tmp_path, capsys, monkeypatch):
         assert key in res
     assert res["n_kelvin"] == 2 and len(res["J"]) == 2 and len(res["tau"]) == 2
     np.testing.assert_allclose([res["J0"], *res["J"]], [1.82e-5, 2.90e-5, 1.64e-5], rtol=0.02)
-    assert res["plot"] == str(out.with_suffix(".png"))
-    assert out.with_suffix(".png").stat().st_size > 1000
+    try:  # the plot is an optional extra ("plot"); the test extra does not install it
+        import matplotlib  # noqa: F401
+    except ImportError:
+        assert res["plot"] is None and not out.with_suffix(".png").exists()
+    else:
+        assert res["plot"] == str(out.with_suffix(".png"))
+        assert out.with_suffix(".png").stat().st_size > 1000
     assert not list(out.parent.glob("*.tmp-*"))
     with h5py.File(out) as fh:
         cfg = json.loads(fh.attrs["config"])
