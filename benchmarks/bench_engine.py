@@ -483,9 +483,9 @@ def _g(x, fmt=".3g"):
 
 
 def reading(rows) -> list[str]:
-    """A few ratios computed from the rows (best runs), as text."""
+    """A few ratios computed from the rows, as text: median-based (best-run-based)."""
 
-    def best(section, variant, dtype, n=None, scheme="trapezoid"):
+    def get(section, variant, dtype, n=None, scheme="trapezoid"):
         for r in rows:
             if (
                 r["section"] == section
@@ -494,13 +494,23 @@ def reading(rows) -> list[str]:
                 and r["scheme"] == scheme
                 and (n is None or int(r["n"]) == n)
             ):
-                return float(r["particle_steps_per_s_best"])
+                return float(r["particle_steps_per_s"]), float(r["particle_steps_per_s_best"])
         return None
 
-    out = ["", "Reading (ratios of the best runs):", ""]
-    f64, f32 = best("scaling", "full", "float64", 20), best("scaling", "full", "float32", 20)
+    def ratio(a, b):
+        return f"{a[0] / b[0]:.2f}x ({a[1] / b[1]:.2f}x)"
+
+    out = [
+        "",
+        "Reading (ratios of particle-steps/s from the medians, in brackets from the best runs; "
+        "the machine's",
+        "occasional fast phase makes single best runs unrepresentative, the medians are the "
+        "safer figure):",
+        "",
+    ]
+    f64, f32 = get("scaling", "full", "float64", 20), get("scaling", "full", "float32", 20)
     if f64 and f32:
-        out.append(f"- float32 / float64 at n = 20 (trapezoid): {f32 / f64:.2f}x.")
+        out.append(f"- float32 / float64 at n = 20 (trapezoid): {ratio(f32, f64)}.")
     for dt in ("float64", "float32"):
         sc = [
             r
@@ -510,25 +520,26 @@ def reading(rows) -> list[str]:
         if len(sc) >= 2:
             lo = min(sc, key=lambda r: int(r["particles"]))
             hi = max(sc, key=lambda r: int(r["particles"]))
-            ratio = float(lo["particle_steps_per_s_best"]) / float(hi["particle_steps_per_s_best"])
+            a = get("scaling", "full", dt, int(lo["n"]))
+            b = get("scaling", "full", dt, int(hi["n"]))
             out.append(
-                f"- {dt}: particle-steps/s at {lo['particles']} particles is {ratio:.1f}x that at "
-                f"{hi['particles']}: cost per particle grows with size (cache, not algorithm; "
+                f"- {dt}: particle-steps/s at {lo['particles']} particles is {ratio(a, b)} that "
+                f"at {hi['particles']}: cost per particle grows with size (cache, not algorithm; "
                 "engine_profile.md)."
             )
     for dt in ("float64", "float32"):
-        a = best("physics", "normal-only cap12", dt)
-        b = best("physics", "full cap12", dt)
-        c = best("physics", "full cap8", dt)
+        a = get("physics", "normal-only cap12", dt)
+        b = get("physics", "full cap12", dt)
+        c = get("physics", "full cap8", dt)
         if a and b:
             out.append(
-                f"- {dt}: normal-only is {a / b:.1f}x the full physics at capacity 12"
-                + (f"; 12 slots cost {c / b:.2f}x the time of 8." if c else ".")
+                f"- {dt}: normal-only is {ratio(a, b)} the full physics at capacity 12"
+                + (f"; 12 slots take {ratio(c, b)} the time of 8." if c else ".")
             )
-        a, b = best("neighbors", "skin 0.1R", dt), best("neighbors", "skin 0", dt)
+        a, b = get("neighbors", "skin 0.1R", dt), get("neighbors", "skin 0", dt)
         if a and b:
-            out.append(f"- {dt}: the 0.1 R skin is {a / b:.2f}x rebuilding every step (skin 0).")
-    return out if len(out) > 3 else []
+            out.append(f"- {dt}: the 0.1 R skin is {ratio(a, b)} rebuilding every step (skin 0).")
+    return out if len(out) > 4 else []
 
 
 def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:

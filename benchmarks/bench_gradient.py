@@ -33,9 +33,12 @@ Times: compile once, then ``--repeats`` runs of every configuration, the repeats
 (round r runs each once); median and min. Memory: ``Compiled.memory_analysis()`` of each
 program (jax 0.10: a ``CompiledMemoryStats`` with ``argument_size_in_bytes``,
 ``output_size_in_bytes``, ``alias_size_in_bytes``, ``temp_size_in_bytes``,
-``generated_code_size_in_bytes``, their ``host_*`` twins, and ``peak_memory_in_bytes``, 0 on
-XLA:CPU). ``temp`` is the scratch XLA's buffer assignment allocates for the whole program (the
-reverse-mode residual stacks live there); ``peak`` here = argument + output + temp - alias.
+``generated_code_size_in_bytes`` (0 on XLA:CPU), their ``host_*`` twins (0), the buffer
+assignment as a serialized proto, and ``peak_memory_in_bytes``). ``temp`` is the scratch XLA's
+buffer assignment allocates for the whole program (the reverse-mode residual stacks live
+there); ``peak`` here = argument + output + temp - alias. ``peak_memory_in_bytes`` is kept in
+the CSV but not used: on XLA:CPU it stays at 3-4 kB for every program here, whatever the
+rollout length (it does not see the buffers of the loops).
 
 Usage:
     python benchmarks/bench_gradient.py --steps 100 1000 10000 --repeats 3
@@ -439,6 +442,8 @@ def findings(rows, points: int) -> list[str]:
 def write_md(args, rows, checks, date, load_start, load_end) -> None:
     info = machine_info()
     cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+    peaks = [r["peak_memory_in_bytes"] / 1e3 for r in rows]
+    peak_lo, peak_hi = min(peaks), max(peaks)
     md = [
         "# Gradient cost of a DEM rollout (reverse mode, checkpointing, forward-mode Jacobian)",
         "",
@@ -466,11 +471,14 @@ def write_md(args, rows, checks, date, load_start, load_end) -> None:
         "`CompiledMemoryStats`: `temp_size_in_bytes`,",
         "  `argument_size_in_bytes`, `output_size_in_bytes`, `alias_size_in_bytes`, "
         "`generated_code_size_in_bytes`, `host_*` twins,",
-        "  `peak_memory_in_bytes`, which XLA:CPU leaves at 0). temp: XLA's scratch for the "
-        "whole program, where reverse",
-        "  mode keeps its residuals; peak = argument + output + temp - alias. Arguments and "
-        "outputs are tiny (6 parameters,",
-        "  a loss, a gradient); the scene's constants are baked into the program.",
+        "  `serialized_buffer_assignment_proto`, `peak_memory_in_bytes`). temp: XLA's scratch "
+        "for the whole program, where",
+        "  reverse mode keeps its residuals; peak = argument + output + temp - alias. "
+        "Arguments and outputs are tiny (6",
+        "  parameters, a loss, a gradient; the scene's constants are baked into the program). "
+        "`peak_memory_in_bytes` (in the",
+        f"  CSV) is not used: on XLA:CPU it stays at {peak_lo:.0f}-{peak_hi:.0f} kB for every "
+        "program here, whatever the rollout length.",
         "",
         "| steps | variant | record_every | records | s (median) | s (min) | x forward | "
         "x forward (min) | temp MB | peak MB | compile s |",
