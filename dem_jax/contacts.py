@@ -33,7 +33,10 @@ particle slots, or ``(W, P)``: walls); vectors carry their component axis first,
 ``(dim,) + B``, and Kelvin states their unit axis first, ``(N,) + B`` / ``(N, dim) + B``. Dot
 products, norms and sums over units are written out component by component: on XLA:CPU a
 reduction over a small trailing axis compiles to a slow loop, while these stay fused
-elementwise arithmetic (measured in benchmarks/results/engine_profile.md).
+elementwise arithmetic (first seen with a throw-away micro-benchmark: the projection onto the
+contact plane as trailing-axis sums took 7.3 ms of a 17 ms step at 8000 particles; the pieces
+of the current step are timed in benchmarks/results/engine_profile.md). Sums over the slot axis
+stay ``jnp.sum``: written out by hand they were slower (same profile).
 """
 
 from __future__ import annotations

@@ -387,7 +387,8 @@ def make_simulation(scene: Scene) -> Simulation:
             arm_j = (r_j - 0.5 * overlap) * n
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
         # Store the shared geometry once: XLA:CPU would otherwise recompute it inside each of
-        # the ~20 fusions that read it (benchmarks/results/engine_profile.md: 1.7-3.3x).
+        # the ~20 fusions that read it (engine 1.5x faster in float64, 1.3x in float32:
+        # benchmarks/results/engine_throughput.md, 67c0519 vs 64651be).
         n, overlap, active, v_rel = materialize(n, overlap, active, v_rel)
         if scene.rotation:
             arm_i = materialize(arm_i)
