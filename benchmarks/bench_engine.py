@@ -62,6 +62,8 @@ import sys
 import time
 from pathlib import Path
 
+from machine import cpu_model, loadavg  # benchmarks/machine.py
+
 RESULTS = Path(__file__).resolve().parent / "results"
 ROOT = Path(__file__).resolve().parent.parent
 FIELDS = [
@@ -105,25 +107,11 @@ def _markers(label: str) -> tuple[str, str]:
 # ----------------------------------------------------------------------------- machine
 
 
-def loadavg() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "unknown"
-
-
 def machine_info() -> dict:
     import jax
     import numpy as np
 
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {
         "nproc": os.cpu_count(),
         "cpu": cpu,

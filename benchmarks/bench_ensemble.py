@@ -22,6 +22,9 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+
+from machine import cpu_model  # noqa: E402  (benchmarks/machine.py)
+
 from dem_jax import ensemble, scenes  # noqa: E402
 from dem_jax.config import apply_overrides, load_toml  # noqa: E402
 from dem_jax.rollout import run  # noqa: E402
@@ -71,14 +74,7 @@ def bench(b: int, steps: int) -> dict:
 
 
 def _machine() -> str:
-    cpu = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     load = os.getloadavg()
     return (
         f"nproc {os.cpu_count()}, {cpu}, {platform.system()} {platform.machine()}, "

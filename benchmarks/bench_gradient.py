@@ -115,6 +115,7 @@ jax.config.update("jax_enable_x64", True)  # as the DEM fit (fitting/dem_cli.py)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from machine import cpu_model, loadavg  # noqa: E402  (benchmarks/machine.py)
 
 from dem_jax import creep  # noqa: E402
 from fitting import dem  # noqa: E402
@@ -154,22 +155,8 @@ VARIANTS = [
 ]
 
 
-def loadavg() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "unknown"
-
-
 def machine_info() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {
         "nproc": os.cpu_count(),
         "cpu": cpu,

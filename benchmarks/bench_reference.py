@@ -44,6 +44,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model  # benchmarks/machine.py
 
 HERE = Path(__file__).resolve().parent
 SOURCE = HERE / "reference" / "lattice_dem.c"
@@ -223,14 +224,7 @@ def run_jax(n: int, steps: int, dtype: str) -> dict:
 def machine_info(cc: str = "gcc") -> dict:
     import jax
 
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     try:
         gcc = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
         gcc = gcc.splitlines()[0]
