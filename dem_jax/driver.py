@@ -12,6 +12,20 @@ from dem_jax import rollout, scenes
 from dem_jax.output import atomic_h5, write_config
 
 
+def output_measure(setup, frames: bool):
+    """The scene's measures plus what every output file records: ``overlap_max`` (m) and, with
+    ``frames``, ``positions`` (m) and ``velocities`` (m/s)."""
+
+    def measure(mat, s):
+        m = setup.measure(mat, s)
+        m["overlap_max"] = jnp.max(s.contacts.delta)
+        if frames:
+            m["positions"], m["velocities"] = s.pos, s.vel
+        return m
+
+    return measure
+
+
 def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) -> dict:
     """Build the scene of a resolved config, run it, write ``out`` (HDF5) if given.
 
@@ -21,15 +35,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     scene's ``post``. Returns the scene outputs and the records.
     """
     setup = scenes.build(cfg)
-    frames = cfg["output"]["frames"]
-
-    def measure(mat, s):
-        m = setup.measure(mat, s)
-        m["overlap_max"] = jnp.max(s.contacts.delta)
-        if frames:
-            m["positions"], m["velocities"] = s.pos, s.vel
-        return m
-
+    measure = output_measure(setup, cfg["output"]["frames"])
     t0 = time.perf_counter()
     system, rec, sim = rollout.run(
         setup.sim,

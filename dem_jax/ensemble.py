@@ -415,21 +415,14 @@ def run_ensemble(
     import json
     import time
 
+    from dem_jax.driver import output_measure
     from dem_jax.output import atomic_h5, write_config
 
     sweeps = parse_sweep(sweep)
     cfgs = member_configs(raw, sweeps)
     setup = scenes.build(cfgs[0])
     materials = member_materials(cfgs, setup.sim)
-    frames = cfgs[0]["output"]["frames"]
-
-    def measure(mat, s):
-        m = setup.measure(mat, s)
-        m["overlap_max"] = jnp.max(s.contacts.delta)
-        if frames:
-            m["positions"], m["velocities"] = s.pos, s.vel
-        return m
-
+    measure = output_measure(setup, cfgs[0]["output"]["frames"])
     t0 = time.perf_counter()
     systems, rec, sim, info = run_batch(
         setup.sim,
