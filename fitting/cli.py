@@ -274,7 +274,9 @@ def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
     if log_time:
         axr.set_xscale("log")
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
+    tmp = png.with_name(png.name + ".tmp.png")  # renamed at the end: no half-written PNG
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(png)
     return True
 
 
