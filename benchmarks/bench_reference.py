@@ -44,9 +44,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from machine import cpu_model  # benchmarks/machine.py
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # benchmarks/machine.py, also when loaded from tests/
+from machine import cpu_model  # noqa: E402
+
 SOURCE = HERE / "reference" / "lattice_dem.c"
 RESULTS = HERE / "results"
 
