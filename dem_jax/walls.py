@@ -21,6 +21,16 @@ velocity of one point. :func:`record_torque` stores, per wall, the torque the pa
 on it about its axis, (point - axis) x (force on the wall) summed over its contacts
 (``WallState.torque``); the drive that holds omega feeds the power -torque * omega
 (:func:`drive_power`).
+
+Spin-up: a curved wall with ``spinup`` T > 0 s turns at omega(t) = omega * ramp_factor(t / T)
+(the smoothstep below: zero angular acceleration at both ends), so its angle is the exact
+integral theta(t) = omega T (x^3 - x^4 / 2), x = t / T <= 1, and omega (t - T / 2) after. The
+wall state then also carries the present angular velocity of every wall (``WallState.omega``),
+which the surface velocity and :func:`drive_power` use. Without any spin-up the state has no
+such leaf and the walls turn at their constant omega, as before.
+
+2D pins: a disc (``b`` None) or a capsule in the plane (the points within ``radius`` of the
+segment a-b), e.g. a radial pin of a pin machine's cross-section.
 """
 
 from __future__ import annotations
@@ -98,6 +108,8 @@ class _Rotating:
                 raise ValueError(f"{kind} {name} must have {dim} components, got {v}")
         if not self.radius > 0:
             raise ValueError(f"{type(self).__name__} radius must be > 0, got {self.radius}")
+        if not self.spinup >= 0:
+            raise ValueError(f"{type(self).__name__} spinup must be >= 0 s, got {self.spinup}")
 
 
 @dataclass(frozen=True)
@@ -108,7 +120,7 @@ class Cylinder(_Rotating):
     radius: m. inside: True for a barrel (the particles are inside it), False for a shaft (the
     particles are outside). omega: rad/s about +z (the surface moves at omega e_z x r).
     center: (dim,) a point of the axis (its length sets the dimension). velocity: (dim,) m/s, a
-    prescribed translation.
+    prescribed translation. spinup: s, smoothstep ramp of omega from 0 (0: omega from t = 0).
     """
 
     radius: float
@@ -116,6 +128,7 @@ class Cylinder(_Rotating):
     inside: bool = True
     omega: float = 0.0
     velocity: tuple = ()
+    spinup: float = 0.0
 
     def __post_init__(self):
         self._check_vectors(len(self.center))
@@ -123,13 +136,15 @@ class Cylinder(_Rotating):
 
 @dataclass(frozen=True)
 class Pin(_Rotating):
-    """A capsule: the points within ``radius`` of the segment a-b (3D), or a disc of centre a
-    (2D), fixed to a rotor that turns about e_z through ``center`` at ``omega`` rad/s: at angle
-    theta its ends are center + R(theta) (a - center), likewise b.
+    """A capsule: the points within ``radius`` of the segment a-b (3D, or in the plane in 2D),
+    or a sphere / disc of centre a (b None), fixed to a rotor that turns about e_z through
+    ``center`` at ``omega`` rad/s: at angle theta its ends are center + R(theta) (a - center),
+    likewise b.
 
-    a, b: (dim,) m, the segment's ends at t = 0 (b None: a sphere in 3D; 2D pins take no b).
+    a, b: (dim,) m, the segment's ends at t = 0 (b None: a sphere in 3D, a disc in 2D).
     radius: m. omega: rad/s (0: a fixed pin). center: (dim,) a point of the rotor axis, default
-    the origin. velocity: (dim,) m/s, a prescribed translation of the rotor.
+    the origin. velocity: (dim,) m/s, a prescribed translation of the rotor. spinup: s, the
+    smoothstep ramp of omega (module docstring; 0: omega from t = 0).
     """
 
     a: tuple
@@ -138,6 +153,7 @@ class Pin(_Rotating):
     omega: float = 0.0
     center: tuple = ()
     velocity: tuple = ()
+    spinup: float = 0.0
 
     def __post_init__(self):
         dim = len(self.a)
@@ -145,8 +161,6 @@ class Pin(_Rotating):
             object.__setattr__(self, "center", (0.0,) * dim)
         self._check_vectors(dim)
         if self.b is not None:
-            if dim == 2:
-                raise ValueError("a 2D pin is a disc: give its centre a and no b")
             if len(self.b) != dim:
                 raise ValueError(f"pin end b must have {dim} components, got {self.b}")
             if np.allclose(self.a, self.b, rtol=0.0, atol=0.0):
@@ -156,13 +170,15 @@ class Pin(_Rotating):
 class WallState(NamedTuple):
     """origin (W, dim) m (a curved wall's axis point), velocity (W, dim) m/s; with curved walls
     also angle (W,) rad, the angle turned since t = 0 (wrapped to [0, 2 pi)), and torque (W,)
-    N m, the particles' torque on each wall about its axis at the last step (0 for planes).
-    Scenes of plane walls only carry None there (no extra leaf)."""
+    N m, the particles' torque on each wall about its axis at the last step (0 for planes);
+    omega (W,) rad/s, the present angular velocity, only when some wall spins up (``spinup`` >
+    0). Scenes of plane walls only carry None there (no extra leaf)."""
 
     origin: jax.Array
     velocity: jax.Array
     angle: jax.Array | None = None
     torque: jax.Array | None = None
+    omega: jax.Array | None = None
 
 
 def _curved(walls) -> bool:
@@ -173,13 +189,34 @@ def _omegas(walls) -> np.ndarray:
     return np.asarray([0.0 if isinstance(w, PlaneWall) else float(w.omega) for w in walls])
 
 
+def _spinups(walls) -> np.ndarray:
+    return np.asarray([0.0 if isinstance(w, PlaneWall) else float(w.spinup) for w in walls])
+
+
+def spin(walls: tuple, t):
+    """(angle turned (W,) rad, unwrapped; angular velocity (W,) rad/s) of every wall at time t
+    (s) under its spin-up ramp (module docstring; planes: 0)."""
+    om = jnp.asarray(_omegas(walls), jnp.result_type(t))
+    big_t = _spinups(walls)
+    ramped = big_t > 0
+    safe = jnp.asarray(np.where(ramped, big_t, 1.0), om.dtype)
+    x = jnp.clip(t / safe, 0.0, 1.0)
+    during = om * safe * (x**3 - 0.5 * x**4)
+    after = om * (t - 0.5 * safe)
+    angle = jnp.where(ramped, jnp.where(t < safe, during, after), om * t)
+    return angle, jnp.where(ramped, om * ramp_factor(t / safe), om)
+
+
 def init_walls(walls: tuple, dtype) -> WallState:
     origin = jnp.asarray([w.origin for w in walls], dtype).reshape(len(walls), -1)
     velocity = jnp.asarray([w.velocity for w in walls], dtype).reshape(len(walls), -1)
     if not _curved(walls):
         return WallState(origin, velocity)
     z = jnp.zeros((len(walls),), dtype)
-    return WallState(origin, velocity, z, z)
+    if not np.any(_spinups(walls) > 0):
+        return WallState(origin, velocity, z, z)
+    om0 = jnp.asarray(np.where(_spinups(walls) > 0, 0.0, _omegas(walls)), dtype)
+    return WallState(origin, velocity, z, z, om0)
 
 
 def _plane_geometry(normals, origin, velocity, pos_t, radius):
@@ -255,7 +292,7 @@ def _curved_geometry(wall, state: WallState, w: int, pos_t, radius):
     lever = radius - 0.5 * overlap
     point = [pos_t[c] + lever * n[c] for c in range(2)]
     rx, ry = point[0] - origin[0], point[1] - origin[1]
-    om = jnp.asarray(wall.omega, pos_t.dtype)
+    om = jnp.asarray(wall.omega, pos_t.dtype) if state.omega is None else state.omega[w]
     v = [origin_v + 0.0 * overlap for origin_v in state.velocity[w]]
     v[0] = v[0] - om * ry
     v[1] = v[1] + om * rx
@@ -308,7 +345,9 @@ def record_torque(walls: tuple, state: WallState, pos_t, radius, overlap, normal
 
 def drive_power(walls: tuple, state: WallState):
     """Power (W,) W the drive of each wall feeds into the particles to hold its omega:
-    -torque * omega (0 for planes and fixed walls)."""
+    -torque * omega (0 for planes and fixed walls; omega the present one during a spin-up)."""
+    if state.omega is not None:
+        return -state.torque * state.omega
     return -state.torque * jnp.asarray(_omegas(walls), state.torque.dtype)
 
 
@@ -337,8 +376,11 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
         vel = jnp.where(ctrl, v, state.velocity)
     else:
         vel = state.velocity
-    angle = state.angle
-    if angle is not None:  # curved walls turn at their prescribed omega
+    angle, omega = state.angle, state.omega
+    if omega is not None:  # a spin-up: the exact angle of the ramp at t
+        angle, omega = spin(walls, jnp.asarray(t, angle.dtype))
+        angle = jnp.remainder(angle, 2.0 * np.pi)
+    elif angle is not None:  # curved walls turn at their prescribed omega
         om = jnp.asarray(_omegas(walls), angle.dtype)
         angle = jnp.remainder(angle + dt * om, 2.0 * np.pi)
-    return WallState(state.origin + dt * vel, vel, angle, state.torque)
+    return WallState(state.origin + dt * vel, vel, angle, state.torque, omega)
