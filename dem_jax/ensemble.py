@@ -84,9 +84,17 @@ from dem_jax import scenes
 from dem_jax.config import ConfigError, parse_override
 from dem_jax.rollout import CapacityError, Progress, grow, make_rollout
 from dem_jax.scenes.common import apply_field, material_from_cfg
-from dem_jax.simulate import Material, Simulation, System, check_dt, check_material
+from dem_jax.simulate import (
+    Material,
+    Simulation,
+    System,
+    check_dt,
+    check_material,
+    make_simulation,
+)
 
-AXIS = "ensemble"
+AXIS = "ensemble"  # the device-mesh axis
+MEMBER_AXIS = "members"  # the vmap axis (Scene.ensemble_axis)
 MATERIAL_PREFIXES = ("contact.normal.", "contact.shear.", "contact.wall.")
 MATERIAL_KEYS = ("contact.friction",)
 
@@ -121,6 +129,17 @@ def _pad(tree, n: int):
 # --------------------------------------------------------------------------- the program
 
 
+@functools.lru_cache(maxsize=16)
+def batched(sim: Simulation) -> Simulation:
+    """``sim`` rebuilt with ``Scene.ensemble_axis = MEMBER_AXIS``: inside the member ``vmap``
+    the neighbour-rebuild predicate is reduced over the batch (all members rebuild together
+    when any needs it), so the rebuild stays a ``lax.cond`` branch instead of a per-member
+    ``select`` evaluated every step. Cached per simulation (one compile per scene)."""
+    if sim.scene.ensemble_axis is not None:
+        return sim
+    return make_simulation(sim.scene.replace(ensemble_axis=MEMBER_AXIS))
+
+
 def ensemble_rollout(
     sim: Simulation,
     measure: Callable,
@@ -128,21 +147,29 @@ def ensemble_rollout(
     n_records: int,
     system_axis: int | None = None,
     checkpoint: bool = False,
+    sync_rebuild: bool = True,
 ):
     """``rollout(materials, system) -> (systems, records)``, both with a leading ensemble axis.
 
     ``materials``: a :class:`Material` whose leaves carry a leading axis (B, ...) (see
     :func:`stack`). ``system``: shared by every member (``system_axis=None``) or batched
     (``system_axis=0``). The member function is :func:`dem_jax.rollout.make_rollout`; records
-    are (B, n_records, ...). Not jitted: wrap in ``jax.jit`` (or use :func:`run_batch`).
+    are (B, n_records, ...). ``sync_rebuild`` (default): the members rebuild their neighbour
+    lists together (:func:`batched`); False keeps the per-member predicate (a ``select``: every
+    member evaluates the rebuild every step; kept for the benchmark's before/after). Not jitted:
+    wrap in ``jax.jit`` (or use :func:`run_batch`).
     """
+    sim = batched(sim) if sync_rebuild else sim
     one = make_rollout(sim, measure, record_every, n_records, checkpoint)
-    return jax.vmap(one, in_axes=(0, system_axis))
+    axis = sim.scene.ensemble_axis or MEMBER_AXIS
+    return jax.vmap(one, in_axes=(0, system_axis), axis_name=axis)
 
 
 @functools.lru_cache(maxsize=16)
-def _jitted(sim: Simulation, measure: Callable, record_every: int, length: int):
-    return jax.jit(ensemble_rollout(sim, measure, record_every, length, system_axis=0))
+def _jitted(sim: Simulation, measure: Callable, record_every: int, length: int, sync: bool):
+    return jax.jit(
+        ensemble_rollout(sim, measure, record_every, length, system_axis=0, sync_rebuild=sync)
+    )
 
 
 def ensemble_mesh(devices=None) -> Mesh:
@@ -180,6 +207,7 @@ def run_batch(
     pad: bool = True,
     system_batched: bool = False,
     progress: bool | None = None,
+    sync_rebuild: bool = True,
 ):
     """Run a batch of B members for ``n_steps`` in jit-compiled chunks (cf. ``rollout.run``).
 
@@ -216,7 +244,7 @@ def run_batch(
     done, grown = 0, 0
     while done < n_records:
         length = min(chunk, n_records - done)
-        new_sys, rec = _jitted(sim, measure, record_every, length)(materials, systems)
+        new_sys, rec = _jitted(sim, measure, record_every, length, sync_rebuild)(materials, systems)
         flags = np.asarray(new_sys.nbrs.overflow)[:b]
         if flags.any():
             nb = new_sys.nbrs

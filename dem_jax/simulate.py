@@ -68,6 +68,12 @@ class Scene:
     implicitly (trapezoidal) in the two kicks, so it never limits the step. For quasi-static
     creep runs with mass scaling: it removes the elastic ringing of the packing; it resists
     the creep itself by a force gamma m v, negligible when the creep velocities are small.
+    ensemble_axis: None, or the ``axis_name`` of a ``jax.vmap`` over ensemble members
+    (:mod:`dem_jax.ensemble`): the neighbour-rebuild predicate is then reduced over that axis
+    (``lax.pmax``), so all members rebuild together when any needs it and the rebuild stays a
+    real ``lax.cond`` branch (a per-member predicate turns it into a ``select`` that evaluates
+    the rebuild every step). An early rebuild is always valid. A step built with a name runs
+    only inside a ``vmap`` (or ``shard_map``) that binds it.
     """
 
     dim: int
@@ -91,6 +97,7 @@ class Scene:
     neighbor_method: str = "cell"
     cell_capacity: int | None = None
     damping: float = 0.0
+    ensemble_axis: str | None = None
 
     @property
     def n(self) -> int:
@@ -321,6 +328,8 @@ def make_simulation(scene: Scene) -> Simulation:
         d = disp(nbrs.ref_pos, pos)
         moved = jnp.max(jnp.sum(d * d, axis=-1))
         need = moved > (0.5 * scene.skin) ** 2
+        if scene.ensemble_axis is not None:  # one predicate for the batch: cond stays a branch
+            need = jax.lax.pmax(need.astype(jnp.int32), scene.ensemble_axis) > 0
 
         def rebuild(args):
             nb, c = args
