@@ -97,6 +97,7 @@ AXIS = "ensemble"  # the device-mesh axis
 MEMBER_AXIS = "members"  # the vmap axis (Scene.ensemble_axis)
 MATERIAL_PREFIXES = ("contact.normal.", "contact.shear.", "contact.wall.")
 MATERIAL_KEYS = ("contact.friction",)
+SEED_KEYS = ("packing.seed", "scene.seed")
 
 
 # --------------------------------------------------------------------------- pytree helpers
@@ -179,12 +180,35 @@ def ensemble_mesh(devices=None) -> Mesh:
 
 
 def shard(tree, mesh: Mesh):
-    """Place a batched PyTree with its leading axis split over ``mesh``'s ensemble axis."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(AXIS)))
+    """Place a batched PyTree with its leading axis split over ``mesh``'s ensemble axis.
+
+    One process: ``jax.device_put``. Several processes (``jax.distributed``): every process
+    holds the same host values and builds its own shards (``jax.make_array_from_callback``).
+    """
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def place(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree_util.tree_map(place, tree)
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly globally sharded) array as one NumPy array on every process: shards on
+    other hosts are gathered first (``multihost_utils.process_allgather``)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
 
 
 def _grow_batched(sim: Simulation, systems: System, b: int, capacity: int, cell_capacity: int):
     """Every member of a batched system moved onto ``capacity`` slots (one shape for all)."""
+    systems = jax.tree_util.tree_map(to_host, systems)
     new_sim, out = None, []
     for i in range(b):
         s_i, m_i = grow(sim, member(systems, i), capacity, cell_capacity)
@@ -245,9 +269,9 @@ def run_batch(
     while done < n_records:
         length = min(chunk, n_records - done)
         new_sys, rec = _jitted(sim, measure, record_every, length, sync_rebuild)(materials, systems)
-        flags = np.asarray(new_sys.nbrs.overflow)[:b]
+        flags = to_host(new_sys.nbrs.overflow)[:b]
         if flags.any():
-            nb = new_sys.nbrs
+            nb = jax.tree_util.tree_map(to_host, new_sys.nbrs)
             bad = [int(i) for i in np.flatnonzero(flags)]
             cap, ccap = sim.scene.capacity, int(nb.cell_capacity)
             max_cell = int(np.max(nb.max_cell_count))
@@ -273,7 +297,7 @@ def run_batch(
             grown += 1
             continue
         systems, done = new_sys, done + length
-        out.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:b], rec))
+        out.append(jax.tree_util.tree_map(lambda x: to_host(x)[:b], rec))
         bar.update(done * record_every)
     records = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *out)
     if n_pad:
@@ -309,19 +333,27 @@ def is_material_key(key: str) -> bool:
     return key in MATERIAL_KEYS or key.startswith(MATERIAL_PREFIXES)
 
 
+def is_seed_key(key: str) -> bool:
+    """Keys that change only the initial state (the packing / initial velocities)."""
+    return key in SEED_KEYS
+
+
 def parse_sweep(items: Sequence[str]) -> list[tuple[str, list]]:
-    """``["key=v1,v2", ...]`` -> [(key, [v1, v2]), ...] (TOML values), material keys only."""
+    """``["key=v1,v2", ...]`` -> [(key, [v1, v2]), ...] (TOML values); material and seed keys
+    only."""
     out = []
     for item in items:
         if "=" not in item:
             raise ConfigError(f"--sweep expects key.path=v1,v2,..., got {item!r}")
         key, raw = item.split("=", 1)
         key = key.strip()
-        if not is_material_key(key):
+        if not (is_material_key(key) or is_seed_key(key)):
             raise ConfigError(
-                f"--sweep {key}: only contact parameters can be swept in one batch "
-                f"({', '.join(p + '*' for p in MATERIAL_PREFIXES)}, {', '.join(MATERIAL_KEYS)}); "
-                f"{key} changes the scene or its initial state (run separate configs instead)"
+                f"--sweep {key}: only contact parameters "
+                f"({', '.join(p + '*' for p in MATERIAL_PREFIXES)}, {', '.join(MATERIAL_KEYS)}) "
+                f"and seeds ({', '.join(SEED_KEYS)}) can be swept; {key} changes the compiled "
+                "scene (give the members in an --ensemble CSV, which runs such members as "
+                "separate batches, or run separate configs)"
             )
         if key in [k for k, _ in out]:
             raise ConfigError(f"--sweep {key} is given twice")
@@ -362,12 +394,14 @@ def member_configs(raw: dict, sweeps: list[tuple[str, list]]) -> list[dict]:
     ]
 
 
-def member_materials(cfgs: list[dict], sim: Simulation) -> Material:
+def member_materials(cfgs: list[dict], sim: Simulation, index: Sequence[int] | None = None):
     """The batched material of ``cfgs`` for the (shared) scene of ``sim``: same structure for
-    every member, each checked against the scene (parameters, dt stability)."""
+    every member, each checked against the scene (parameters, dt stability). ``index``: the
+    members' numbers in the ensemble, for the error messages (default 0, 1, ...)."""
     scene = sim.scene
+    index = list(range(len(cfgs))) if index is None else list(index)
     mats = []
-    for i, cfg in enumerate(cfgs):
+    for i, cfg in zip(index, cfgs, strict=True):
         m, _ = apply_field(material_from_cfg(cfg, walls=bool(scene.walls)), cfg, scene.n)
         try:
             check_material(scene, m)
@@ -377,13 +411,14 @@ def member_materials(cfgs: list[dict], sim: Simulation) -> Material:
         mats.append(jax.tree_util.tree_map(lambda x: np.asarray(x, float), m))
     ref = jax.tree_util.tree_structure(mats[0])
     shapes0 = [np.shape(x) for x in jax.tree_util.tree_leaves(mats[0])]
-    for i, m in enumerate(mats[1:], 1):
+    for i, m in zip(index[1:], mats[1:], strict=True):
         same = jax.tree_util.tree_structure(m) == ref and shapes0 == [
             np.shape(x) for x in jax.tree_util.tree_leaves(m)
         ]
         if not same:
             raise ConfigError(
-                f"ensemble member {i} has a different contact law structure from member 0 "
+                f"ensemble member {i} has a different contact law structure from member "
+                f"{index[0]} "
                 "(number of Kelvin units, or friction set in one but not the other); every "
                 "member of one batch must have the same"
             )
@@ -404,41 +439,205 @@ def _lattice_analytic(cfg: dict, material: Material, t):
     )
 
 
+# --------------------------------------------------------------------------- CSV ensembles
+
+
+def read_ensemble_csv(path) -> tuple[list[str], list[list]]:
+    """``--ensemble FILE.csv`` -> (keys, rows of values).
+
+    The header names config keys (dotted paths, e.g. ``contact.normal.k_maxwell``,
+    ``packing.seed``); each further row is one member, its cells TOML values (quote a cell
+    that holds a list: ``"[2e3, 5e3]"``; a bare word is a string). Lines starting with ``#``
+    and blank lines are skipped. Errors (ConfigError) name the file, row and key.
+    """
+    import csv
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"--ensemble {str(path)!r}: cannot read it ({e.strerror})") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = list(csv.reader(lines, skipinitialspace=True))
+    if not rows:
+        raise ConfigError(f"--ensemble {path}: no header row (config keys) found")
+    keys = [k.strip() for k in rows[0]]
+    where = f"--ensemble {path}"
+    for k in keys:
+        if not k or any(not part for part in k.split(".")):
+            raise ConfigError(f"{where}: header entry {k!r} is not a dotted config key")
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise ConfigError(f"{where}: key(s) {dup} given twice in the header")
+    if len(rows) < 2:
+        raise ConfigError(f"{where}: no member rows after the header")
+    out = []
+    for r, row in enumerate(rows[1:], 2):
+        if len(row) != len(keys):
+            raise ConfigError(
+                f"{where} row {r}: {len(row)} values for the {len(keys)} keys of the header"
+            )
+        vals = []
+        for k, cell in zip(keys, row, strict=True):
+            if not cell.strip():
+                raise ConfigError(f"{where} row {r}: empty value for {k}")
+            try:
+                vals.append(parse_override(f"{k}={cell.strip()}")[1])
+            except ConfigError as e:
+                raise ConfigError(f"{where} row {r}: {e}") from None
+        out.append(vals)
+    return keys, out
+
+
+def configs_from_rows(raw: dict, keys: Sequence[str], rows: Sequence, where: str = "") -> list:
+    """Resolved configs of members given as rows of values for ``keys`` (errors name the row:
+    unknown keys, wrong types and bad values come from the scene's schema)."""
+    from dem_jax.config import apply_overrides
+
+    cfgs = []
+    for r, vals in enumerate(rows):
+        sets = [f"{k}={_toml(v)}" for k, v in zip(keys, vals, strict=True)]
+        try:
+            cfgs.append(scenes.resolve_config(apply_overrides(raw, sets)))
+        except ConfigError as e:
+            raise ConfigError(f"{where or 'ensemble'} member {r}: {e}") from None
+    return cfgs
+
+
+# --------------------------------------------------------------------------- batches
+
+
+def same_scene(a, b) -> bool:
+    """Two :class:`Scene` objects describe the same compiled program (field by field, arrays
+    by value)."""
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if np.shape(x) != np.shape(y) or not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+class Batch:
+    """Members that share one compiled program: ``members`` (ensemble indices), ``setups``
+    (each member's built scene; members differing only in material share one object)."""
+
+    def __init__(self, members, setups):
+        self.members, self.setups = members, setups
+
+    @property
+    def shared_system(self) -> bool:
+        return all(s is self.setups[0] for s in self.setups)
+
+
+def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
+    """Group members into batches that can run as one vmapped program.
+
+    ``keys``: the keys that vary. Members whose non-material values are equal share one built
+    scene and initial system. Members that differ in seeds (:data:`SEED_KEYS`) only are built
+    each with its own system and share a batch when their scenes are the same
+    (:func:`same_scene`; e.g. ``scene.seed`` of ``lattice_bench``: initial velocities); a seed
+    that changes the scene (``packing.seed`` of a polydisperse ``creep_test``: radii, plate gap,
+    capacity) and any other non-material key (particle count, dt, load) make separate batches.
+    """
+    other = [k for k in keys if not is_material_key(k)]
+
+    def value(cfg, key):
+        v = cfg
+        for part in key.split("."):
+            v = v[part]
+        return v
+
+    import json
+
+    built: dict = {}
+    setups = []
+    for cfg in cfgs:
+        sig = json.dumps([value(cfg, k) for k in other])
+        if sig not in built:
+            built[sig] = scenes.build(cfg)
+        setups.append(built[sig])
+    batches: list[tuple[str, Batch]] = []
+    for i, (cfg, st) in enumerate(zip(cfgs, setups, strict=True)):
+        fixed = json.dumps([value(cfg, k) for k in other if not is_seed_key(k)])
+        for sig, bt in batches:
+            if sig == fixed and (
+                st is bt.setups[0] or same_scene(st.sim.scene, bt.setups[0].sim.scene)
+            ):
+                bt.members.append(i)
+                bt.setups.append(st)
+                break
+        else:
+            batches.append((fixed, Batch([i], [st])))
+    return [bt for _, bt in batches]
+
+
 # --------------------------------------------------------------------------- CLI entry point
 
 
 def add_run_arguments(parser) -> None:
-    """``--sweep`` and ``--shard`` for the ``dem-jax run`` parser."""
+    """``--sweep``, ``--ensemble`` and ``--shard`` for the ``dem-jax run`` parser."""
     parser.add_argument(
         "--sweep",
         action="append",
         default=[],
         metavar="KEY.PATH=V1,V2,...",
-        help="run an ensemble over contact parameters (repeatable: Cartesian product); one "
-        "HDF5 with a leading ensemble axis",
+        help="run an ensemble over contact parameters or seeds (repeatable: Cartesian "
+        "product); one HDF5 with a leading ensemble axis",
+    )
+    parser.add_argument(
+        "--ensemble",
+        default=None,
+        metavar="FILE.csv",
+        help="run an ensemble given as a CSV: a header of config keys, one row per member",
     )
     parser.add_argument(
         "--shard",
         action="store_true",
-        help="with --sweep: shard the ensemble axis over all JAX devices",
+        help="with --sweep / --ensemble: shard the ensemble axis over all JAX devices",
     )
+
+
+def _dataset(values: list) -> np.ndarray:
+    """Per-member values of one key as an HDF5-able array (numbers, or JSON strings)."""
+    import json
+
+    try:
+        arr = np.asarray(values)
+        if arr.dtype.kind in "biuf":
+            return arr
+    except ValueError:
+        pass
+    return np.asarray([json.dumps(v) for v in values], dtype="S")
 
 
 def run_ensemble(
     raw: dict,
-    sweep: Sequence[str],
+    sweep: Sequence[str] = (),
     out: str | None = None,
     shard_over: bool | Mesh = False,
     progress: bool | None = None,
+    ensemble_csv: str | None = None,
 ) -> dict:
-    """Build the scene of ``raw`` once, run every sweep member as one batch, write ``out``.
+    """Run every member of a ``--sweep`` or an ``--ensemble`` CSV, write ``out``.
 
-    raw: the unresolved config dict (``apply_overrides(load_toml(path), --set)``).
+    raw: the unresolved config dict (``apply_overrides(load_toml(path), --set)``). The members
+    run in as few batches as :func:`plan_batches` allows (one for a material / seed sweep).
     HDF5 layout: attributes ``config`` (JSON of member 0), ``ensemble_size``,
-    ``ensemble_keys`` (JSON list), ``wall_seconds``, ``capacity_final``, ``overflows`` (JSON);
-    ``/sweep/<key>`` the value of each swept key per member (B, ...) and ``/sweep/member``;
-    ``/frames/<name>`` (B, records, ...); scene groups such as ``/creep/<name>`` (B, ...).
-    Returns {"records", "groups", "sim", "systems", "configs", "seconds", "info"}.
+    ``ensemble_keys`` (JSON list), ``batches`` (JSON list of member lists), ``wall_seconds``,
+    ``capacity_final`` (largest over the batches), ``overflows`` (JSON, member indices of the
+    ensemble); ``/sweep/<key>`` the value of each varied key per member (B, ...; lists of
+    unequal length and strings as JSON strings) and ``/sweep/member``; ``/frames/<name>``
+    (B, records, ...); scene groups such as ``/creep/<name>`` (B, ...). Members must record
+    the same shapes (else ConfigError). With several processes (``jax.distributed``) every
+    process runs the same command and only process 0 writes (records are gathered first).
+    Returns {"records", "groups", "sim", "systems", "configs", "points", "seconds", "info"}
+    (``sim``/``systems``: of the first batch).
     """
     import json
     import time
@@ -446,55 +645,94 @@ def run_ensemble(
     from dem_jax.driver import output_measure
     from dem_jax.output import atomic_h5, write_config
 
-    sweeps = parse_sweep(sweep)
-    cfgs = member_configs(raw, sweeps)
-    setup = scenes.build(cfgs[0])
-    materials = member_materials(cfgs, setup.sim)
-    measure = output_measure(setup, cfgs[0]["output"]["frames"])
-    t0 = time.perf_counter()
-    systems, rec, sim, info = run_batch(
-        setup.sim,
-        materials,
-        setup.system,
-        setup.steps,
-        setup.record_every,
-        measure,
-        chunk_records=cfgs[0]["output"]["chunk_records"],
-        on_overflow=cfgs[0]["neighbors"]["on_overflow"],
-        shard_over=shard_over,
-        progress=progress,
-    )
-    jax.block_until_ready(systems.pos)
-    wall = time.perf_counter() - t0
+    if bool(sweep) == bool(ensemble_csv):
+        raise ConfigError("give either --sweep or --ensemble (not both, not neither)")
+    if sweep:
+        sweeps = parse_sweep(sweep)
+        keys = [k for k, _ in sweeps]
+        points = [list(p) for p in sweep_points(sweeps)]
+        cfgs = configs_from_rows(raw, keys, points, "--sweep")
+    else:
+        keys, points = read_ensemble_csv(ensemble_csv)
+        cfgs = configs_from_rows(raw, keys, points, f"--ensemble {ensemble_csv}")
     b = len(cfgs)
+    plan = plan_batches(cfgs, keys)
+    if len(plan) > 1:
+        warnings.warn(
+            f"the {b} ensemble members run as {len(plan)} batches "
+            f"({[bt.members for bt in plan]}): their scenes differ (a non-material key, or a "
+            "seed that changes the packing geometry)",
+            stacklevel=2,
+        )
+    frames = cfgs[0]["output"]["frames"]
+    rec_m: list = [None] * b
+    info: dict = {"overflows": [], "padded": 0, "batches": [bt.members for bt in plan]}
+    first = None
+    cap_final = 0
+    t0 = time.perf_counter()
+    for bt in plan:
+        st0 = bt.setups[0]
+        mats = member_materials([cfgs[i] for i in bt.members], st0.sim, bt.members)
+        system = st0.system if bt.shared_system else stack([s.system for s in bt.setups])
+        systems, rec, sim, inf = run_batch(
+            st0.sim,
+            mats,
+            system,
+            st0.steps,
+            st0.record_every,
+            output_measure(st0, frames),
+            chunk_records=cfgs[bt.members[0]]["output"]["chunk_records"],
+            on_overflow=cfgs[bt.members[0]]["neighbors"]["on_overflow"],
+            shard_over=shard_over,
+            system_batched=not bt.shared_system,
+            progress=progress,
+        )
+        jax.block_until_ready(systems.pos)
+        for o in inf["overflows"]:
+            info["overflows"].append({**o, "members": [bt.members[j] for j in o["members"]]})
+        info["padded"] += inf["padded"]
+        cap_final = max(cap_final, sim.scene.capacity)
+        first = first or (sim, systems)
+        for j, i in enumerate(bt.members):
+            rec_m[i] = (member(rec, j), member(mats, j), bt.setups[j])
+    wall = time.perf_counter() - t0
     per_member = []
-    for i in range(b):
-        g = setup.post(member(rec, i))
-        if cfgs[0]["scene"]["kind"] == "lattice_creep" and "creep" in g:
-            g["creep"]["analytic_compliance"] = _lattice_analytic(
-                cfgs[i], member(materials, i), g["creep"]["time"]
-            )
+    for i, (r_i, m_i, st) in enumerate(rec_m):
+        g = st.post(r_i)
+        if cfgs[i]["scene"]["kind"] == "lattice_creep" and "creep" in g:
+            g["creep"]["analytic_compliance"] = _lattice_analytic(cfgs[i], m_i, g["creep"]["time"])
         per_member.append(g)
+
+    def stack_np(arrays, what):
+        shapes = {np.shape(a) for a in arrays}
+        if len(shapes) > 1:
+            raise ConfigError(
+                f"ensemble members record {what} with different shapes {sorted(shapes)} (e.g. a "
+                "different particle count with output.frames); run them as separate ensembles"
+            )
+        return np.stack([np.asarray(a) for a in arrays])
+
+    rec = {k: stack_np([r[0][k] for r in rec_m], f"/frames/{k}") for k in rec_m[0][0]}
     groups = {
-        name: {k: np.stack([np.asarray(pm[name][k]) for pm in per_member]) for k in data}
+        name: {k: stack_np([pm[name][k] for pm in per_member], f"/{name}/{k}") for k in data}
         for name, data in per_member[0].items()
     }
-    points = sweep_points(sweeps)
-    if out:
+    if out and jax.process_index() == 0:
         with atomic_h5(out) as fh:
             write_config(fh, cfgs[0])
             fh.attrs["ensemble_size"] = b
-            fh.attrs["ensemble_keys"] = json.dumps([k for k, _ in sweeps])
+            fh.attrs["ensemble_keys"] = json.dumps(keys)
+            fh.attrs["batches"] = json.dumps(info["batches"])
             fh.attrs["wall_seconds"] = wall
-            fh.attrs["capacity_final"] = sim.scene.capacity
+            fh.attrs["capacity_final"] = cap_final
             fh.attrs["overflows"] = json.dumps(info["overflows"])
             sw = fh.create_group("sweep")
             sw.create_dataset("member", data=np.arange(b))
-            for j, (k, _) in enumerate(sweeps):
-                sw.create_dataset(k, data=np.asarray([p[j] for p in points], float))
+            for j, k in enumerate(keys):
+                sw.create_dataset(k, data=_dataset([p[j] for p in points]))
             g = fh.create_group("frames")
             for k, v in rec.items():
-                g.create_dataset(k, data=np.asarray(v))
+                g.create_dataset(k, data=v)
             for name, data in groups.items():
                 gg = fh.create_group(name)
                 for k, v in data.items():
@@ -502,38 +740,52 @@ def run_ensemble(
     return {
         "records": rec,
         "groups": groups,
-        "sim": sim,
-        "systems": systems,
+        "sim": first[0],
+        "systems": first[1],
         "configs": cfgs,
-        "points": points,
+        "points": [tuple(p) for p in points],
         "seconds": wall,
         "info": info,
     }
 
 
 def run_from_args(args) -> int:
-    """``dem-jax run CONFIG --sweep ...``: run the ensemble, print a JSON summary line.
-
-    ``args``: the ``run`` namespace (config, set, out, sweep, shard; dtype already applied).
+    """``dem-jax run CONFIG --sweep ... | --ensemble FILE.csv``: run the ensemble, print a JSON
+    summary line (process 0 only). ``args``: the ``run`` namespace (config, set, out, sweep,
+    ensemble, shard; dtype already applied). ConfigError: message on stderr, exit status 2.
     """
     import json
+    import sys
     from pathlib import Path
 
     from dem_jax.config import apply_overrides, load_toml
 
-    raw = apply_overrides(load_toml(args.config), args.set)
-    out = args.out or Path(args.config).with_suffix(".h5").name
-    res = run_ensemble(raw, args.sweep, out=out, shard_over=bool(args.shard))
+    try:
+        raw = apply_overrides(load_toml(args.config), args.set)
+        out = args.out or Path(args.config).with_suffix(".h5").name
+        res = run_ensemble(
+            raw,
+            args.sweep,
+            out=out,
+            shard_over=bool(args.shard),
+            ensemble_csv=getattr(args, "ensemble", None),
+        )
+    except ConfigError as e:
+        print(f"dem-jax run: error: {e}", file=sys.stderr)
+        return 2
     summary = {
         "config": args.config,
         "out": str(out),
         "ensemble_size": len(res["configs"]),
+        "batches": len(res["info"]["batches"]),
         "devices": jax.device_count() if args.shard else 1,
+        "processes": jax.process_count(),
         "seconds": res["seconds"],
         "overflows": res["info"]["overflows"],
     }
     creep = res["groups"].get("creep")
     if creep is not None:
         summary["compliance_final_per_Pa"] = [float(x) for x in creep["compliance"][:, -1]]
-    print(json.dumps(summary))
+    if jax.process_index() == 0:
+        print(json.dumps(summary))
     return 0
