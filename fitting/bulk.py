@@ -129,8 +129,9 @@ def _loss(theta, t, y, w, mask):
 def _runners(chunk: int, adam_steps: int, learning_rate: float):
     """Jitted, member-vmapped (adam, lbfgs_init, lbfgs_chunk, loss); compiled once per shape.
 
-    A member is one (N, start) pair; its mask carries N. Arguments: theta ``(M, 2 + 2K)``,
-    mask ``(M, K)``, then t, y, w ``(n,)`` shared by all members.
+    A member is one (curve, N, start) triple; its mask carries N. Arguments: theta
+    ``(M, 2 + 2K)``, mask ``(M, K)``, then t, y, w ``(M, n)`` per member (curves padded to one
+    length n with zero-weight points, see :func:`fit_bulk_many`).
     """
     lbfgs = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(_loss)
@@ -169,7 +170,7 @@ def _runners(chunk: int, adam_steps: int, learning_rate: float):
         (theta, state, best, best_loss), (vs, gs) = jax.lax.scan(body, carry, None, chunk)
         return theta, state, best, best_loss, vs, gs
 
-    shared = (None, None, None)
+    shared = (0, 0, 0)
     return (
         jax.jit(jax.vmap(adam_run, in_axes=(0, 0, *shared))),
         jax.jit(jax.vmap(lbfgs_init)),
@@ -426,22 +427,24 @@ def _uncertainty(theta, t, y, w, n):
 # --------------------------------------------------------------------------- entry point
 
 
-def fit_bulk(
-    curve,
-    n_kelvin: int | str = "auto",
-    *,
-    n_max: int = N_MAX,
-    criterion: str = "aicc",
-    starts: int = 4,
-    max_iter: int = 500,
-    adam_steps: int = 50,
-    learning_rate: float = 0.05,
-    seed: int = 0,
-    weighting: str = "relative",
-    ftol: float = 1e-10,
-    chunk: int = 25,
-    progress: Callable[[dict], None] | None = None,
-) -> BulkFit:
+def _curve_arrays(curve) -> tuple[np.ndarray, np.ndarray, str | None]:
+    if isinstance(curve, tuple | list):
+        t_np, y_np = (np.asarray(a, dtype=float) for a in curve)
+        kind = None
+    else:
+        t_np, y_np, kind = (
+            np.asarray(curve.time, float),
+            np.asarray(curve.compliance, float),
+            curve.kind,
+        )
+    if t_np.ndim != 1 or t_np.shape != y_np.shape or t_np.size < 2:
+        raise FitError(f"time and compliance must be 1-D of equal length >= 2, got {t_np.shape}")
+    if not (np.all(np.isfinite(y_np)) and np.all(y_np > 0) and np.all(np.diff(t_np) > 0)):
+        raise FitError("compliance must be finite and > 0 and time strictly increasing")
+    return t_np, y_np, kind
+
+
+def fit_bulk(curve, n_kelvin: int | str = "auto", **options) -> BulkFit:
     """Fit J(t) = J0 + t/eta_N + sum_i J_i (1 - exp(-t/tau_i)) to a creep curve.
 
     Args:
@@ -458,21 +461,45 @@ def fit_bulk(
       progress: called with ``{"phase", "iter", "loss", "grad_norm", "elapsed"}``
         after each chunk; loss and grad_norm map N to the best start of that N.
     Returns:
-      :class:`BulkFit`.
+      :class:`BulkFit`. (One curve of :func:`fit_bulk_many`.)
     """
-    if isinstance(curve, tuple | list):
-        t_np, y_np = (np.asarray(a, dtype=float) for a in curve)
-        kind = None
-    else:
-        t_np, y_np, kind = (
-            np.asarray(curve.time, float),
-            np.asarray(curve.compliance, float),
-            curve.kind,
-        )
-    if t_np.ndim != 1 or t_np.shape != y_np.shape or t_np.size < 2:
-        raise FitError(f"time and compliance must be 1-D of equal length >= 2, got {t_np.shape}")
-    if not (np.all(np.isfinite(y_np)) and np.all(y_np > 0) and np.all(np.diff(t_np) > 0)):
-        raise FitError("compliance must be finite and > 0 and time strictly increasing")
+    return fit_bulk_many([curve], n_kelvin, **options)[0]
+
+
+def fit_bulk_many(
+    curves,
+    n_kelvin: int | str = "auto",
+    *,
+    n_max: int = N_MAX,
+    criterion: str = "aicc",
+    starts: int = 4,
+    max_iter: int = 500,
+    adam_steps: int = 50,
+    learning_rate: float = 0.05,
+    seed: int = 0,
+    weighting: str = "relative",
+    ftol: float = 1e-10,
+    chunk: int = 25,
+    progress: Callable[[dict], None] | None = None,
+) -> list[BulkFit]:
+    """:func:`fit_bulk` of several curves at once: every (curve, N, start) is one member of a
+    single ``jax.vmap`` batch (one compilation, one optimiser loop), each curve then gets its
+    own N selection and uncertainty. Options as :func:`fit_bulk`, the same for every curve.
+
+    Curves of different lengths are padded to the longest with zero-weight points (the last
+    point repeated) and their weights scaled by sqrt(n_longest / n_curve), so each member's
+    loss is the mean over its own points: the same objective as its fit alone. A curve's result
+    equals its :func:`fit_bulk` up to the stopping rule: the batch iterates until every member
+    has stopped, a member that converged earlier keeps its best iterate (differences of order
+    ``ftol`` in the loss). ``progress``: loss / grad_norm map N to the worst curve's best start.
+
+    Returns one :class:`BulkFit` per curve, in order.
+    """
+    if isinstance(curves, tuple) and len(curves) == 2 and np.ndim(curves[0]) == 1:
+        raise FitError("fit_bulk_many takes a list of curves; use fit_bulk for one")
+    data = [_curve_arrays(c) for c in curves]
+    if not data:
+        raise FitError("fit_bulk_many: no curves given")
     if criterion not in CRITERIA:
         raise FitError(f"criterion = {criterion!r} is not one of {list(CRITERIA)}")
     if weighting not in WEIGHTINGS:
@@ -480,9 +507,9 @@ def fit_bulk(
     if not 1 <= n_max <= N_MAX:
         raise FitError(f"n_max must be in 1..{N_MAX}, got {n_max!r}")
     if n_kelvin == "auto":
-        ns = list(range(1, n_max + 1))
+        ns_all = list(range(1, n_max + 1))
     elif isinstance(n_kelvin, int) and not isinstance(n_kelvin, bool) and 1 <= n_kelvin <= N_MAX:
-        ns = [n_kelvin]
+        ns_all = [n_kelvin]
     else:
         raise FitError(f"n_kelvin must be 'auto' or an integer in 1..{N_MAX}, got {n_kelvin!r}")
     for name, v in (("starts", starts), ("max_iter", max_iter), ("chunk", chunk)):
@@ -492,29 +519,55 @@ def fit_bulk(
         raise FitError(f"adam_steps must be an integer >= 0, got {adam_steps!r}")
     if not learning_rate > 0:
         raise FitError(f"learning_rate must be > 0, got {learning_rate!r}")
-    n_pts = t_np.size
-    ns = [n for n in ns if n_pts > 2 * n + 2]
-    if not ns:
-        raise FitError(
-            f"{n_pts} points are too few for {n_kelvin!r} Kelvin units "
-            f"(N units need more than 2N + 2 points)"
-        )
+    ns_c = []
+    for c, (t_np, _, _) in enumerate(data):
+        ns = [n for n in ns_all if t_np.size > 2 * n + 2]
+        if not ns:
+            which = f"curve {c}: " if len(data) > 1 else ""
+            raise FitError(
+                f"{which}{t_np.size} points are too few for {n_kelvin!r} Kelvin units "
+                f"(N units need more than 2N + 2 points)"
+            )
+        ns_c.append(ns)
 
     t_start = _time.perf_counter()
     k = N_MAX  # every N padded to the same shape: one compilation per number of members
-    thetas = [_pad(initial_guesses(t_np, y_np, n, starts, seed), n, k) for n in ns]
-    masks = [np.tile((np.arange(k) < n).astype(float), (starts, 1)) for n in ns]
-    member_n = np.repeat(ns, starts)
+    length = max(t.size for t, _, _ in data)
+    weights = [
+        1.0 / y if weighting == "relative" else np.full_like(y, 1.0 / y.max()) for _, y, _ in data
+    ]
+    thetas, masks, mt, my, mw, member_n, member_c = [], [], [], [], [], [], []
+    for c, ((t_np, y_np, _), w_np, ns) in enumerate(zip(data, weights, ns_c, strict=True)):
+        pad = length - t_np.size
+        scale = math.sqrt(length / t_np.size)
+        tp = np.concatenate([t_np, np.full(pad, t_np[-1])])
+        yp = np.concatenate([y_np, np.full(pad, y_np[-1])])
+        wp = np.concatenate([w_np * scale if pad else w_np, np.zeros(pad)])
+        for n in ns:
+            thetas.append(_pad(initial_guesses(t_np, y_np, n, starts, seed), n, k))
+            masks.append(np.tile((np.arange(k) < n).astype(float), (starts, 1)))
+            member_n += [n] * starts
+            member_c += [c] * starts
+        m_c = len(ns) * starts
+        mt.append(np.tile(tp, (m_c, 1)))
+        my.append(np.tile(yp, (m_c, 1)))
+        mw.append(np.tile(wp, (m_c, 1)))
+    member_n, member_c = np.asarray(member_n), np.asarray(member_c)
 
     def report(phase, it, losses, gnorms):
         if progress is None:
             return
         best = {}
-        for n in ns:
-            sel = np.flatnonzero((member_n == n) & np.isfinite(losses))
-            if sel.size:
-                b = sel[np.argmin(losses[sel])]
-                best[n] = (float(losses[b]), float(gnorms[b]))
+        for n in ns_all:
+            worst = None
+            for c in range(len(data)):
+                sel = np.flatnonzero((member_n == n) & (member_c == c) & np.isfinite(losses))
+                if sel.size:
+                    b = sel[np.argmin(losses[sel])]
+                    if worst is None or losses[b] > worst[0]:
+                        worst = (float(losses[b]), float(gnorms[b]))
+            if worst is not None:
+                best[n] = worst
         progress(
             {
                 "phase": phase,
@@ -526,16 +579,12 @@ def fit_bulk(
         )
 
     with jax.enable_x64(True):
-        t = jnp.asarray(t_np, dtype=jnp.float64)
-        y = jnp.asarray(y_np, dtype=jnp.float64)
-        w_np = 1.0 / y_np if weighting == "relative" else np.full_like(y_np, 1.0 / y_np.max())
-        w = jnp.asarray(w_np, dtype=jnp.float64)
         run = _optimise(
             np.concatenate(thetas),
             np.concatenate(masks),
-            t,
-            y,
-            w,
+            jnp.asarray(np.concatenate(mt), dtype=jnp.float64),
+            jnp.asarray(np.concatenate(my), dtype=jnp.float64),
+            jnp.asarray(np.concatenate(mw), dtype=jnp.float64),
             max_iter,
             adam_steps,
             learning_rate,
@@ -543,26 +592,41 @@ def fit_bulk(
             chunk,
             report,
         )
-        best, selection = {}, {}
-        for n in ns:
-            sel = np.flatnonzero(member_n == n)
-            if not np.isfinite(run.loss[sel]).any():
-                raise FitError(f"every start of the N = {n} fit ended in a non-finite loss")
-            b = int(sel[np.argmin(run.loss[sel])])
-            theta = _sorted_theta(_trim(run.theta[b], n, k), n)
-            fitted = np.asarray(_model(jnp.asarray(theta), t, jnp.ones(n)))
-            rss = float(np.sum(((fitted - y_np) * w_np) ** 2))
-            rel = float(np.sqrt(np.mean(((fitted - y_np) / y_np) ** 2)))
-            selection[n] = {**_criteria(rss, n_pts, n), "rss": rss, "rms_relative": rel}
-            selection[n]["loss"] = float(run.loss[b])
-            best[n] = (b, theta, fitted, run.loss[sel])
-        if len(ns) == 1:
-            chosen, crit_name = ns[0], "fixed"
-        else:
-            chosen = min(ns, key=lambda n: (selection[n][criterion], n))
-            crit_name = criterion
-        b, theta, fitted, start_losses = best[chosen]
-        se, corr, cond = _uncertainty(theta, t, y, w, chosen)
+        results = []
+        for c, ((t_np, y_np, kind), w_np, ns) in enumerate(zip(data, weights, ns_c, strict=True)):
+            t = jnp.asarray(t_np, dtype=jnp.float64)
+            y = jnp.asarray(y_np, dtype=jnp.float64)
+            w = jnp.asarray(w_np, dtype=jnp.float64)
+            results.append(
+                _finish(run, member_n, member_c == c, ns, k, t_np, y_np, w_np, t, y, w, kind,
+                        criterion, weighting)
+            )  # fmt: skip
+    return results
+
+
+def _finish(run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, kind, criterion, weighting):
+    """One curve's :class:`BulkFit` from the batch's optimiser run (its members ``of_curve``)."""
+    n_pts = t_np.size
+    best, selection = {}, {}
+    for n in ns:
+        sel = np.flatnonzero((member_n == n) & of_curve)
+        if not np.isfinite(run.loss[sel]).any():
+            raise FitError(f"every start of the N = {n} fit ended in a non-finite loss")
+        b = int(sel[np.argmin(run.loss[sel])])
+        theta = _sorted_theta(_trim(run.theta[b], n, k), n)
+        fitted = np.asarray(_model(jnp.asarray(theta), t, jnp.ones(n)))
+        rss = float(np.sum(((fitted - y_np) * w_np) ** 2))
+        rel = float(np.sqrt(np.mean(((fitted - y_np) / y_np) ** 2)))
+        selection[n] = {**_criteria(rss, n_pts, n), "rss": rss, "rms_relative": rel}
+        selection[n]["loss"] = float(run.loss[b])
+        best[n] = (b, theta, fitted, run.loss[sel])
+    if len(ns) == 1:
+        chosen, crit_name = ns[0], "fixed"
+    else:
+        chosen = min(ns, key=lambda n: (selection[n][criterion], n))
+        crit_name = criterion
+    b, theta, fitted, start_losses = best[chosen]
+    se, corr, cond = _uncertainty(theta, t, y, w, chosen)
 
     n = chosen
     p = np.exp(theta)
