@@ -1,4 +1,4 @@
-"""Command line: ``dem-jax SUBCOMMAND ...`` (run, bench, creep-demo, fit)."""
+"""Command line: ``dem-jax SUBCOMMAND ...`` (run, render, bench, creep-demo, fit)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,28 @@ def _run(args) -> int:
         if "analytic_compliance" in creep:
             summary["analytic_compliance_final_per_Pa"] = float(creep["analytic_compliance"][-1])
     print(json.dumps(summary))
+    return 0
+
+
+def _render(args) -> int:
+    from dem_jax.render import render
+
+    try:
+        paths = render(
+            args.file,
+            color=args.color,
+            frames=args.frames,
+            slab=args.slab,
+            out_dir=args.out,
+            axis="xyz".index(args.slab_axis),
+        )
+    except ImportError as e:
+        print(f"dem-jax render: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # missing or unreadable run file
+        print(f"dem-jax render: error: {args.file}: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"file": args.file, "color": args.color, "png": [str(p) for p in paths]}))
     return 0
 
 
@@ -92,6 +114,24 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_arguments(r)  # --sweep KEY=V1,V2,... (repeatable), --shard
     r.set_defaults(func=_run)
 
+    p = sub.add_parser("render", help="PNG snapshots of a run's frames (matplotlib)")
+    p.add_argument("file", help="run output HDF5 (dem-jax run with output.frames = true)")
+    p.add_argument(
+        "--color",
+        default="speed",
+        help="speed (|velocities|, m/s) or any per-particle /frames dataset, e.g. strain, "
+        "pressure (vectors by their magnitude); default speed",
+    )
+    p.add_argument(
+        "--frames", default="0,-1", help="records to draw: 'all' or indices like 0,-1 (default)"
+    )
+    p.add_argument(
+        "--slab", type=float, default=None, help="3D: slab width, m (default 2 x mean radius)"
+    )
+    p.add_argument("--slab-axis", choices=("x", "y", "z"), default="z", help="3D: slab normal")
+    p.add_argument("-o", "--out", default=None, help="folder for the PNGs (default: the file's)")
+    p.set_defaults(func=_render)
+
     b = sub.add_parser("bench", help="benchmark scene throughput (one JSON line)")
     b.add_argument("scene", choices=("lattice",))
     b.add_argument("--n", type=int, default=20, help="n x n x n spheres")
@@ -118,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError) as e:  # config / input errors: a clear message, no traceback
         from dem_jax.config import ConfigError
 
-        if isinstance(e, ConfigError) or args.command in ("run", "bench"):
+        if isinstance(e, ConfigError) or args.command in ("run", "bench", "render"):
             print(f"dem-jax {args.command}: error: {e}", file=sys.stderr)
             return 2
         raise

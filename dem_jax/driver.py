@@ -1,15 +1,20 @@
-"""Run a configured scene and write its HDF5 file (``dem-jax run``)."""
+"""Run a configured scene and write its HDF5 file (``dem-jax run``), with the XDMF file beside it
+when frames are recorded (layout: docs/output.md)."""
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import rollout, scenes
-from dem_jax.output import atomic_h5, write_config
+from dem_jax import walls as wl
+from dem_jax.output import atomic_h5, write_config, write_particles, write_walls
+
+WALL_KEYS = ("_wall_origin", "_wall_angle")  # records the driver moves to /walls
 
 
 def output_measure(setup, frames: bool):
@@ -26,16 +31,59 @@ def output_measure(setup, frames: bool):
     return measure
 
 
+def with_wall_state(measure):
+    """``measure`` plus the walls' state per record: ``_wall_origin`` (W, dim) m and, with
+    curved walls, ``_wall_angle`` (W,) rad (taken out of the records by :func:`wall_records`)."""
+
+    def m(mat, s):
+        out = measure(mat, s)
+        out["_wall_origin"] = s.walls.origin
+        if s.walls.angle is not None:
+            out["_wall_angle"] = s.walls.angle
+        return out
+
+    return m
+
+
+def wall_records(walls: tuple, rec: dict) -> dict | None:
+    """Pop the wall keys of :func:`with_wall_state` from ``rec``; return the records
+    :func:`dem_jax.output.write_walls` takes, pin ends placed by :func:`walls.pin_segment`."""
+    if WALL_KEYS[0] not in rec:
+        return None
+    origin = np.asarray(rec.pop(WALL_KEYS[0]))
+    angle = rec.pop(WALL_KEYS[1], None)
+    out = {"origin": origin, "angle": None if angle is None else np.asarray(angle), "a": {}}
+    out["b"] = {}
+    for i, w in enumerate(walls):
+        if isinstance(w, wl.Pin):
+
+            def ends(o, ang, w=w, i=i):
+                return wl.pin_segment(w, wl.WallState(o, o, ang), i)
+
+            a, b = jax.vmap(ends)(jnp.asarray(origin), jnp.asarray(angle))
+            out["a"][i], out["b"][i] = np.asarray(a), np.asarray(b)
+    return out
+
+
 def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) -> dict:
     """Build the scene of a resolved config, run it, write ``out`` (HDF5) if given.
 
-    HDF5 layout: attributes ``config`` (JSON), ``dem_jax_version``; ``/frames/<name>`` for every
-    recorded quantity (leading axis: records), including ``time`` (s), ``positions`` (m) and
-    ``velocities`` (m/s) when ``output.frames``; scene groups such as ``/creep`` from the
-    scene's ``post``. Returns the scene outputs and the records.
+    HDF5 layout (docs/output.md): attributes ``config`` (JSON), ``dem_jax_version``,
+    ``wall_seconds``, ``capacity_final``; ``/frames/<name>`` for every recorded quantity
+    (leading axis: records), including ``time`` (s), ``positions`` (m) and ``velocities`` (m/s)
+    when ``output.frames``; ``/particles/radius`` (P,) m; with frames and walls ``/walls/<i>``
+    (geometry per record, :func:`dem_jax.output.write_walls`); scene groups such as ``/creep``
+    from the scene's ``post``. With frames, ``OUT.xdmf`` (same stem) is written beside it for
+    ParaView (:mod:`dem_jax.xdmf`); without, a stale ``OUT.xdmf`` of an earlier dem-jax run is
+    removed. Returns the scene
+    outputs and the records.
     """
     setup = scenes.build(cfg)
-    measure = output_measure(setup, cfg["output"]["frames"])
+    frames = cfg["output"]["frames"]
+    walls = setup.sim.scene.walls
+    measure = output_measure(setup, frames)
+    if frames and walls:
+        measure = with_wall_state(measure)
     t0 = time.perf_counter()
     system, rec, sim = rollout.run(
         setup.sim,
@@ -50,6 +98,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     )
     jax.block_until_ready(system.pos)
     wall = time.perf_counter() - t0
+    wall_rec = wall_records(walls, rec)
     groups = setup.post(rec)
     if out:
         with atomic_h5(out) as fh:
@@ -59,8 +108,21 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
             g = fh.create_group("frames")
             for k, v in rec.items():
                 g.create_dataset(k, data=np.asarray(v))
+            for k, units in (("time", "s"), ("positions", "m"), ("velocities", "m/s")):
+                if k in g:
+                    g[k].attrs["units"] = units
+            write_particles(fh, sim.scene)
+            if wall_rec is not None:
+                write_walls(fh, walls, wall_rec)
             for name, data in groups.items():
                 gg = fh.create_group(name)
                 for k, v in data.items():
                     gg.create_dataset(k, data=np.asarray(v))
+        from dem_jax import xdmf
+
+        side = Path(out).with_suffix(".xdmf")
+        if frames:
+            xdmf.write_xdmf(out, side)
+        else:
+            xdmf.remove_stale(side)
     return {"records": rec, "groups": groups, "system": system, "sim": sim, "seconds": wall}
