@@ -298,6 +298,8 @@ def render(
             ax.set_xlim(lo_xy[0], hi_xy[0])
             ax.set_ylim(lo_xy[1], hi_xy[1])
             ax.set_aspect("equal")
+            ax.ticklabel_format(style="sci", scilimits=(-2, 3), useMathText=True)
+            ax.locator_params(nbins=6)
             xyz = "xyz"
             ax.set_xlabel(f"{xyz[view[0]]}, m")
             ax.set_ylabel(f"{xyz[view[1]]}, m")
