@@ -1,6 +1,7 @@
 """``dem-jax fit``: fit creep-element parameters to a creep curve, from a TOML config.
 
     dem-jax fit [CONFIG.toml] [--data CURVE.csv] [--out FILE.h5] [--set key=value ...]
+    dem-jax fit [CONFIG.toml] --data A.csv --data B.csv | --data FOLDER/   (bulk: many curves)
 
 Without CONFIG the embedded default (:data:`DEFAULT_CONFIG_TOML`, the same text as
 ``configs/fit_bulk_peg1500.toml``) fits the shipped PEG 1500 curve. The config is dispatched
@@ -179,6 +180,56 @@ def run_bulk(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     return summary
 
 
+def run_bulk_many(cfg: dict, paths: list[Path], out: Path, progress=None) -> dict:
+    """Several curves fitted as one batch (:func:`fitting.bulk.fit_bulk_many`, the same options
+    for all); one HDF5 with a group per curve, a PNG per curve; the JSON summary lists them."""
+    from fitting.bulk import fit_bulk_many
+    from fitting.data import load_curve
+
+    f = cfg["fit"]
+    curves = [load_curve(p, kind=f["kind"] or None, stress_Pa=f["stress_Pa"]) for p in paths]
+    fits = fit_bulk_many(
+        curves,
+        f["n_kelvin"],
+        n_max=min(f["n_max"], 4),
+        criterion=f["criterion"],
+        starts=f["starts"],
+        max_iter=f["max_iter"],
+        adam_steps=f["adam_steps"],
+        learning_rate=f["learning_rate"],
+        seed=f["seed"],
+        weighting=f["weighting"],
+        ftol=f["ftol"],
+        progress=progress,
+    )
+    write_bulk_many_h5(out, fits, curves, cfg)
+    rows = []
+    for i, (res, curve) in enumerate(zip(fits, curves, strict=True)):
+        row = res.summary()
+        row["material"], row["data"], row["plot"] = curve.label, str(curve.path), None
+        if cfg["output"]["plot"]:
+            png = out.with_name(f"{out.stem}_{i}.png")
+            if plot_bulk(png, res, curve, log_time=cfg["output"]["plot_log_time"]):
+                row["plot"] = str(png)
+        rows.append(row)
+    return {"mode": "bulk", "n_curves": len(fits), "curves": rows, "out": str(out)}
+
+
+def write_bulk_many_h5(path: Path, fits, curves, cfg: dict) -> None:
+    """attrs: mode = "bulk", n_curves, config; ``curves/<i>/``: the layout of
+    :func:`write_bulk_h5` for curve i (attrs and groups data/, fit/, parameters/, selection/,
+    element/), in the order given."""
+    from dem_jax.output import atomic_h5, write_config
+
+    with atomic_h5(path) as fh:
+        write_config(fh, cfg)
+        fh.attrs["mode"] = "bulk"
+        fh.attrs["n_curves"] = len(fits)
+        top = fh.create_group("curves")
+        for i, (res, curve) in enumerate(zip(fits, curves, strict=True)):
+            _write_bulk(top.create_group(str(i)), res, curve)
+
+
 def write_bulk_h5(path: Path, res, curve, cfg: dict) -> None:
     """HDF5 layout (SI units in the dataset names):
 
@@ -196,50 +247,55 @@ def write_bulk_h5(path: Path, res, curve, cfg: dict) -> None:
 
     with atomic_h5(path) as fh:
         write_config(fh, cfg)
-        fh.attrs["mode"] = "bulk"
-        fh.attrs["n_kelvin"] = res.n_kelvin
-        fh.attrs["criterion"] = res.criterion
-        fh.attrs["rms_residual"] = res.rms_residual
-        fh.attrs["rms_relative"] = res.rms_relative
-        fh.attrs["converged"] = res.converged
-        fh.attrs["kind"] = curve.kind
-        fh.attrs["data_path"] = str(curve.path) if curve.path else ""
-        d = fh.create_group("data")
-        d["time_s"] = curve.time
-        d["compliance_per_Pa"] = curve.compliance
-        d.attrs["kind"] = curve.kind
-        d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
-        d.attrs["notes"] = json.dumps(list(curve.notes))
-        g = fh.create_group("fit")
-        g["compliance_per_Pa"] = res.fitted
-        g["residual_per_Pa"] = res.residual
-        g["residual_relative"] = res.residual_relative
-        ct, cj = res.curve()
-        g["curve_time_s"] = ct
-        g["curve_compliance_per_Pa"] = cj
-        g["loss_history"] = res.loss_history
-        p = fh.create_group("parameters")
-        p["J0"] = res.J0
-        p["J"] = np.asarray(res.J)
-        p["tau"] = np.asarray(res.tau)
-        p["eta_N"] = res.eta_N
-        p["se_J0"] = res.se_J0
-        p["se_J"] = np.asarray(res.se_J)
-        p["se_tau"] = np.asarray(res.se_tau)
-        p["se_eta_N"] = res.se_eta_N
-        p["correlation"] = res.correlation
-        p["correlation"].attrs["names"] = json.dumps(list(res.param_names))
-        p["cond"] = res.cond
-        s = fh.create_group("selection")
-        ns = sorted(res.selection)
-        s["n_kelvin"] = np.asarray(ns)
-        for key in ("aicc", "bic", "aic", "rss", "rms_relative"):
-            s[key] = np.asarray([res.selection[n][key] for n in ns])
-        e = fh.create_group("element")
-        el = res.to_creep_params()
-        e.attrs["doc"] = "bulk element: k_M = 1/J0, c_M = eta_N, k_i = 1/J_i, c_i = tau_i/J_i"
-        for name in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
-            e[name] = np.asarray(getattr(el, name))
+        _write_bulk(fh, res, curve)
+
+
+def _write_bulk(fh, res, curve) -> None:
+    """One fit into an HDF5 file or group (the layout of :func:`write_bulk_h5`, config aside)."""
+    fh.attrs["mode"] = "bulk"
+    fh.attrs["n_kelvin"] = res.n_kelvin
+    fh.attrs["criterion"] = res.criterion
+    fh.attrs["rms_residual"] = res.rms_residual
+    fh.attrs["rms_relative"] = res.rms_relative
+    fh.attrs["converged"] = res.converged
+    fh.attrs["kind"] = curve.kind
+    fh.attrs["data_path"] = str(curve.path) if curve.path else ""
+    d = fh.create_group("data")
+    d["time_s"] = curve.time
+    d["compliance_per_Pa"] = curve.compliance
+    d.attrs["kind"] = curve.kind
+    d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+    d.attrs["notes"] = json.dumps(list(curve.notes))
+    g = fh.create_group("fit")
+    g["compliance_per_Pa"] = res.fitted
+    g["residual_per_Pa"] = res.residual
+    g["residual_relative"] = res.residual_relative
+    ct, cj = res.curve()
+    g["curve_time_s"] = ct
+    g["curve_compliance_per_Pa"] = cj
+    g["loss_history"] = res.loss_history
+    p = fh.create_group("parameters")
+    p["J0"] = res.J0
+    p["J"] = np.asarray(res.J)
+    p["tau"] = np.asarray(res.tau)
+    p["eta_N"] = res.eta_N
+    p["se_J0"] = res.se_J0
+    p["se_J"] = np.asarray(res.se_J)
+    p["se_tau"] = np.asarray(res.se_tau)
+    p["se_eta_N"] = res.se_eta_N
+    p["correlation"] = res.correlation
+    p["correlation"].attrs["names"] = json.dumps(list(res.param_names))
+    p["cond"] = res.cond
+    s = fh.create_group("selection")
+    ns = sorted(res.selection)
+    s["n_kelvin"] = np.asarray(ns)
+    for key in ("aicc", "bic", "aic", "rss", "rms_relative"):
+        s[key] = np.asarray([res.selection[n][key] for n in ns])
+    e = fh.create_group("element")
+    el = res.to_creep_params()
+    e.attrs["doc"] = "bulk element: k_M = 1/J0, c_M = eta_N, k_i = 1/J_i, c_i = tau_i/J_i"
+    for name in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
+        e[name] = np.asarray(getattr(el, name))
 
 
 def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
@@ -337,18 +393,42 @@ def _fit_main(args) -> int:
             fit = raw.setdefault("fit", {})
             if not isinstance(fit, dict):
                 raise ConfigError("fit must be a table")
-            fit["data"] = str(Path(args.data).expanduser().resolve())
+            fit["data"] = str(Path(args.data[0]).expanduser().resolve())
         cfg = resolve_config(raw)
         cfg["_base_dir"] = str(base)
         data = data_path(cfg["fit"]["data"], base)
+        paths = _curve_paths([data] if len(args.data or []) <= 1 else args.data)
         out = Path(args.out) if args.out else Path(cfg["output"]["path"])
-        summary = MODES[cfg["fit"]["mode"]].run(cfg, data, out, _tty_progress())
+        if len(paths) == 1 and not data.is_dir():
+            summary = MODES[cfg["fit"]["mode"]].run(cfg, paths[0], out, _tty_progress())
+        elif cfg["fit"]["mode"] != "bulk":
+            raise ConfigError(
+                f"{len(paths)} curves given (several --data or a folder): only fit.mode = "
+                "'bulk' fits several curves at once; the DEM fit takes one curve"
+            )
+        else:
+            summary = run_bulk_many(cfg, paths, out, _tty_progress())
     except (ConfigError, CurveError, FitError) as e:
         print(f"dem-jax fit: error: {e}", file=sys.stderr)
         return 2
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     print(json.dumps(summary))
     return 0
+
+
+def _curve_paths(specs) -> list[Path]:
+    """Curve files from ``--data`` entries: a file, or a folder (its ``*.csv``, sorted)."""
+    out = []
+    for spec in specs:
+        p = Path(spec).expanduser()
+        if p.is_dir():
+            found = sorted(p.glob("*.csv"))
+            if not found:
+                raise ConfigError(f"--data {str(p)!r}: the folder holds no *.csv curve")
+            out += found
+        else:
+            out.append(p)
+    return out
 
 
 def add_parser(subparsers) -> None:
@@ -363,7 +443,13 @@ def add_parser(subparsers) -> None:
         ),
     )
     p.add_argument("config", nargs="?", help="fit config TOML (default: the embedded PEG fit)")
-    p.add_argument("--data", help="creep curve CSV (overrides fit.data; relative to the cwd)")
+    p.add_argument(
+        "--data",
+        action="append",
+        default=[],
+        help="creep curve CSV (overrides fit.data; relative to the cwd), or a folder of CSVs; "
+        "repeatable: several curves are fitted as one batch (mode bulk)",
+    )
     p.add_argument("--out", help="HDF5 output file (overrides output.path)")
     p.add_argument(
         "--set",

@@ -114,6 +114,7 @@ class Problem:
     simulate: Callable  # theta -> D_sim at the (shifted) data times
     loss: Callable  # theta -> scalar, mean squared relative residual
     residuals: Callable | None = None  # theta -> weighted residual vector (sum of squares = loss)
+    jitted: dict = dataclasses.field(default_factory=dict)  # compiled functions, kept per problem
 
     def material(self, theta):
         p = _params(theta, self.n_kelvin)
@@ -322,8 +323,21 @@ def levenberg_marquardt(
     def full(z):
         return base.at[free_idx].set(z)
 
-    res_fn = jax.jit(lambda z: problem.residuals(full(z)))
-    jac_fn = jax.jit(jax.jacfwd(lambda z: problem.residuals(full(z))))
+    key = ("lm", tuple(int(i) for i in free_idx))
+    if key not in problem.jitted:  # compiled once per problem: multi-start reuses them
+
+        def res_b(z, b):
+            return problem.residuals(b.at[free_idx].set(z))
+
+        problem.jitted[key] = (jax.jit(res_b), jax.jit(jax.jacfwd(res_b)))
+    res_b, jac_b = problem.jitted[key]
+
+    def res_fn(z):
+        return res_b(z, base)
+
+    def jac_fn(z):
+        return jac_b(z, base)
+
     z = jnp.asarray(np.asarray(theta0)[free_idx])
     lo, hi = np.asarray(z) - math.log(bound), np.asarray(z) + math.log(bound)
     r = np.asarray(res_fn(z))
@@ -417,6 +431,37 @@ def sensitivity(problem: Problem, theta) -> dict:
     return out
 
 
+def start_points(problem: Problem, theta, starts: int, spread: float = 0.3, seed: int = 0):
+    """``starts`` log-parameter starts (starts, len(theta)): row 0 is ``theta``, the others move
+    each free parameter by a factor exp(N(0, spread^2)) (numpy default_rng(seed)); fixed
+    parameters stay. A stiffer start may exceed the explicit step's stability: its rollout
+    then gives a non-finite loss and it is never chosen."""
+    theta = np.asarray(theta, float)
+    rng = np.random.default_rng(seed)
+    out = [theta]
+    for _ in range(starts - 1):
+        out.append(theta + np.where(problem.free, rng.normal(0.0, spread, theta.shape), 0.0))
+    return np.stack(out)
+
+
+def multi_start(problem: Problem, thetas, max_iter: int = 8, optimizer: str = "lm", **kw):
+    """Refine every start of ``thetas`` (starts, p) with :func:`refine` (one after the other,
+    sharing the problem's compiled residual / Jacobian) and keep the best.
+
+    Returns (best index, [RefineResult per start], [final loss per start]); a start whose final
+    loss is not finite counts as +inf. Raises ValueError if no start ends finite.
+    """
+    results, losses = [], []
+    for th in np.asarray(thetas):
+        r = refine(problem, th, max_iter, optimizer, **kw)
+        final = float(r.loss_history[-1]) if r.loss_history else math.inf
+        results.append(r)
+        losses.append(final if math.isfinite(final) else math.inf)
+    if not any(math.isfinite(v) for v in losses):
+        raise ValueError("multi-start DEM fit: every start ended with a non-finite loss")
+    return int(np.argmin(losses)), results, losses
+
+
 @dataclasses.dataclass
 class DemFit:
     """Result of :func:`fit_dem`."""
@@ -428,6 +473,8 @@ class DemFit:
     refine: RefineResult
     d_fit: np.ndarray  # simulated compliance at the data times, 1/Pa
     seconds: float
+    starts: list = dataclasses.field(default_factory=list)  # per start: theta0, theta, loss
+    best_start: int = 0
 
     @property
     def normal(self) -> creep.CreepParams:
@@ -461,10 +508,18 @@ def fit_dem(
     max_iter: int = 8,
     checkpoint: bool = True,
     progress: Callable | None = None,
+    starts: int = 1,
+    start_spread: float = 0.3,
+    seed: int = 0,
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
-    calibration run -> refinement through the rollout."""
+    calibration run -> refinement through the rollout.
+
+    ``starts`` > 1: multi-start refinement (:func:`start_points`, :func:`multi_start`): the
+    calibrated guess and ``starts - 1`` jittered copies (log spread ``start_spread``) are each
+    refined; the lowest final loss wins, every start is reported in ``DemFit.starts``. Cost:
+    ``starts`` refinements (the compiled Jacobian is shared)."""
     from fitting.bulk import fit_bulk
 
     t0 = time.perf_counter()
@@ -481,6 +536,21 @@ def fit_dem(
     if calibrate_first:
         theta, rho = calibrate(prob, theta)
         prob.theta_fixed = theta
-    res = refine(prob, theta, max_iter, optimizer, progress=progress, **refine_kw)
+    if not (isinstance(starts, int) and starts >= 1):
+        raise ValueError(f"fit.starts must be an integer >= 1, got {starts!r}")
+    thetas = start_points(prob, theta, starts, start_spread, seed)
+    kw = dict(progress=progress, **refine_kw)
+    best, results, losses = multi_start(prob, thetas, max_iter, optimizer, **kw)
+    res = results[best]
+    report = [
+        {
+            "theta0": th.tolist(),
+            "theta": r.theta.tolist(),
+            "loss0": r.loss_history[0] if r.loss_history else None,
+            "loss": v,
+            "iterations": max(len(r.loss_history) - 1, 0),
+        }
+        for th, r, v in zip(thetas, results, losses, strict=True)
+    ]
     d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
-    return DemFit(prob, bulk, guess, rho, res, d_fit, time.perf_counter() - t0)
+    return DemFit(prob, bulk, guess, rho, res, d_fit, time.perf_counter() - t0, report, best)

@@ -50,6 +50,9 @@ DEM_SCHEMA_FIT = {
     "bound": Field(float, 10.0, positive=True, doc="parameters stay within this factor"),
     "checkpoint": Field(bool, True),
     "sensitivity": Field(bool, True),
+    "starts": Field(int, 1, positive=True, doc="multi-start: refinements from jittered guesses"),
+    "start_spread": Field(float, 0.3, positive=True, doc="log spread of the extra starts"),
+    "seed": Field(int, 0, nonneg=True, doc="seed of the extra starts"),
 }
 
 DEM_SCHEMA = {
@@ -117,6 +120,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         f["max_iter"],
         f["checkpoint"],
         progress or _progress_printer(),
+        starts=f["starts"],
+        start_spread=f["start_spread"],
+        seed=f["seed"],
         **(
             {"bound": f["bound"]}
             if f["optimizer"] == "lm"
@@ -136,6 +142,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "particles": prob.setup.sim.scene.n,
         "steps_per_simulation": prob.setup.steps,
         "events": res.events,
+        "starts": len(fit.starts),
+        "best_start": fit.best_start,
+        "start_losses": [s["loss"] for s in fit.starts],
         "material": curve.label,
         "out": str(out),
     }
@@ -145,6 +154,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "seconds_refine": res.seconds,
         "seconds_fit": fit.seconds,
         "seconds_total": time.perf_counter() - t_start,
+        "starts": fit.starts,
+        "best_start": fit.best_start,
     }
     write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens)
     summary["plot"] = None
@@ -163,6 +174,8 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> Non
     fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa,
       used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
       events (JSON attr)
+    starts/ (only with fit.starts > 1): theta0, theta (starts, p) log parameters before and
+      after each start's refinement, loss (starts,) final loss (inf: non-finite); attr best
     parameters/normal/, parameters/shear/: k_maxwell, c_maxwell, k_kelvin, c_kelvin (SI)
     sensitivity/: per particle, d loss / d parameter (k_maxwell (P,), c_maxwell (P,),
       k_kelvin (P, N), c_kelvin (P, N)) and *_log (times the parameter: d loss / d log p);
@@ -189,6 +202,12 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> Non
         g["grad_norm_history"] = np.asarray(res.grad_norm_history)
         g["theta"] = res.theta
         g.attrs["events"] = json.dumps(res.events)
+        if len(info.get("starts", [])) > 1:  # multi-start: every start's guess, result and loss
+            st = fh.create_group("starts")
+            st["theta0"] = np.asarray([s["theta0"] for s in info["starts"]])
+            st["theta"] = np.asarray([s["theta"] for s in info["starts"]])
+            st["loss"] = np.asarray([s["loss"] for s in info["starts"]])
+            st.attrs["best"] = info["best_start"]
         p = fh.create_group("parameters")
         for name in ("normal", "shear"):
             law = summary[name]
