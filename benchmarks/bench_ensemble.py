@@ -5,9 +5,15 @@
 Scene: configs/lattice_creep.toml with lattice.counts = [3, 3, 3] (27 spheres, 2 walls),
 ``--steps`` steps, a record every 50. Members differ in contact.normal.k_maxwell. Both modes
 are timed after a warm-up run (compilation excluded), float64, one device:
-  vmapped     dem_jax.ensemble.run_batch: one compiled program for the B members;
+  vmapped     dem_jax.ensemble.run_batch: one compiled program for the B members, the members
+              rebuilding their neighbour lists together (Scene.ensemble_axis: the rebuild stays
+              a lax.cond; the default since the fix);
+  vmap-select the same with sync_rebuild=False: the per-member rebuild predicate, which vmap
+              turns into a select that evaluates the rebuild every step (the code before the
+              fix, kept as an option for this comparison);
   sequential  dem_jax.rollout.run per member (one compiled program, reused B times).
-Throughput = B * steps / seconds (member-steps/s).
+Throughput = B * steps / seconds (member-steps/s). The three modes alternate within one run
+(best of ``--repeat``), so their ratios are comparable on a noisy machine.
 """
 
 from __future__ import annotations
@@ -43,24 +49,32 @@ def _setup(b: int, steps: int):
     return setup, ensemble.member_materials(cfgs, setup.sim)
 
 
-def _time(fn, repeat: int = 2) -> float:
-    fn()  # warm-up (compiles)
-    best = float("inf")
+def _time(fns: dict, repeat: int = 2) -> dict:
+    """Best wall time of each function; warm-up first, then the functions alternate."""
+    for fn in fns.values():
+        fn()  # warm-up (compiles)
+    best = {k: float("inf") for k in fns}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
     return best
 
 
-def bench(b: int, steps: int) -> dict:
+def bench(b: int, steps: int, repeat: int = 2) -> dict:
     setup, mats = _setup(b, steps)
     args = (setup.steps, setup.record_every, setup.measure)
     chunk = setup.steps // setup.record_every
 
-    def vmapped():
-        s, rec, _, _ = ensemble.run_batch(setup.sim, mats, setup.system, *args, chunk_records=chunk)
-        jax.block_until_ready(s.pos)
+    def batch(sync):
+        def fn():
+            s, rec, _, _ = ensemble.run_batch(
+                setup.sim, mats, setup.system, *args, chunk_records=chunk, sync_rebuild=sync
+            )
+            jax.block_until_ready(s.pos)
+
+        return fn
 
     def sequential():
         for i in range(b):
@@ -69,8 +83,14 @@ def bench(b: int, steps: int) -> dict:
             )
         jax.block_until_ready(s.pos)
 
-    tv, ts = _time(vmapped), _time(sequential)
-    return {"B": b, "vmapped_s": tv, "sequential_s": ts, "steps": setup.steps}
+    t = _time({"vmapped": batch(True), "select": batch(False), "sequential": sequential}, repeat)
+    return {
+        "B": b,
+        "vmapped_s": t["vmapped"],
+        "select_s": t["select"],
+        "sequential_s": t["sequential"],
+        "steps": setup.steps,
+    }
 
 
 def _machine() -> str:
@@ -87,22 +107,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--sizes", default="1,8,64")
+    ap.add_argument("--repeat", type=int, default=2, help="timed runs per mode (best kept)")
     ap.add_argument("--out", default=None, help="write a markdown table here")
     a = ap.parse_args()
     machine = _machine()
-    rows = [bench(int(b), a.steps) for b in a.sizes.split(",")]
+    rows = [bench(int(b), a.steps, a.repeat) for b in a.sizes.split(",")]
     end_load = os.getloadavg()[0]
     lines = [
-        "| B | vmapped (s) | sequential (s) | vmapped member-steps/s | sequential member-steps/s"
-        " | speed-up |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| B | vmapped, joint rebuild (s) | vmapped, select (before) (s) | sequential (s) | "
+        "vmapped member-steps/s | select member-steps/s | sequential member-steps/s | "
+        "speed-up vs sequential | speed-up vs select |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         n = r["B"] * r["steps"]
         lines.append(
-            f"| {r['B']} | {r['vmapped_s']:.3f} | {r['sequential_s']:.3f} | "
-            f"{n / r['vmapped_s']:,.0f} | {n / r['sequential_s']:,.0f} | "
-            f"{r['sequential_s'] / r['vmapped_s']:.2f} |"
+            f"| {r['B']} | {r['vmapped_s']:.3f} | {r['select_s']:.3f} | {r['sequential_s']:.3f} | "
+            f"{n / r['vmapped_s']:,.0f} | {n / r['select_s']:,.0f} | "
+            f"{n / r['sequential_s']:,.0f} | "
+            f"{r['sequential_s'] / r['vmapped_s']:.2f} | {r['select_s'] / r['vmapped_s']:.2f} |"
         )
     table = "\n".join(lines)
     print(machine)
@@ -118,12 +141,12 @@ def main() -> None:
             fh.write(
                 "# Ensemble throughput (vmapped batch vs members one by one)\n\n"
                 f"Command: `python benchmarks/bench_ensemble.py --steps {a.steps} "
-                f"--sizes {a.sizes} --out {a.out}` (commit {rev})\n\n"
+                f"--sizes {a.sizes} --repeat {a.repeat} --out {a.out}` (commit {rev})\n\n"
                 f"Machine: {machine}; load average at the end {end_load:.2f}.\n\n"
                 "Scene: lattice_creep, lattice.counts = [3, 3, 3] (27 spheres, 2 walls), "
                 f"{rows[0]['steps']} steps, a record every 50, float64; members differ in "
-                "contact.normal.k_maxwell. Best of 2 timed runs after a warm-up (compilation "
-                "excluded); one device.\n\n" + table + "\n"
+                f"contact.normal.k_maxwell. Best of {a.repeat} timed runs per mode after a warm-up "
+                "(compilation excluded), the modes alternating; one device.\n\n" + table + "\n"
             )
 
 
