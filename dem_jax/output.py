@@ -52,11 +52,13 @@ def write_config(fh: h5py.File, cfg: dict) -> None:
 
 
 def write_particles(fh: h5py.File, scene) -> None:
-    """``/particles``: dataset ``radius`` (P,) m; attributes ``dim``, ``box`` (dim,) m (the
-    periodic cell / neighbour grid extent) and ``periodic`` (dim,) bool."""
+    """``/particles``: datasets ``radius`` (P,) m and ``index`` (P,) int64 = 0..P-1 (the
+    particle ids: the XDMF connectivity); attributes ``dim``, ``box`` (dim,) m (the periodic
+    cell / neighbour grid extent) and ``periodic`` (dim,) bool."""
     g = fh.create_group("particles")
     g.create_dataset("radius", data=np.asarray(scene.radius, float))
     g["radius"].attrs["units"] = "m"
+    g.create_dataset("index", data=np.arange(len(scene.radius), dtype=np.int64))
     g.attrs["dim"] = int(scene.dim)
     g.attrs["box"] = np.asarray(scene.box, float)
     g.attrs["periodic"] = np.asarray(scene.periodic, bool)

@@ -1,7 +1,9 @@
 """XDMF 3 description of a run's frames, so ParaView opens the HDF5 file without a data copy.
 
 :func:`write_xdmf` writes ``RUN.xdmf`` beside ``RUN.h5``: a temporal collection with one grid
-per record r (``<Time Value="/frames/time[r]"/>``), Polyvertex topology over the P particles,
+per record r (``<Time Value="/frames/time[r]"/>``), Polyvertex topology over the P particles
+(one cell per particle, connectivity ``/particles/index``; the Xdmf3 reader makes no cells
+without it, the legacy XDMF reader does),
 Geometry from ``/frames/positions`` (R, P, dim) - "XYZ" in 3D, "XY" in 2D (the reader puts
 the particles at z = 0) - and one Attribute per per-particle frame dataset: scalar for (R, P),
 vector for (R, P, dim), plus ``radius`` from ``/particles/radius`` (P,) on every grid (for
@@ -9,9 +11,15 @@ ParaView's Glyph filter: scale by ``radius``, scale factor 2 for spheres of diam
 Every array is a HyperSlab of the HDF5 dataset, start (r, 0, 0), stride (1, 1, 1), count
 (1, P, dim), referenced by the HDF5 file's name relative to the XDMF file.
 
+The connectivity is a HyperSlab too (of the whole dataset): the legacy XDMF reader caches a
+grid's topology and geometry by the text of their first DataItem and, with a plain HDF
+connectivity item, reports an error on every step (it cannot name the hyperslab geometry);
+with a hyperslab in both it reads each step afresh, silently.
+
 Conventions checked with VTK's XDMF reader (vtkXdmfReader, ParaView's "XDMF Reader"): the XY
-geometry and 2-component vectors are read as 3-component arrays with a zero z; see
-docs/output.md.
+geometry and 2-component vectors are read as 3-component arrays with a zero z; ParaView's
+Xdmf3 reader pads XY geometry the same way but keeps 2D vectors as 2-component arrays (from
+its source; not run here). See docs/output.md.
 """
 
 from __future__ import annotations
@@ -64,8 +72,19 @@ def _data(parent, ref: str, ds: h5py.Dataset) -> ET.Element:
     return e
 
 
-def _slab(parent, ref: str, ds: h5py.Dataset, r: int) -> ET.Element:
-    """HyperSlab of record r of ``ds`` (R, ...): start (r, 0...), stride 1, count (1, ...)."""
+def _slab(parent, ref: str, ds: h5py.Dataset, r: int | None) -> ET.Element:
+    """HyperSlab of record r of ``ds`` (R, ...): start (r, 0...), stride 1, count (1, ...);
+    r None: the whole dataset."""
+    if r is None:
+        e = ET.SubElement(parent, "DataItem")
+        e.set("ItemType", "HyperSlab")
+        e.set("Dimensions", " ".join(str(n) for n in ds.shape))
+        e.set("Type", "HyperSlab")
+        sel = ET.SubElement(e, "DataItem", {"Dimensions": f"3 {ds.ndim}", "Format": "XML"})
+        rows = ([0] * ds.ndim, [1] * ds.ndim, list(ds.shape))
+        sel.text = " ".join(" ".join(str(v) for v in row) for row in rows)
+        _data(e, ref, ds)
+        return e
     rest = ds.shape[1:]
     e = ET.SubElement(parent, "DataItem")
     e.set("ItemType", "HyperSlab")
@@ -100,6 +119,9 @@ def build_tree(fh: h5py.File, ref: str) -> ET.ElementTree:
     n_rec, n_p, dim = pos.shape
     attrs = per_particle(frames, n_rec, n_p, dim)
     radius = fh.get("particles/radius")
+    index = fh.get("particles/index")
+    if index is not None and (index.shape != (n_p,) or index.dtype.kind not in "iu"):
+        index = None
     root = ET.Element("Xdmf", {"Version": "3.0", "xmlns:xi": "http://www.w3.org/2001/XInclude"})
     dom = ET.SubElement(root, "Domain")
     ET.SubElement(dom, "Information", {"Name": "generator", "Value": GENERATOR})
@@ -109,11 +131,13 @@ def build_tree(fh: h5py.File, ref: str) -> ET.ElementTree:
     for r in range(n_rec):
         grid = ET.SubElement(coll, "Grid", {"Name": f"record {r}", "GridType": "Uniform"})
         ET.SubElement(grid, "Time", {"Value": repr(float(t[r]))})
-        ET.SubElement(
+        topo = ET.SubElement(
             grid,
             "Topology",
             {"TopologyType": "Polyvertex", "NumberOfElements": str(n_p), "NodesPerElement": "1"},
         )
+        if index is not None:  # as a hyperslab: see the module notes (legacy reader cache)
+            _slab(topo, ref, index, None)
         geo = ET.SubElement(grid, "Geometry", {"GeometryType": "XYZ" if dim == 3 else "XY"})
         _slab(geo, ref, pos, r)
         for name, kind in attrs.items():

@@ -41,7 +41,9 @@ def main(path: str) -> int:
         n, d = ref.shape
         ok = pts.shape == (n, 3) and np.array_equal(pts[:, :d], ref)
         ok &= d == 3 or not np.any(pts[:, 2])
-        ok &= grid.GetNumberOfCells() == n
+        ok &= grid.GetNumberOfCells() == n  # one vertex cell per particle, cell i = point i
+        conn = vtk_to_numpy(grid.GetCells().GetConnectivityArray())
+        ok &= np.array_equal(conn, np.arange(n))
         pd = grid.GetPointData()
         arrays = {}
         for i in range(pd.GetNumberOfArrays()):

@@ -4,6 +4,7 @@ import os
 import struct
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 
 from dem_jax import scenes, xdmf
 from dem_jax.driver import run_config, wall_records
-from dem_jax.output import atomic_h5, write_walls
+from dem_jax.output import atomic_h5, write_particles, write_walls
 from dem_jax.walls import Cylinder, Pin, PlaneWall
 
 R, P = 4, 30  # records, particles of the synthetic files
@@ -25,7 +26,7 @@ def synthetic(path: Path, dim: int, seed: int = 0) -> dict:
     rho = rng.uniform(3e-3, 8e-3, P)
     phi = rng.uniform(0, 2 * np.pi, P)
     xy = np.stack([rho * np.cos(phi), rho * np.sin(phi)], -1)
-    pos = np.repeat(xy[None], R, 0)
+    pos = xy[None] + 1e-4 * np.arange(R)[:, None, None]  # a drift: every record differs
     if dim == 3:
         pos = np.concatenate([pos, rng.uniform(0, 4e-3, (R, P, 1))], -1)
     zero = (0.0,) * dim
@@ -53,7 +54,9 @@ def synthetic(path: Path, dim: int, seed: int = 0) -> dict:
         g = fh.create_group("frames")
         for k, v in frames.items():
             g.create_dataset(k, data=v)
-        fh.create_dataset("particles/radius", data=rng.uniform(2e-4, 4e-4, P))
+        radius = rng.uniform(2e-4, 4e-4, P)
+        scene = SimpleNamespace(radius=radius, dim=dim, box=(2e-2,) * dim, periodic=(False,) * dim)
+        write_particles(fh, scene)
         write_walls(fh, walls, wall_records(walls, rec))
     return {"walls": walls, "angle": angle, **frames}
 
@@ -113,6 +116,10 @@ def test_xdmf_references_every_record_by_hyperslab(tmp_path, dim):
             topo = grid.find("Topology")
             assert topo.get("TopologyType") == "Polyvertex"
             assert int(topo.get("NumberOfElements")) == P
+            sel, src = topo.find("DataItem").findall("DataItem")  # one vertex cell per particle
+            np.testing.assert_array_equal(
+                _slab_select(fh[src.text.split(":")[1]], sel.text), np.arange(P)
+            )
             geo = grid.find("Geometry")
             assert geo.get("GeometryType") == ("XY" if dim == 2 else "XYZ")
             found = {"positions": geo.find("DataItem")}
