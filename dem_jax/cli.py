@@ -30,6 +30,8 @@ def _run(args) -> int:
     out = args.out or Path(args.config).with_suffix(".h5").name
     res = run_config(cfg, out=out)
     summary = {"config": args.config, "out": str(out), "seconds": res["seconds"]}
+    if res.get("xdmf"):
+        summary["xdmf"] = str(res["xdmf"])
     creep = res["groups"].get("creep")
     if creep is not None:
         summary["compliance_final_per_Pa"] = float(creep["compliance"][-1])

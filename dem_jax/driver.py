@@ -76,7 +76,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     from the scene's ``post``. With frames, ``OUT.xdmf`` (same stem) is written beside it for
     ParaView (:mod:`dem_jax.xdmf`); without, a stale ``OUT.xdmf`` of an earlier dem-jax run is
     removed. Returns the scene
-    outputs and the records.
+    outputs, the records and ``xdmf`` (the XDMF path written, or None).
     """
     setup = scenes.build(cfg)
     frames = cfg["output"]["frames"]
@@ -100,6 +100,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     wall = time.perf_counter() - t0
     wall_rec = wall_records(walls, rec)
     groups = setup.post(rec)
+    side = None
     if out:
         with atomic_h5(out) as fh:
             write_config(fh, cfg)
@@ -125,4 +126,12 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
             xdmf.write_xdmf(out, side)
         else:
             xdmf.remove_stale(side)
-    return {"records": rec, "groups": groups, "system": system, "sim": sim, "seconds": wall}
+            side = None
+    return {
+        "records": rec,
+        "groups": groups,
+        "system": system,
+        "sim": sim,
+        "seconds": wall,
+        "xdmf": side,
+    }
