@@ -52,6 +52,7 @@ def _render(args) -> int:
             slab=args.slab,
             out_dir=args.out,
             axis="xyz".index(args.slab_axis),
+            slab_at=args.slab_at,
         )
     except ImportError as e:
         print(f"dem-jax render: error: {e}", file=sys.stderr)
@@ -131,6 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--slab", type=float, default=None, help="3D: slab width, m (default 2 x mean radius)"
     )
     p.add_argument("--slab-axis", choices=("x", "y", "z"), default="z", help="3D: slab normal")
+    p.add_argument(
+        "--slab-at",
+        type=float,
+        default=None,
+        metavar="POS",
+        help="3D: the slab's mid-plane along --slab-axis, m (default: the middle of the packing)",
+    )
     p.add_argument("-o", "--out", default=None, help="folder for the PNGs (default: the file's)")
     p.set_defaults(func=_render)
 

@@ -2,13 +2,14 @@
 per-particle quantity, with the walls at the record's position and angle.
 
 2D runs: every disc, radius in data units (m). 3D runs: the slab |x_axis - mid| < width / 2
-across ``axis`` (default z, the pin machine's axis), mid = the middle of the particles' extent
-along it at that record; the spheres whose centres lie in the slab are drawn at full radius (a
-projection of the slab, the usual DEM slice picture). Walls (from ``/walls``, written by
-:func:`dem_jax.output.write_walls`): plane walls as their line (in 3D: their intersection with
-the slab's mid-plane; planes parallel to the view are not drawn), cylinders as circles (the
-barrel's edge; the shaft filled; in 3D only when the view is across their z axis), pins as
-filled discs (2D) or as the projection of their capsule when it reaches into the slab (3D).
+across ``axis`` (default z, the pin machine's axis), mid = ``slab_at`` or the middle of the
+particles' extent along it at that record; the spheres whose centres lie in the slab are drawn
+at full radius (a projection of the slab, the usual DEM slice picture). Walls (from ``/walls``,
+written by :func:`dem_jax.output.write_walls`): plane walls as their line (in 3D: their
+intersection with the slab's mid-plane; planes parallel to the view are not drawn), cylinders
+as circles (the barrel's edge; the shaft filled; in 3D only when the view is across their z
+axis), pins as filled discs (2D; capsules as their outline) or as the projection of their
+capsule when it reaches into the slab (3D).
 
 The colour quantity is ``speed`` (|velocities|, m/s) or any per-particle frame dataset: (R, P)
 as is, (R, P, dim) by its magnitude. The colour scale is shared by all rendered frames (the
@@ -33,6 +34,8 @@ UNITS = {
     "strain": "1",
     "pressure": "Pa",
     "stress": "Pa",
+    "von_mises": "Pa",
+    "shear_rate": "1/s",
     "omega": "rad/s",
     "force": "N",
 }
@@ -111,6 +114,15 @@ def record_indices(spec, n_records: int) -> list[int]:
     return sorted(set(out))
 
 
+def slab_mask(pos: np.ndarray, axis: int, width: float, at: float | None = None):
+    """(mask (P,), mid) of the particles of ``pos`` (P, 3) m whose centres lie in the slab
+    |pos[:, axis] - mid| < width / 2; mid = ``at``, or the middle of their extent along
+    ``axis``."""
+    z = pos[:, axis]
+    mid = 0.5 * (z.min() + z.max()) if at is None else float(at)
+    return np.abs(z - mid) < 0.5 * width, mid
+
+
 def _walls(fh: h5py.File) -> list[h5py.Group]:
     g = fh.get("walls")
     if g is None:
@@ -187,6 +199,7 @@ def render(
     slab: float | None = None,
     out_dir=None,
     axis: int = 2,
+    slab_at: float | None = None,
     dpi: int = 100,
     figsize: tuple = (6.4, 5.6),
     cmap: str = "viridis",
@@ -196,7 +209,9 @@ def render(
     color: ``speed`` or a per-particle frame dataset (:func:`quantities`); an unknown name is a
       ValueError listing the available ones.
     frames: see :func:`record_indices`. slab: 3D only, the slab width, m (default: 2 x the mean
-      radius). axis: 3D only, the slab's normal axis (0, 1, 2). out_dir: default the run file's
+      radius). axis: 3D only, the slab's normal axis (0, 1, 2). slab_at: 3D only, the slab's
+      mid-plane coordinate along ``axis``, m (default: the middle of the particles' extent at
+      each record; a pin row's z to see its pins). out_dir: default the run file's
       folder. Files ``STEM_COLOR_RRRRR.png`` (RRRRR: the record index), figsize x dpi pixels,
       written atomically.
     """
@@ -237,9 +252,7 @@ def render(
             pos = np.asarray(g["positions"][r], float)
             keep = np.ones(n_p, bool)
             if dim == 3:
-                z = pos[:, axis]
-                mids[r] = 0.5 * (z.min() + z.max())
-                keep = np.abs(z - mids[r]) < 0.5 * width
+                keep, mids[r] = slab_mask(pos, axis, width, slab_at)
             sel[r], vals[r] = keep, values(fh, color, r)
         allv = np.concatenate([vals[r][sel[r]] for r in recs])
         allv = allv[np.isfinite(allv)]

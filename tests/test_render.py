@@ -202,6 +202,24 @@ def test_render_writes_pngs_of_the_figure_size(tmp_path, dim):
     assert not list((tmp_path / "png").glob("*.tmp-*"))
 
 
+def test_slab_of_a_3d_frame(tmp_path):
+    """The 3D section keeps exactly the centres with |z - mid| < width / 2 (mid: the middle of
+    the extent, or the given plane), and the PNG title's count follows it."""
+    pytest.importorskip("matplotlib")
+    from dem_jax.render import render, slab_mask
+
+    d = synthetic(tmp_path / "run.h5", 3)
+    z = d["positions"][-1][:, 2]
+    mask, mid = slab_mask(d["positions"][-1], 2, 1e-3)
+    assert mid == pytest.approx(0.5 * (z.min() + z.max()), rel=1e-15)
+    np.testing.assert_array_equal(mask, np.abs(z - mid) < 5e-4)
+    mask, mid = slab_mask(d["positions"][-1], 2, 1e-3, at=1e-3)
+    assert mid == 1e-3 and np.array_equal(mask, np.abs(z - 1e-3) < 5e-4)
+    assert 0 < mask.sum() < P  # the synthetic z spread (4 mm) is wider than the slab
+    with pytest.raises(ValueError, match="--slab"):
+        render(tmp_path / "run.h5", slab=-1.0)
+
+
 def test_render_unknown_colour_lists_the_available_ones(tmp_path):
     pytest.importorskip("matplotlib")
     from dem_jax.cli import main
