@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dem_jax.config import ConfigError, apply_overrides, load_toml, resolve
-from dem_jax.scenes import creep_test, lattice
+from dem_jax.scenes import creep_test, lattice, pin_machine
 
 SCENES = {
     "lattice_creep": (lattice.creep_schema, lattice.build_creep),
     "lattice_bench": (lattice.bench_schema, lattice.build_bench),
     "creep_test": (creep_test.schema, creep_test.build),
+    "pin_machine": (pin_machine.schema, pin_machine.build),
 }
 
 

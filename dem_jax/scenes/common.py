@@ -250,3 +250,84 @@ def scene_from_cfg(cfg, dim, box, periodic, b, walls, material, heterogeneous=Fa
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,
     )
+
+
+# --------------------------------------------------------------------------- fit files, zones
+
+
+def laws_from_fit(path: str, key: str = "contact.from_fit") -> dict:
+    """The contact laws written by a DEM fit (``dem-jax fit`` with ``mode = "dem"``,
+    :func:`fitting.dem_cli.write_dem_h5`): ``{"normal": table, "shear": table or None}``, each
+    table a ``[contact.*]``-style dict (k_maxwell, c_maxwell N/m, N s/m; k_kelvin, c_kelvin
+    lists). Raises ConfigError naming ``key`` when the file is missing, is not HDF5, is a bulk
+    fit, or lacks ``/parameters/normal``."""
+    import os
+
+    import h5py
+
+    if not os.path.isfile(path):
+        raise ConfigError(f"{key} = {path!r}: no such file (give the HDF5 of a DEM fit)")
+    try:
+        fh = h5py.File(path, "r")
+    except OSError as e:
+        raise ConfigError(f"{key} = {path!r} is not an HDF5 file: {e}") from None
+    with fh:
+        mode = fh.attrs.get("mode", "")
+        mode = mode.decode() if isinstance(mode, bytes) else str(mode)
+        if mode == "bulk":
+            raise ConfigError(
+                f"{key} = {path!r} is a bulk fit (mode 'bulk'): it holds the bulk element, not "
+                "contact parameters; give the output of a DEM fit (dem-jax fit with mode = 'dem')"
+            )
+        if "parameters/normal" not in fh:
+            raise ConfigError(
+                f"{key} = {path!r} has no /parameters/normal group (contact parameters of a DEM "
+                "fit); give the output of dem-jax fit with mode = 'dem'"
+            )
+        out = {}
+        for name in ("normal", "shear"):
+            g = fh.get(f"parameters/{name}")
+            if g is None:
+                out[name] = None
+                continue
+            missing = [k for k in CREEP_KEYS if k not in g]
+            if missing:
+                raise ConfigError(f"{key} = {path!r}: /parameters/{name} lacks {missing[0]}")
+            tab = {k: np.asarray(g[k], float) for k in CREEP_KEYS}
+            out[name] = {
+                "k_maxwell": float(tab["k_maxwell"]),
+                "c_maxwell": float(tab["c_maxwell"]),
+                "k_kelvin": [float(x) for x in np.atleast_1d(tab["k_kelvin"])],
+                "c_kelvin": [float(x) for x in np.atleast_1d(tab["c_kelvin"])],
+                "k": None,
+                "c": None,
+            }
+    return out
+
+
+def apply_zones(
+    material: Material, keys: list, factor: np.ndarray, scheme: str, per_particle: bool
+) -> Material:
+    """Multiply the parameters ``keys`` of the normal and shear laws, per particle, by
+    ``factor`` (P,) (e.g. by radial zone); uniform laws (``per_particle`` False) become
+    per-particle fields (mixed per contact by the harmonic mean,
+    :class:`dem_jax.simulate.Material`). Wall laws unchanged."""
+    allowed = LINEAR_KEYS if scheme == "linear" else CREEP_KEYS
+    if not isinstance(keys, list) or not keys or any(k not in allowed for k in keys):
+        raise ConfigError(f"contact.zones.params must be a list drawn from {list(allowed)}")
+    factor = np.asarray(factor, float)
+    n = len(factor)
+
+    def scale(p):
+        if p is None:
+            return None
+        out = {}
+        for name in allowed:
+            v = np.asarray(getattr(p, name), float)
+            full = v.copy() if per_particle else np.broadcast_to(v, (n,) + v.shape).copy()
+            if name in keys:
+                full *= factor.reshape((n,) + (1,) * (full.ndim - 1))
+            out[name] = full
+        return type(p)(**out)
+
+    return material._replace(normal=scale(material.normal), shear=scale(material.shear))
