@@ -59,6 +59,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import io
 import json
 import math
 import os
@@ -136,6 +137,15 @@ def steps_per_record(limit_s: float, fraction: float, record_s: float = RECORD_S
     if not (0 < fraction and limit_s > 0):
         raise ValueError(f"need fraction > 0 and a positive stable step, got {fraction}, {limit_s}")
     return max(1, math.ceil(record_s / (fraction * limit_s) * (1 - 1e-12)))
+
+
+def csv_text(rows: list[dict], fields: list[str]) -> str:
+    """The rows as CSV text with a header."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
 
 
 def pareto_front(points: list[tuple[float, float]]) -> list[int]:
@@ -805,15 +815,11 @@ def main(argv=None):
     load_end = loadavg()
     total = time.perf_counter() - t_start
     args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "tradeoff.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    from tradeoff_report import atomic_write, write_report
+
+    atomic_write(args.out / "tradeoff.csv", csv_text(rows, FIELDS))
     if peg:
-        with open(args.out / "tradeoff_peg_kelvin.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(peg[0]))
-            w.writeheader()
-            w.writerows(peg)
+        atomic_write(args.out / "tradeoff_peg_kelvin.csv", csv_text(peg, list(peg[0])))
     cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
     info = {
         "cmd": cmd,
@@ -831,8 +837,6 @@ def main(argv=None):
         "ref_fraction": args.ref_fraction,
         "t_min": t_min,
     }
-    from tradeoff_report import write_report
-
     write_report(args.out, rows, peg, gradient_summary(), curves, info)
     print(f"wrote {args.out}/tradeoff.csv, tradeoff.md, tradeoff_pareto.png in {total:.0f} s")
 

@@ -37,6 +37,13 @@ STUDIES = [
 ]
 
 
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (never half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _f(x) -> float | None:
     try:
         return float(x)
@@ -58,15 +65,17 @@ def findings(rows) -> list[str]:
     out = []
     ref2 = by.get("reference, dt/2")
     errs = [
-        _f(r["rel_rms_err"]) for r in rows if r["error_vs"] == "ref" and r["study"] != "reference"
+        (float(r["rel_rms_err"]), r["variant"])
+        for r in rows
+        if r["error_vs"] == "ref" and r["study"] != "reference" and _f(r["rel_rms_err"])
     ]
-    errs = [e for e in errs if e is not None]
     if ref2 and errs:
+        a = float(ref2["rel_rms_err"])
+        (lo, lo_v), (hi, hi_v) = min(errs), max(errs)
         out.append(
-            f"- Reference converged: halving its dt changes J by {ref2['rel_rms_err']} (rel rms), "
-            f"{min(errs) / float(ref2['rel_rms_err']):.0f}x below the smallest error in the "
-            f"study ({min(errs):.3g}) and {max(errs) / float(ref2['rel_rms_err']):.0f}x below "
-            "the largest."
+            f"- Reference: halving its dt changes J by {a:.3g} (rel rms). The other rows' errors "
+            f"against it range from {lo:.3g} ({lo_v}; {lo / a:.2g}x that) to {hi:.3g} ({hi_v}; "
+            f"{hi / a:.2g}x)."
         )
     if base:
         bw = float(base["wall_s"])
@@ -206,5 +215,5 @@ def write_report(out: Path, rows, peg, grad_lines, curves, info) -> None:
         + [""]
     )
     md += ["## Findings (computed from the rows above)", ""] + findings(rows) + [""]
-    (out / "tradeoff.md").write_text("\n".join(md) + "\n")
+    atomic_write(out / "tradeoff.md", "\n".join(md) + "\n")
     plot(out / "tradeoff_pareto.png", rows, info)
