@@ -380,17 +380,23 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         return {"machine": machine_group(rec, machine, cfg, info, scene)}
 
     setup = Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg)
-    _MACHINES[id(setup.sim)] = (machine, info)
+    if len(_MACHINES) >= 32:
+        _MACHINES.pop(next(iter(_MACHINES)))
+    _MACHINES[id(sim)] = (sim, machine, info)
     return setup
 
 
-_MACHINES: dict = {}
+_MACHINES: dict = {}  # id(sim) -> (sim, machine, info) of the last builds
 
 
 def machine_of(setup: Setup) -> tuple[Machine, dict]:
-    """The :class:`Machine` (walls, rotor mask, centre...) and the fill / tag / zone info of a
-    ``pin_machine`` setup."""
-    return _MACHINES[id(setup.sim)]
+    """The :class:`Machine` (walls, rotor mask, centre, omega...) and the build info (``fill``:
+    :class:`dem_jax.filling.Filling`, ``tags``, ``zone``, ``r_mean``, ``thickness``,
+    ``interval``) of a ``pin_machine`` setup (one of the last 32 built in this process)."""
+    hit = _MACHINES.get(id(setup.sim))
+    if hit is None or hit[0] is not setup.sim:
+        raise KeyError("machine_of: not a pin_machine setup built in this process")
+    return hit[1], hit[2]
 
 
 # --------------------------------------------------------------------------- measures
