@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import h5py
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,6 +20,8 @@ from dem_jax.rollout import CapacityError, run
 from dem_jax.simulate import Material, Scene, make_simulation
 
 CONFIG = "configs/lattice_creep.toml"
+# lattice_bench (27 spheres, random initial velocities from scene.seed, shear + friction)
+BENCH_SMALL = ["lattice.n=3", "time.steps=300", "time.record_every=50"]
 SMALL = ["lattice.counts=[3, 3, 3]", "time.duration=0.01", "time.record_every=50"]
 SWEEP = ["contact.normal.k_maxwell=1e3,2e3", "contact.normal.c_kelvin=[20.0,500.0],[40.0,300.0]"]
 
@@ -41,6 +44,7 @@ def test_sweep_parsing_product_and_errors():
     for bad in ("time.dt=1e-5,2e-5", "neighbors.capacity=6,8", "contact.scheme=linear,trapezoid"):
         with pytest.raises(ConfigError, match=bad.split("=")[0]):
             ensemble.parse_sweep([bad])
+    assert ensemble.parse_sweep(["packing.seed=0,1"]) == [("packing.seed", [0, 1])]
     with pytest.raises(ConfigError, match="twice"):
         ensemble.parse_sweep(["contact.friction=0.1", "contact.friction=0.2"])
     # a different number of Kelvin units cannot share one compiled program
@@ -161,16 +165,43 @@ SHARDED = textwrap.dedent(
         out["pad_error"] = None
     except ValueError as e:
         out["pad_error"] = str(e)
+    # a seed ensemble (one initial system per member) from a CSV, sharded: 3 members padded to 4
+    raw_b = apply_overrides(load_toml("configs/lattice_bench.toml"), {bench!r})
+    with open("{csv}", "w") as fh:
+        fh.write("scene.seed,contact.normal.k_maxwell\\n0,1e3\\n1,1e3\\n2,2e3\\n")
+    res = ensemble.run_ensemble(raw_b, ensemble_csv="{csv}", shard_over=True)
+    out["seed_batches"] = res["info"]["batches"]
+    out["seed_devices"] = len(res["systems"].pos.sharding.device_set)
+    keys, rows = ensemble.read_ensemble_csv("{csv}")
+    cfgs_b = ensemble.configs_from_rows(raw_b, keys, rows)
+    sim0 = scenes.build(cfgs_b[0]).sim
+    err, spread = 0.0, []
+    for i, c in enumerate(cfgs_b):
+        st = scenes.build(c)
+        _, r_i, _ = run(sim0, st.material, st.system, st.steps, st.record_every, st.measure)
+        for k in r_i:
+            a, r = np.asarray(res["records"][k][i]), np.asarray(r_i[k])
+            err = max(err, float(np.max(np.abs(a - r) / np.maximum(np.abs(r), 1e-300))))
+        spread.append(float(r_i["mean_normal_force"][-1]))
+    out["seed_max_rel_err"] = err
+    out["seed_spread"] = spread
     print("RESULT " + json.dumps(out))
     """
 )
 
 
-def test_sharded_over_4_host_devices_equals_members(n_members=6):
+def test_sharded_over_4_host_devices_equals_members(tmp_path, n_members=6):
     """4 forced host devices: the sharded batch (6 members: padded to 8) equals the members run
-    one by one with rollout.run, to round-off."""
+    one by one with rollout.run, to round-off; so does a sharded seed ensemble from a CSV (one
+    initial system per member, 3 members padded to 4)."""
     values = ",".join(f"{1e3 * (1 + 0.25 * i):g}" for i in range(n_members))
-    code = SHARDED.format(config=CONFIG, small=SMALL, sweep=[f"contact.normal.k_maxwell={values}"])
+    code = SHARDED.format(
+        config=CONFIG,
+        small=SMALL,
+        sweep=[f"contact.normal.k_maxwell={values}"],
+        bench=BENCH_SMALL,
+        csv=str(tmp_path / "seeds.csv"),
+    )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     env["JAX_PLATFORMS"] = "cpu"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -188,6 +219,12 @@ def test_sharded_over_4_host_devices_equals_members(n_members=6):
         assert "not a multiple of the 4 devices" in out["pad_error"]
     else:
         assert out["pad_error"] is None
+    assert out["seed_batches"] == [[0, 1, 2]] and out["seed_devices"] == 4
+    # round-off: the joint rebuild may order a member's neighbour slots differently from its
+    # own run (float64 sums in another order); 1e-10 relative is far above that, far below
+    # the members' differences (seeds 0 / 1: different initial velocities)
+    assert out["seed_max_rel_err"] < 1e-10, out
+    assert len(set(out["seed_spread"])) == 3
 
 
 def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path):
@@ -232,3 +269,88 @@ def test_cli_hook_arguments_and_run(tmp_path, capsys):
     assert summary["ensemble_size"] == 2 and len(summary["compliance_final_per_Pa"]) == 2
     with h5py.File(out, "r") as fh:
         assert fh["creep/compliance"].shape[0] == 2
+
+
+def test_batched_step_keeps_the_neighbour_rebuild_a_conditional():
+    """Under vmap the members rebuild together (Scene.ensemble_axis): the compiled batch still
+    branches (an HLO ``conditional``); with the per-member predicate (sync_rebuild=False) vmap
+    turns the cond into a select and no conditional is left (the rebuild runs every step)."""
+    cfgs = ensemble.member_configs(_raw(), ensemble.parse_sweep(SWEEP[:1]))
+    setup = scenes.build(cfgs[0])
+    mats = ensemble.member_materials(cfgs, setup.sim)
+    systems = ensemble.broadcast(setup.system, 2)
+    count = {}
+    for sync in (True, False):
+        fn = ensemble.ensemble_rollout(setup.sim, setup.measure, 5, 1, 0, sync_rebuild=sync)
+        hlo = jax.jit(fn).lower(mats, systems).compile().as_text()
+        count[sync] = hlo.count(" conditional(")
+    assert count[True] >= 1 and count[False] == 0, count
+    assert ensemble.batched(setup.sim).scene.ensemble_axis == ensemble.MEMBER_AXIS
+    assert setup.sim.scene.ensemble_axis is None  # the caller's simulation is untouched
+
+
+def _csv(tmp_path, text, name="ens.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def test_ensemble_csv_parsing_and_errors(tmp_path):
+    keys, rows = ensemble.read_ensemble_csv(
+        _csv(tmp_path, '# members\ncontact.normal.k_maxwell, contact.normal.c_kelvin\n'
+             '1e3, "[20.0, 500.0]"\n\n2e3, "[40.0, 300.0]"\n')
+    )  # fmt: skip
+    assert keys == ["contact.normal.k_maxwell", "contact.normal.c_kelvin"]
+    assert rows == [[1e3, [20.0, 500.0]], [2e3, [40.0, 300.0]]]
+    bad = {
+        "a,a\n1,2\n": "given twice",
+        "contact.normal.k_maxwell\n": "no member rows",
+        "contact.normal.k_maxwell,packing.seed\n1e3\n": "row 2: 1 values for the 2 keys",
+        "contact.normal.k_maxwell,scene.seed\n1e3,\n": "row 2: empty value for scene.seed",
+        "x..y\n1\n": "not a dotted config key",
+    }
+    for i, (text, msg) in enumerate(bad.items()):
+        with pytest.raises(ConfigError, match=msg):
+            ensemble.read_ensemble_csv(_csv(tmp_path, text, f"bad{i}.csv"))
+    with pytest.raises(ConfigError, match="cannot read"):
+        ensemble.read_ensemble_csv(str(tmp_path / "missing.csv"))
+    # unknown keys and bad values are named, with the member
+    raw = _raw()
+    with pytest.raises(ConfigError, match="member 0: unknown config key 'contact.normal.k_maxwel'"):
+        ensemble.configs_from_rows(raw, ["contact.normal.k_maxwel"], [[1e3]] * 2, "x")
+    with pytest.raises(ConfigError, match="member 0: time.dt must be > 0"):
+        ensemble.configs_from_rows(raw, ["time.dt"], [[-1.0]], "x")
+    with pytest.raises(ConfigError, match="either --sweep or --ensemble"):
+        ensemble.run_ensemble(raw)
+
+
+def test_csv_seed_ensemble_batches_and_members(tmp_path):
+    """Members differing in scene.seed (initial velocities) share one batch, each with its own
+    initial system; a member with another dt runs as a second batch. Each member equals its own
+    run, and the members differ."""
+    raw = apply_overrides(load_toml("configs/lattice_bench.toml"), BENCH_SMALL)
+    path = _csv(
+        tmp_path, "scene.seed,contact.normal.k_maxwell,time.dt\n0,1e3,1e-5\n1,2e3,1e-5\n"
+        "1,1e3,8e-6\n",
+    )  # fmt: skip
+    out = tmp_path / "seeds.h5"
+    with pytest.warns(UserWarning, match=r"run as 2 batches \(\[\[0, 1\], \[2\]\]\)"):
+        res = ensemble.run_ensemble(raw, ensemble_csv=path, out=str(out))
+    assert res["info"]["batches"] == [[0, 1], [2]]
+    keys, rows = ensemble.read_ensemble_csv(path)
+    cfgs = ensemble.configs_from_rows(raw, keys, rows)
+    sim0 = scenes.build(cfgs[0]).sim
+    for i in (0, 1):  # the first batch: one compiled program, a system per member
+        st = scenes.build(cfgs[i])
+        _, ref, _ = run(sim0, st.material, st.system, st.steps, st.record_every, st.measure)
+        # round-off from the joint rebuild's slot order (see the sharded test)
+        for k in ref:
+            np.testing.assert_allclose(res["records"][k][i], ref[k], rtol=1e-10, err_msg=k)
+    f = res["records"]["mean_normal_force"][:, -1]
+    assert f[0] != f[1] and f[1] != f[2]
+    np.testing.assert_allclose(res["records"]["time"][2, -1], 300 * 8e-6, rtol=1e-12)
+    with h5py.File(out, "r") as fh:
+        assert json.loads(fh.attrs["batches"]) == [[0, 1], [2]]
+        np.testing.assert_array_equal(fh["sweep/scene.seed"][()], [0, 1, 1])
+        np.testing.assert_array_equal(fh["sweep/time.dt"][()], [1e-5, 1e-5, 8e-6])
+        assert fh["frames/mean_normal_force"].shape == (3, 6)
