@@ -524,6 +524,10 @@ def make_measure(scene: Scene, machine: Machine, cfg: dict, tags, volume):
         vel_t = s.vel.T
         dv = vel_t[:, j] - vel_t[:, None, :]
         gdot = kn.shear_rate(kn.velocity_gradient(dx, dv, near))
+        # with dim neighbours the fit is exact but ill-conditioned (rates of 1e5 1/s seen for
+        # nearly collinear pairs): a rate needs dim + 1 neighbours, else it is 0
+        resolved = jnp.sum(near, axis=0) >= scene.dim + 1
+        gdot = jnp.where(resolved, gdot, 0.0)
         torque_, power, om = drive(walls, rotor, s)
         fixed = jnp.sum(jnp.where(jnp.asarray(rotor), 0.0, s.walls.torque))
         cell = kn.cylinder_cells(s.pos, center, rs, rb, mx["n_r"], mx["n_theta"], z_edges)
@@ -549,6 +553,7 @@ def make_measure(scene: Scene, machine: Machine, cfg: dict, tags, volume):
             "von_mises_stats": _stats(von_mises, loaded),
             "contact_force_stats": _stats(fn.ravel(), act.ravel()),
             "n_contacts": jnp.sum(act) // 2 + jnp.sum(s.wall_contacts.delta > 0),
+            "rate_resolved": jnp.mean(resolved.astype(dtype)),
             "field_means": means,
             "field_counts": counts,
             "kinetic_energy": e_["kinetic"],
@@ -583,7 +588,9 @@ def machine_group(rec, machine: Machine, cfg: dict, info: dict, scene: Scene) ->
 
     Accumulated shear strain, sampled: strain_i(t_k) = sum_{m <= k} gdot_i(t_m) Dt, Dt the record
     interval (record_every dt), gdot_i the shear rate sqrt(2 D':D') of the least-squares velocity
-    gradient of particle i over its neighbours (gap below the Verlet skin) at the record. It
+    gradient of particle i over its neighbours (gap below the Verlet skin) at the record, 0
+    for a particle with fewer than dim + 1 such neighbours (rate_resolved (R,): the fraction
+    with enough; with exactly dim the fit is exact but ill-conditioned). It
     is the right Riemann sum of the instantaneous rate: it converges as the record interval
     shrinks against the time a pin takes to pass a particle, and it counts velocity noise as
     strain. The driver writes it to /frames/strain too (added to the records here).
@@ -604,6 +611,7 @@ def machine_group(rec, machine: Machine, cfg: dict, info: dict, scene: Scene) ->
         "torque_fixed": np.asarray(rec["torque_fixed"]),
         "lacey": np.asarray(rec["lacey"]),
         "n_contacts": np.asarray(rec["n_contacts"]),
+        "rate_resolved": np.asarray(rec["rate_resolved"]),
         "strain": strain,
         "strain_mean": strain.mean(axis=1),
         "shear_rate_mean": gdot.mean(axis=1),
