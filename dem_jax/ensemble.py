@@ -601,6 +601,13 @@ def add_run_arguments(parser) -> None:
         action="store_true",
         help="with --sweep / --ensemble: shard the ensemble axis over all JAX devices",
     )
+    parser.add_argument(
+        "--distributed",
+        action="store_true",
+        help="with --sweep / --ensemble: call jax.distributed.initialize() first (several "
+        "processes / hosts; settings from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        "JAX_PROCESS_ID or detected under SLURM / Open MPI); process 0 writes the output",
+    )
 
 
 def _dataset(values: list) -> np.ndarray:
@@ -760,6 +767,8 @@ def run_from_args(args) -> int:
 
     from dem_jax.config import apply_overrides, load_toml
 
+    if getattr(args, "distributed", False):
+        jax.distributed.initialize()  # before any computation; arguments from the environment
     try:
         raw = apply_overrides(load_toml(args.config), args.set)
         out = args.out or Path(args.config).with_suffix(".h5").name

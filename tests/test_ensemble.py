@@ -30,6 +30,14 @@ def _raw(extra=()):
     return apply_overrides(load_toml(CONFIG), SMALL + list(extra))
 
 
+@pytest.fixture(scope="module")
+def member_2e3():
+    """The small lattice run by itself with contact.normal.k_maxwell = 2e3 (run_config)."""
+    return run_config(
+        scenes.resolve_config(apply_overrides(_raw(), ["contact.normal.k_maxwell=2e3"]))
+    )
+
+
 def test_sweep_parsing_product_and_errors():
     sw = ensemble.parse_sweep(SWEEP)
     assert sw == [
@@ -227,7 +235,7 @@ def test_sharded_over_4_host_devices_equals_members(tmp_path, n_members=6):
     assert len(set(out["seed_spread"])) == 3
 
 
-def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path):
+def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path, member_2e3):
     path = tmp_path / "ens.h5"
     res = ensemble.run_ensemble(_raw(), SWEEP[:1], out=str(path))
     n_rec = res["records"]["time"].shape[1]
@@ -239,9 +247,7 @@ def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path):
         assert fh["creep/compliance"].shape == (2, n_rec)
         comp, analytic = fh["creep/compliance"][()], fh["creep/analytic_compliance"][()]
     # member 1 against its own single run: same curve and its own closed form
-    one = run_config(
-        scenes.resolve_config(apply_overrides(_raw(), ["contact.normal.k_maxwell=2e3"]))
-    )
+    one = member_2e3
     np.testing.assert_allclose(comp[1], one["groups"]["creep"]["compliance"], rtol=1e-10)
     np.testing.assert_allclose(
         analytic[1], one["groups"]["creep"]["analytic_compliance"], rtol=1e-12
@@ -354,3 +360,63 @@ def test_csv_seed_ensemble_batches_and_members(tmp_path):
         np.testing.assert_array_equal(fh["sweep/scene.seed"][()], [0, 1, 1])
         np.testing.assert_array_equal(fh["sweep/time.dt"][()], [1e-5, 1e-5, 8e-6])
         assert fh["frames/mean_normal_force"].shape == (3, 6)
+
+
+MULTI_PROCESS = textwrap.dedent(
+    """
+    import json, sys, jax
+    jax.config.update("jax_enable_x64", True)
+    pid = int(sys.argv[1])
+    jax.distributed.initialize("127.0.0.1:" + sys.argv[2], num_processes=2, process_id=pid)
+    from dem_jax import ensemble
+    from dem_jax.config import apply_overrides, load_toml
+    raw = apply_overrides(load_toml("{config}"), {small!r})
+    res = ensemble.run_ensemble(raw, {sweep!r}, out=sys.argv[3], shard_over=True)
+    info = dict(res["info"], processes=jax.process_count(), devices=jax.device_count())
+    info["compliance"] = res["groups"]["creep"]["compliance"][:, -1].tolist()
+    print("RESULT " + json.dumps(info))
+    """
+)
+
+
+def test_two_processes_jax_distributed_shard_and_write_once(tmp_path, member_2e3):
+    """jax.distributed on the CPU: 2 processes x 2 host devices, the ensemble sharded over the
+    4 global devices; every process gathers the same records, process 0 alone writes the HDF5,
+    which equals member 1 run by itself."""
+    import socket
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = str(sk.getsockname()[1])
+    sweep = ["contact.normal.k_maxwell=1e3,2e3,1.5e3"]
+    code = MULTI_PROCESS.format(config=CONFIG, small=SMALL, sweep=sweep)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env["JAX_PLATFORMS"] = "cpu"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "mp.h5"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(i), port, str(out)],
+            env=env,
+            cwd=root,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    results = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, stderr[-3000:]
+        line = [x for x in stdout.splitlines() if x.startswith("RESULT ")][-1]
+        results.append(json.loads(line[len("RESULT ") :]))
+    assert [r["processes"] for r in results] == [2, 2] and results[0]["devices"] == 4
+    assert results[0]["padded"] == 1  # 3 members on 4 devices
+    assert results[0]["compliance"] == results[1]["compliance"]  # the same gathered records
+    assert [p.name for p in tmp_path.iterdir()] == ["mp.h5"]  # one file, no leftovers
+    one = member_2e3
+    with h5py.File(out, "r") as fh:
+        np.testing.assert_allclose(
+            fh["creep/compliance"][1], one["groups"]["creep"]["compliance"], rtol=1e-10
+        )
