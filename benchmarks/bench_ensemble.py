@@ -13,7 +13,9 @@ are timed after a warm-up run (compilation excluded), float64, one device:
               fix, kept as an option for this comparison);
   sequential  dem_jax.rollout.run per member (one compiled program, reused B times).
 Throughput = B * steps / seconds (member-steps/s). The three modes alternate within one run
-(best of ``--repeat``), so their ratios are comparable on a noisy machine.
+(best of ``--repeat``), so their ratios are comparable on a noisy machine; wall and CPU time
+(process_time, every thread of the process) are both reported, the CPU time being the steadier
+measure of the work when other jobs share the cores.
 """
 
 from __future__ import annotations
@@ -50,15 +52,18 @@ def _setup(b: int, steps: int):
 
 
 def _time(fns: dict, repeat: int = 2) -> dict:
-    """Best wall time of each function; warm-up first, then the functions alternate."""
+    """Best wall time and best CPU time (``time.process_time``: all threads of this process,
+    less sensitive than the wall time to other jobs on a shared machine) of each function;
+    warm-up first, then the functions alternate."""
     for fn in fns.values():
         fn()  # warm-up (compiles)
-    best = {k: float("inf") for k in fns}
+    best = {k: [float("inf"), float("inf")] for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            best[k] = min(best[k], time.perf_counter() - t0)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            best[k] = [min(best[k][0], wall), min(best[k][1], cpu)]
     return best
 
 
@@ -84,13 +89,10 @@ def bench(b: int, steps: int, repeat: int = 2) -> dict:
         jax.block_until_ready(s.pos)
 
     t = _time({"vmapped": batch(True), "select": batch(False), "sequential": sequential}, repeat)
-    return {
-        "B": b,
-        "vmapped_s": t["vmapped"],
-        "select_s": t["select"],
-        "sequential_s": t["sequential"],
-        "steps": setup.steps,
-    }
+    out = {"B": b, "steps": setup.steps}
+    for k in t:
+        out[f"{k}_s"], out[f"{k}_cpu"] = t[k]
+    return out
 
 
 def _machine() -> str:
@@ -114,19 +116,22 @@ def main() -> None:
     rows = [bench(int(b), a.steps, a.repeat) for b in a.sizes.split(",")]
     end_load = os.getloadavg()[0]
     lines = [
-        "| B | vmapped, joint rebuild (s) | vmapped, select (before) (s) | sequential (s) | "
-        "vmapped member-steps/s | select member-steps/s | sequential member-steps/s | "
-        "speed-up vs sequential | speed-up vs select |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| B | joint rebuild: wall / CPU (s) | select (before): wall / CPU (s) | sequential: "
+        "wall / CPU (s) | joint member-steps/s (wall) | speed-up vs sequential: wall / CPU | "
+        "speed-up vs select: wall / CPU |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         n = r["B"] * r["steps"]
-        lines.append(
-            f"| {r['B']} | {r['vmapped_s']:.3f} | {r['select_s']:.3f} | {r['sequential_s']:.3f} | "
-            f"{n / r['vmapped_s']:,.0f} | {n / r['select_s']:,.0f} | "
-            f"{n / r['sequential_s']:,.0f} | "
-            f"{r['sequential_s'] / r['vmapped_s']:.2f} | {r['select_s'] / r['vmapped_s']:.2f} |"
-        )
+        cells = [str(r["B"])]
+        for k in ("vmapped", "select", "sequential"):
+            cells.append(f"{r[k + '_s']:.3f} / {r[k + '_cpu']:.3f}")
+        cells.append(f"{n / r['vmapped_s']:,.0f}")
+        for k in ("sequential", "select"):
+            w = r[k + "_s"] / r["vmapped_s"]
+            c = r[k + "_cpu"] / r["vmapped_cpu"]
+            cells.append(f"{w:.2f} / {c:.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     print(machine)
     print(table)
