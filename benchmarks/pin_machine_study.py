@@ -1,12 +1,14 @@
 """Pin-machine studies (issue 6): does the creep contact bring the stresses down, what does the
 shaft torque depend on, and does a field of contact parameters localise the kneading?
 
-Three studies on the 2D pin machine (``configs/pin_machine_2d.toml``, the scene
-:mod:`dem_jax.scenes.pin_machine`), one command each:
+Studies on the 2D pin machine (``configs/pin_machine_2d.toml``, the scene
+:mod:`dem_jax.scenes.pin_machine`), one command each (``--suffix S`` appends S to the
+results' file names, ``--set`` overrides config keys):
 
-    python benchmarks/pin_machine_study.py compare  [--config C] [--set key=value ...]
-    python benchmarks/pin_machine_study.py gradient [--config C] [--set key=value ...]
-    python benchmarks/pin_machine_study.py localise [--config C] [--set key=value ...]
+    python benchmarks/pin_machine_study.py compare            # (a) ~9 min on a loaded 2-core
+    python benchmarks/pin_machine_study.py horizon            # (b) ~10 min
+    python benchmarks/pin_machine_study.py gradient --steps 8500 --suffix _long   # (b) ~10 min
+    python benchmarks/pin_machine_study.py localise           # (c) ~10 min
 
 Measures: the scene's own (:func:`dem_jax.scenes.pin_machine.make_measure`, built on the pure
 functions of :mod:`dem_jax.kneading`), plus the positions: per-particle Love–Weber stress over
@@ -35,13 +37,17 @@ stress) over the records of the second half of the run (the machine past its spi
 p50, p90, p99, max of pressure and von Mises; mean drive torque and power.
 Writes ``benchmarks/results/pin_machine_linear_vs_creep.{csv,md,png}``.
 
-(b) ``gradient``: d(mean shaft torque over the window)/d(contact parameters) by reverse mode
-through the whole rollout, ``make_rollout(..., checkpoint=True)`` (``jax.checkpoint`` on each
-block of ``record_every`` steps), w.r.t. every leaf of the normal and shear laws (k_maxwell,
-c_maxwell, k_kelvin_i, c_kelvin_i), particle and wall laws separately; reported as
-elasticities theta/T dT/dtheta. Cross-checked against central finite differences (relative
-steps 1e-3 and 1e-4) for the normal k_maxwell and c_maxwell of the particle law. Writes
-``benchmarks/results/pin_machine_gradient.{csv,md}``.
+(b) ``gradient``: d(mean drive torque over the second half of a rollout from t = 0)/d(contact
+parameters) by reverse mode through the whole rollout, ``make_rollout(..., checkpoint=True)``
+(``jax.checkpoint`` on each block of ``record_every`` steps), w.r.t. every leaf of the normal
+and shear laws (k_maxwell, c_maxwell, k_kelvin_i, c_kelvin_i), particle and wall laws
+separately, as elasticities theta/T dT/dtheta, and central finite differences (relative steps
+1e-1, 1e-3, 1e-6) for the particle normal k_maxwell and c_maxwell. ``horizon``: the same
+derivative for k_maxwell over horizons of K = 1, 2, 4, 8 records from one state of the running
+machine (after ``--start`` s, not differentiated), against central differences (relative
+steps ``--fd-steps``): where the reverse-mode (pathwise) derivative agrees with the
+differences and where the granular flow's sensitivity to the parameters makes it useless.
+Writes ``benchmarks/results/pin_machine_gradient{suffix}.{csv,md}``.
 
 (c) ``localise``: uniform parameters vs a random per-particle field (every creep parameter of
 the normal and shear laws times exp(s z), z standard normal per particle, s = ``--spread``)
@@ -254,9 +260,26 @@ def run(setup, measure, steps: int | None = None):
     return system, rec, time.perf_counter() - t0
 
 
+def revision() -> str:
+    """git HEAD and the scene files that differ from it (the results' code)."""
+    import subprocess
+
+    def git(*a):
+        try:
+            return subprocess.run(
+                ["git", "-C", str(ROOT), *a], capture_output=True, text=True, check=True
+            ).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return "unknown"
+
+    files = ["dem_jax/scenes/pin_machine.py", "configs/pin_machine_2d.toml", "dem_jax/filling.py"]
+    dirty = git("status", "--short", "--", *files)
+    return git("rev-parse", "--short", "HEAD") + (f" (modified: {dirty!r})" if dirty else "")
+
+
 def header(args_line: str, extra: str = "") -> str:
     return (
-        f"- command: `{args_line}`\n"
+        f"- command: `{args_line}`; code at {revision()}\n"
         f"- date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC; machine: "
         f"{machine.cpu_model()}, {os.cpu_count()} cores; load average at start "
         f"{extra}; Python {platform.python_version()}, JAX {jax.__version__}, float64\n"
@@ -320,7 +343,7 @@ def study_compare(args) -> None:
         rows.append(row)
         recs[name] = rec
         print(name, {k: v for k, v in row.items() if k != "laws"}, flush=True)
-    write_csv(RESULTS / "pin_machine_linear_vs_creep.csv", rows)
+    write_csv(RESULTS / f"pin_machine_linear_vs_creep{args.suffix}.csv", rows)
     n_part = creep_setup.sim.scene.n
     md = ["# Pin machine: contact stresses, linear vs creep contacts\n"]
     md.append(header(cmd_line(), load0))
@@ -331,7 +354,8 @@ def study_compare(args) -> None:
         f"{geo['fill_fraction']:.3f}\n"
         f"- loading rate: omega = {geo['omega']:.4g} rad/s, gamma_dot_nominal = omega R_s / "
         f"(R_b - R_s) = {gdot:.4g} 1/s, t_load = {t_load:.4g} s\n"
-        f"- statistics over the records with t >= half the run, particles with >= 1 contact; "
+        f"- statistics over the records with t >= half the run, loaded particles (non-zero "
+        "stress); "
         f"stresses in Pa (2D: discs of thickness {geo['thickness']:.3g} m), torque N m\n"
         "- load average at the end: " + machine.loadavg() + "\n\n"
     )
@@ -354,8 +378,8 @@ def study_compare(args) -> None:
     )
     for r in rows[1:]:
         md.append(f"- {r['model']}: {r['laws']}\n")
-    write_text(RESULTS / "pin_machine_linear_vs_creep.md", "".join(md))
-    _plot_compare(recs, rows, RESULTS / "pin_machine_linear_vs_creep.png")
+    write_text(RESULTS / f"pin_machine_linear_vs_creep{args.suffix}.md", "".join(md))
+    _plot_compare(recs, rows, RESULTS / f"pin_machine_linear_vs_creep{args.suffix}.png")
 
 
 def _plot_compare(recs: dict, rows: list, path: Path) -> None:
@@ -374,7 +398,7 @@ def _plot_compare(recs: dict, rows: list, path: Path) -> None:
         touch = (rec["pressure"][sel] != 0) | (rec["von_mises"][sel] != 0)
         for k, a in (("pressure", ax[1]), ("von_mises", ax[2])):
             x = np.sort(rec[k][sel][touch])
-            x = x[x > 0]
+            x = x[x > 1e-3 * np.median(x)]  # round-off-sized stresses of barely loaded discs
             a.plot(x, 1.0 - np.arange(len(x)) / len(x), label=name)
     ax[0].set(xlabel="time, s", ylabel="drive torque on the rotor, N m")
     for k, a in (("pressure", ax[1]), ("von_mises", ax[2])):
@@ -504,7 +528,7 @@ def study_gradient(args) -> None:
     t_fd = time.perf_counter() - tic
     for r in fd_rows:
         print(r, flush=True)
-    write_csv(RESULTS / "pin_machine_gradient.csv", rows)
+    write_csv(RESULTS / f"pin_machine_gradient{args.suffix}.csv", rows)
     md = ["# Pin machine: gradient of the mean shaft torque w.r.t. the contact parameters\n"]
     md.append(header(cmd_line(), load0))
     md.append(
@@ -543,7 +567,90 @@ def study_gradient(args) -> None:
             f"| {r['parameter']} | {r['rel_step']:g} | {r['fd']:.6g} | {r['ad']:.6g} | "
             f"{r['rel_diff']:.2e} |\n"
         )
-    write_text(RESULTS / "pin_machine_gradient.md", "".join(md))
+    write_text(RESULTS / f"pin_machine_gradient{args.suffix}.md", "".join(md))
+
+
+def study_horizon(args) -> None:
+    """Reverse mode vs central differences of the mean drive torque over growing horizons
+    (``--horizons`` records of ``record_every`` steps) from one state of the running machine
+    (after ``--start`` s, reached by a forward run that is not differentiated)."""
+    load0 = machine.loadavg()
+    raw = load_raw(args.config, args.set)
+    setup = build(raw)
+    if setup.sim.scene.scheme == "linear" or setup.sim.scene.heterogeneous:
+        raise ValueError("gradient: run it on uniform creep contacts")
+    every, dt = setup.record_every, setup.sim.scene.dt
+    n_start = max(1, round(args.start / (every * dt))) * every
+    tic = time.perf_counter()
+    sys0, _, sim = rollout.run(
+        setup.sim, setup.material, setup.system, n_start, every, pin_machine.torque_measure(setup)
+    )
+    t_spin = time.perf_counter() - tic
+    horizons = sorted(args.horizons)
+    n_max = horizons[-1]
+    roll = rollout.make_rollout(sim, pin_machine.torque_measure(setup), every, n_max, True)
+    mat0 = _as_float_leaves(setup.material)
+
+    def loss(mat, k):
+        sysf, rec = roll(mat, sys0)
+        w = jnp.arange(n_max) < k  # the first k records: later ones get a zero cotangent
+        return jnp.sum(jnp.where(w, rec["torque"], 0.0)) / k, sysf.nbrs.overflow
+
+    f_loss = jax.jit(loss)
+    g_loss = jax.jit(jax.grad(lambda m, k: loss(m, k)[0]))
+    nm = ("normal", "k_maxwell", None)
+    theta = float(_get_leaf(mat0, nm))
+    rows = []
+    t_ad = t_fd = 0.0
+    for k in horizons:
+        val, overflow = jax.block_until_ready(f_loss(mat0, k))
+        if bool(overflow):
+            raise RuntimeError("horizon: neighbour overflow; raise neighbors.capacity")
+        tic = time.perf_counter()
+        grad = jax.block_until_ready(g_loss(mat0, k))
+        t_ad += time.perf_counter() - tic
+        g_ad = float(_get_leaf(grad, nm))
+        row = {"records": k, "steps": k * every, "horizon_s": k * every * dt, "T": float(val)}
+        row["ad"] = g_ad
+        tic = time.perf_counter()
+        for h in args.fd_steps:
+            up = float(f_loss(_scaled(mat0, nm, 1 + h), k)[0])
+            dn = float(f_loss(_scaled(mat0, nm, 1 - h), k)[0])
+            row[f"fd_{h:g}"] = (up - dn) / (2 * h * theta)
+        t_fd += time.perf_counter() - tic
+        rows.append(row)
+        print(row, flush=True)
+    write_csv(RESULTS / f"pin_machine_gradient{args.suffix}.csv", rows)
+    md = ["# Pin machine: reverse-mode torque gradient vs finite differences over horizons\n"]
+    md.append(header(cmd_line(), load0))
+    md.append(
+        f"- scene: `{os.path.relpath(args.config, ROOT)}` {' '.join(args.set or [])}; "
+        f"{setup.sim.scene.n} particles, dt = {dt:.3g} s; start state: a forward run of "
+        f"{n_start} steps ({n_start * dt:.3g} s, spin-up {pin_machine.machine_of(setup)[0].spinup}"
+        f" s; {t_spin:.1f} s wall), not differentiated\n"
+        f"- loss T(K) = mean drive torque (N m) over the first K records ({every} steps each, "
+        "= the jax.checkpoint block) after the start state; d T / d k_maxwell of the particle "
+        "normal law (N m per N/m) by reverse mode through the checkpointed rollout and by "
+        f"central differences with relative steps {', '.join(f'{h:g}' for h in args.fd_steps)}"
+        "\n"
+        f"- one compiled rollout of {n_max} records for every K (later records carry zero "
+        f"weight); wall: reverse mode {t_ad:.1f} s, finite differences {t_fd:.1f} s (runs "
+        f"after compilation); load average at the end {machine.loadavg()}\n\n"
+    )
+    fd_keys = [f"fd_{h:g}" for h in args.fd_steps]
+    md.append(
+        "| records K | steps | horizon, s | T, N m | reverse mode | "
+        + " | ".join(f"central diff. h={h:g}" for h in args.fd_steps)
+        + " |\n|---|---|---|---|---|"
+        + "---|" * len(fd_keys)
+        + "\n"
+    )
+    for r in rows:
+        md.append(
+            f"| {r['records']} | {r['steps']} | {r['horizon_s']:.4g} | {r['T']:.5g} | "
+            f"{r['ad']:.4g} | " + " | ".join(f"{r[k]:.4g}" for k in fd_keys) + " |\n"
+        )
+    write_text(RESULTS / f"pin_machine_gradient{args.suffix}.md", "".join(md))
 
 
 # --------------------------------------------------------------------------- (c) localise
@@ -600,7 +707,8 @@ def study_localise(args) -> None:
         quarter = quarter.astype(int)
         q_mean = np.array([np.mean(strain[quarter == q]) for q in range(4)])
         rel = strain / q_mean[quarter]
-        rho = _spearman(fac, rel) if np.std(fac) > 0 else float("nan")
+        varies = any(np.std(fac[quarter == q]) > 0 for q in range(4))
+        rho = _spearman(fac, rel) if varies else float("nan")  # nan: no spread within quarters
         outer = r0 > r_mid
         half = rec["time"] >= 0.5 * rec["time"][-1]
         results[name] = {
@@ -671,8 +779,8 @@ def study_localise(args) -> None:
             sel = (r0 >= a) & (r0 < b)
             cells.append(f"{np.mean(r['strain'][sel]):.4g}" if sel.any() else "-")
         md.append(f"| {a:.4g}-{b:.4g} | " + " | ".join(cells) + " |\n")
-    write_text(RESULTS / "pin_machine_localisation.md", "".join(md))
-    _plot_localise(results, geo, base, RESULTS / "pin_machine_localisation.png")
+    write_text(RESULTS / f"pin_machine_localisation{args.suffix}.md", "".join(md))
+    _plot_localise(results, geo, base, RESULTS / f"pin_machine_localisation{args.suffix}.png")
 
 
 def _draw_machine(ax, geo: dict, walls, state, scale: float = 1e3) -> None:
@@ -735,7 +843,7 @@ def _plot_localise(results: dict, geo: dict, setup, path: Path) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("study", choices=("compare", "gradient", "localise"))
+    ap.add_argument("study", choices=("compare", "gradient", "horizon", "localise"))
     ap.add_argument("--config", default=str(DEFAULT_CONFIG))
     ap.add_argument("--set", action="append", default=[], help="config override key=value")
     ap.add_argument("--steps", type=int, default=0, help="gradient: rollout steps (0: config)")
@@ -744,11 +852,19 @@ def main(argv=None) -> None:
     ap.add_argument("--zone-factor", type=float, default=0.3, help="localise: outer-zone factor")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--zeta", type=float, default=0.2, help="compare: linear damping ratio")
+    ap.add_argument("--start", type=float, default=0.15, help="horizon: start time, s")
+    ap.add_argument("--horizons", type=int, nargs="+", default=[1, 2, 4, 8], help="records")
+    ap.add_argument("--fd-steps", type=float, nargs="+", default=[1e-2, 1e-6])
+    ap.add_argument("--suffix", default="", help="results file name suffix")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    {"compare": study_compare, "gradient": study_gradient, "localise": study_localise}[args.study](
-        args
-    )
+    studies = {
+        "compare": study_compare,
+        "gradient": study_gradient,
+        "horizon": study_horizon,
+        "localise": study_localise,
+    }
+    studies[args.study](args)
 
 
 if __name__ == "__main__":
