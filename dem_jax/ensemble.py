@@ -1,71 +1,54 @@
-"""Ensembles: B simulations that differ in contact parameters, run as one vmapped program.
+"""Ensembles: B simulations that differ in contact parameters or seeds, run as one vmapped program.
 
 The scene (:class:`dem_jax.simulate.Scene`: shapes, capacity, dt, features) is static and
-shared; the members differ only in their :class:`dem_jax.simulate.Material`, whose array leaves
-get a leading ensemble axis (B, ...). :func:`ensemble_rollout` is ``jax.vmap`` of
+shared within a batch; the members differ in their :class:`dem_jax.simulate.Material`, whose
+array leaves get a leading ensemble axis (B, ...), and (seed ensembles) in their initial
+:class:`dem_jax.simulate.System`. :func:`ensemble_rollout` is ``jax.vmap`` of
 :func:`dem_jax.rollout.make_rollout` over that axis; :func:`run_batch` is the host driver (jit-
 compiled chunks, overflow growth, optional sharding); :func:`run_ensemble` is the
-``dem-jax run CONFIG --sweep key=v1,v2,...`` entry point (one HDF5, leading ensemble axis).
+``dem-jax run CONFIG --sweep key=v1,v2,... | --ensemble FILE.csv`` entry point (one HDF5 with a
+leading ensemble axis). User guide: ``docs/ensembles.md``.
 
-Sweeps
-------
+Members
+-------
 ``--sweep contact.normal.k_maxwell=1e3,2e3`` (repeatable; several sweeps make their Cartesian
 product, the first sweep varying slowest). Values use TOML syntax, split at top-level commas, so
-a list-valued key reads ``--sweep "contact.normal.k_kelvin=[2e3,5e3],[3e3,6e3]"``. Only material
-keys may be swept: ``contact.normal.*``, ``contact.shear.*``, ``contact.wall.*`` and
-``contact.friction`` (the Coulomb coefficient); any other key (geometry, dt, capacity, the
-scheme, ``contact.field``) changes the compiled program or the initial state and is refused with
-an error naming it. Every member must give the same material structure (same number of Kelvin
-units, friction present in all or none) and pass the scene's dt stability check.
+a list-valued key reads ``--sweep "contact.normal.k_kelvin=[2e3,5e3],[3e3,6e3]"``. Sweeps take
+material keys (``contact.normal.*``, ``contact.shear.*``, ``contact.wall.*``,
+``contact.friction``) and seeds (:data:`SEED_KEYS`); other keys are refused with an error naming
+them. ``--ensemble FILE.csv`` (:func:`read_ensemble_csv`): a header of config keys, one row per
+member, any key. :func:`plan_batches` groups the members: material-only differences share one
+built scene and initial system; seed differences give each member its own system and share a
+batch when the scenes are identical (:func:`same_scene`); anything else runs as a separate
+batch. Every member of a batch must have the same material structure (number of Kelvin units,
+friction present in all or none) and pass the scene's dt stability check.
 
-Overflow under vmap
--------------------
-The members share one initial system (built once from the base config; the creep scenes'
-initial state does not depend on the contact parameters) and one static neighbour capacity.
-Inside the batch the system is batched (each member moves differently), so the sticky overflow
-flag is per member: after every chunk the host reads the (B,) flags, reports the overflowing
-members by index (a warning and ``info["overflows"]``), grows every member's starting state of
-that chunk to the larger capacity (:func:`dem_jax.rollout.grow`, one capacity for all, sized
-from the largest candidate count of any member) and re-runs the whole chunk for the batch.
-Members that did not overflow give the same numbers as before: a larger buffer does not change
-the contacts found.
+Neighbour rebuilds and overflow under vmap
+------------------------------------------
+The members' rebuild predicates are reduced over the vmap axis (:func:`batched`,
+``Scene.ensemble_axis``): all members rebuild together when any needs it, and the rebuild stays
+a ``lax.cond`` branch (with a per-member predicate vmap makes it a ``select`` that rebuilds
+every step: ``sync_rebuild=False``, kept for the benchmark). An early rebuild is always valid.
+The sticky overflow flag is per member: after every chunk the host reads the (B,) flags,
+reports the overflowing members by index (a warning and ``info["overflows"]``), grows every
+member's starting state of that chunk to the larger capacity (:func:`dem_jax.rollout.grow`, one
+capacity for all, sized from the largest candidate count of any member) and re-runs the whole
+chunk for the batch. Members that did not overflow give the same numbers as before: a larger
+buffer does not change the contacts found.
 
-Note on cost: under ``vmap`` the neighbour-rebuild ``lax.cond`` of the step becomes a
-``select`` (its predicate is per member), so a batched step evaluates the rebuild branch every
-step. See ``benchmarks/results/ensemble.md`` for what this costs.
-
-Sharding
---------
+Sharding and several processes
+------------------------------
 With ``shard=True`` (or a :class:`jax.sharding.Mesh`) the ensemble axis of the materials and
 systems is placed with ``NamedSharding(Mesh(devices, ("ensemble",)), PartitionSpec("ensemble"))``
 over all visible devices (:func:`ensemble_mesh`); ``jit`` then partitions the vmapped rollout
-along that axis (members are independent: no communication but the final gather of records).
+along that axis (the only communication: the joint rebuild predicate and the final gather).
 B must be a multiple of the device count: ``pad=True`` (the default of :func:`run_batch`) pads
-with copies of member 0 and drops them again; ``pad=False`` raises. Tested on the CPU with
-``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (``tests/test_ensemble.py``).
-
-Several GPUs / hosts (NOT TESTED HERE: this project has been run on CPUs only)
---------------------------------------------------------------------------------
-Install the CUDA build of jax: ``pip install -U "jax[cuda12]"`` (then ``python -c "import jax;
-print(jax.devices())"`` lists the GPUs). One host, several GPUs: nothing else is needed,
-``ensemble_mesh()`` takes every visible GPU (restrict with ``CUDA_VISIBLE_DEVICES=0,1``).
-Several hosts: start the same command on every host, each process calling, before any other
-jax use::
-
-    import jax
-    jax.distributed.initialize(
-        coordinator_address="HOST0:1234",  # or env JAX_COORDINATOR_ADDRESS
-        num_processes=N,                   # or env JAX_NUM_PROCESSES
-        process_id=I,                      # or env JAX_PROCESS_ID (0 .. N-1)
-    )
-
-(under SLURM or Open MPI ``jax.distributed.initialize()`` with no arguments reads them from
-the scheduler's environment). ``jax.devices()`` then lists the devices of all hosts and
-``ensemble_mesh()`` spans them; each process must build the same batch (same config and
-sweep). The records come back through ``np.asarray`` of a globally sharded array, which needs
-every shard addressable: on several hosts gather first with
-``jax.experimental.multihost_utils.process_allgather`` and write the HDF5 from process 0 only.
-That gather and the multi-host write are not implemented here.
+with copies of member 0 and drops them again; ``pad=False`` raises. Under ``jax.distributed``
+(several processes, ``--distributed``) every process builds the same batch and places its own
+shards (:func:`shard`), records are gathered to every process (:func:`to_host`) and only
+process 0 writes the HDF5. Tested on the CPU with ``XLA_FLAGS=--xla_force_host_platform_device_
+count=4`` and with two local processes (``tests/test_ensemble.py``); not run on GPUs. The
+particle axis is not sharded (``docs/ensembles.md``).
 """
 
 from __future__ import annotations
