@@ -46,9 +46,10 @@ B must be a multiple of the device count: ``pad=True`` (the default of :func:`ru
 with copies of member 0 and drops them again; ``pad=False`` raises. Under ``jax.distributed``
 (several processes, ``--distributed``) every process builds the same batch and places its own
 shards (:func:`shard`), records are gathered to every process (:func:`to_host`) and only
-process 0 writes the HDF5. Tested on the CPU with ``XLA_FLAGS=--xla_force_host_platform_device_
-count=4`` and with two local processes (``tests/test_ensemble.py``); not run on GPUs. The
-particle axis is not sharded (``docs/ensembles.md``).
+process 0 writes the HDF5. Tested on the CPU with 4 forced host devices
+(``XLA_FLAGS=--xla_force_host_platform_device_count=4``) and with two local processes
+(``tests/test_ensemble.py``); not run on GPUs. The particle axis is not sharded
+(``docs/ensembles.md``).
 """
 
 from __future__ import annotations
