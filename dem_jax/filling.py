@@ -17,13 +17,15 @@ discs (2D). Everything is NumPy on the host, deterministic for a seed:
    each rejected if it overlaps a wall (shaft, barrel, pin) or an earlier particle (minimum
    image along a periodic z), up to ``max_tries`` per particle.
 4. **Inflation.** The radii grow from s to 1 in ``stages`` equal steps; after each step the
-   overlaps are relaxed by Jacobi sweeps (each overlapping pair is pushed apart along its line
-   of centres by ``relax`` x half its overlap from each side, each particle out of a wall by
-   its overlap), until the largest overlap is below 1e-2 of the particle radius (1e-3 at full
-   size, ``tolerance``) or ``sweeps`` sweeps. Pairs come from a cell grid of side 2 r_max + skin
-   rebuilt when a particle moved more than half the skin. If the overlaps cannot be removed
-   (a fill fraction beyond the jamming density: ~0.84 for discs, ~0.64 for spheres), a
-   ValueError says so and names the largest overlap left.
+   overlaps are relaxed by Jacobi sweeps with heavy-ball momentum (each overlapping pair is
+   pushed apart along its line of centres by ``relax_factor`` = 0.5 x half its overlap from
+   each side, each particle out of a wall by 0.5 x its overlap; the move is added to 0.95 x the
+   previous move), until the largest overlap is below 1e-2 of the particle radius (1e-3 at
+   full size, ``tolerance``) or ``sweeps`` sweeps (10 x at full size); the momentum cut the
+   sweeps of the 2D config's last stage from ~3400 to ~140. Pairs come from a cell grid of
+   side 2 r_max + skin rebuilt when a particle moved more than half the skin. If the overlaps
+   cannot be removed (a fill fraction beyond the jamming density: ~0.84 for discs, ~0.64 for
+   spheres), a ValueError says so and names the largest overlap left.
 
 The walls are taken at t = 0 (pins at their initial angle): :func:`wall_overlaps` is the NumPy
 counterpart of :func:`dem_jax.walls.geometry` for cylinders and pins.
