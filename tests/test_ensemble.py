@@ -256,7 +256,8 @@ def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path, member_2e3
 
 
 def test_cli_hook_arguments_and_run(tmp_path, capsys):
-    """The functions the ``dem-jax run`` parser calls for ``--sweep`` (see dem_jax/cli.py)."""
+    """The functions the ``dem-jax run`` parser calls for ``--sweep`` / ``--ensemble`` (see
+    dem_jax/cli.py): the parsed arguments, a CSV run, errors as exit status 2 on stderr."""
     import argparse
 
     ap = argparse.ArgumentParser()
@@ -264,17 +265,25 @@ def test_cli_hook_arguments_and_run(tmp_path, capsys):
     ap.add_argument("--out")
     ap.add_argument("--set", action="append", default=[])
     ensemble.add_run_arguments(ap)
-    out = tmp_path / "cli.h5"
-    args = ap.parse_args(
-        [CONFIG, "--out", str(out), "--sweep", "contact.normal.c_maxwell=1e3,2e3"]
-        + sum((["--set", s] for s in SMALL), [])
-    )
+    sets = sum((["--set", s] for s in SMALL), [])
+    args = ap.parse_args([CONFIG, "--sweep", "contact.normal.c_maxwell=1e3,2e3"] + sets)
     assert args.sweep == ["contact.normal.c_maxwell=1e3,2e3"] and not args.shard
+    assert args.ensemble is None and not args.distributed
+    out = tmp_path / "cli.h5"
+    csv = _csv(tmp_path, "contact.normal.c_maxwell\n1e3\n2e3\n")
+    args = ap.parse_args([CONFIG, "--out", str(out), "--ensemble", csv] + sets)
     assert ensemble.run_from_args(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["ensemble_size"] == 2 and len(summary["compliance_final_per_Pa"]) == 2
+    assert summary["batches"] == 1 and summary["processes"] == 1
     with h5py.File(out, "r") as fh:
         assert fh["creep/compliance"].shape[0] == 2
+    bad = _csv(tmp_path, "contact.normal.c_maxwel\n1e3\n", "bad.csv")
+    for extra in (["--ensemble", bad], ["--ensemble", csv, "--sweep", "contact.friction=0.1"]):
+        assert ensemble.run_from_args(ap.parse_args([CONFIG] + extra + sets)) == 2
+    err = capsys.readouterr().err
+    assert "unknown config key 'contact.normal.c_maxwel'" in err
+    assert "either --sweep or --ensemble" in err
 
 
 def test_batched_step_keeps_the_neighbour_rebuild_a_conditional():
