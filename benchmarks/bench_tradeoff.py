@@ -692,6 +692,126 @@ def gradient_summary() -> list[str]:
     return out
 
 
+def cost_study(size: str, steps: int, rounds: int, out: Path, info: dict) -> None:
+    """Per-step cost of the knobs that change it, timed robustly: one compiled rollout of
+    ``steps`` steps per variant, ``rounds`` rounds of all variants interleaved (ABAB..., so a
+    change of machine load hits every variant alike); median and min per variant, and the ratio
+    to the base in each round (median of the round ratios). float32: see bench_engine.py."""
+    import statistics
+
+    import jax
+
+    from dem_jax import scenes
+    from dem_jax.rollout import make_rollout
+
+    n0, s0 = SIZES[size]["n"], SIZES[size]["seed"]
+    vs = [("base: exponential N=2 skin 0.1", creep_overrides(n0, "exponential", 1.0, 0.1, s0, 2))]
+    vs.append(("trapezoid", creep_overrides(n0, "trapezoid", 1.0, 0.1, s0, 2)))
+    vs += [(f"N={nk}", creep_overrides(n0, "exponential", 1.0, 0.1, s0, nk)) for nk in (1, 3, 4)]
+    vs += [
+        (f"skin {sk:g}", creep_overrides(n0, "exponential", 1.0, sk, s0, 2)) for sk in (0.0, 0.3)
+    ]
+    vs += [
+        (f"n={n}", creep_overrides(n, "exponential", 1.0, 0.1, s0, 2))
+        for n in SIZES[size]["counts"]
+        if n != n0
+    ]
+    progs = []
+    for name, ov in vs:
+        cfg = _load(
+            CREEP_CFG,
+            ov
+            + [
+                "time.dt=5e-6",
+                f"time.record_every={steps}",
+                f"time.steps={steps}",
+                "time.allow_unstable_dt=true",
+            ],
+        )
+        setup = scenes.build(cfg)
+        fn = jax.jit(make_rollout(setup.sim, setup.measure, steps, 1))
+        t0 = time.perf_counter()
+        c = fn.lower(setup.material, setup.system).compile()
+        comp = time.perf_counter() - t0
+        jax.block_until_ready(c(setup.material, setup.system))  # warm
+        progs.append((name, c, setup, comp))
+        print(f"cost: compiled {name} ({comp:.1f} s)", flush=True)
+    times = {name: [] for name, *_ in progs}
+    for r in range(rounds):
+        for name, c, setup, _ in progs:
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(setup.material, setup.system))
+            times[name].append(time.perf_counter() - t0)
+        print(f"cost: round {r} done", flush=True)
+    base = progs[0][0]
+    rows = []
+    for name, _, setup, comp in progs:
+        ts = times[name]
+        ratio = statistics.median(t / b for t, b in zip(ts, times[base], strict=True))
+        p = int(setup.sim.scene.n)
+        rows.append(
+            {
+                "variant": name,
+                "particles": p,
+                "steps": steps,
+                "rounds": rounds,
+                "median_s": round(statistics.median(ts), 4),
+                "min_s": round(min(ts), 4),
+                "time_ratio_to_base": round(ratio, 3),
+                "particle_steps_per_s": f"{steps * p / statistics.median(ts):.3g}",
+                "compile_s": round(comp, 1),
+            }
+        )
+    from tradeoff_report import atomic_write
+
+    atomic_write(out / "tradeoff_cost.csv", csv_text(rows, list(rows[0])))
+    ns = [(r["particles"], r["median_s"]) for r in rows if r["variant"].startswith(("n=", "base"))]
+    ns.sort()
+    slope = math.log(ns[-1][1] / ns[0][1]) / math.log(ns[-1][0] / ns[0][0]) if len(ns) > 1 else 0
+    md = [
+        "# Per-step cost of the knobs (creep-test scene), interleaved timing",
+        "",
+        "Produced by `benchmarks/bench_tradeoff.py --cost` (function `cost_study`): each variant "
+        f"compiled once as one rollout of {steps} steps",
+        f"(dt = 5e-6 s; the cost per step does not depend on dt), then {rounds} rounds of all "
+        "variants interleaved; `x base` is the",
+        "median over rounds of (variant time / base time in the same round), robust to the "
+        "load changes between rounds. Real measurements.",
+        "",
+        f"- command: `{info['cmd']}`",
+        f"- date: {info['date']}; load average at start {info['load_start']}, at end "
+        f"{loadavg_now()}",
+        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']}; engine: "
+        f"{info['engine']}",
+        "",
+        "| variant | particles | steps | median s | min s | x base | particle-steps/s | "
+        "compile s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        md.append(
+            f"| {r['variant']} | {r['particles']} | {r['steps']} | {r['median_s']} | "
+            f"{r['min_s']} | {r['time_ratio_to_base']} | {r['particle_steps_per_s']} | "
+            f"{r['compile_s']} |"
+        )
+    md += [
+        "",
+        f"Log-log slope of the time per step vs particle count ({ns[0][0]}..{ns[-1][0]}): "
+        f"{slope:.2f} (1 = linear cost).",
+        "float32 vs float64: not here (x64 is process-wide); `engine_throughput.md` measured "
+        "float32 1.78x faster (median) on the lattice benchmark.",
+        "",
+    ]
+    atomic_write(out / "tradeoff_cost.md", "\n".join(md) + "\n")
+    print(f"wrote {out}/tradeoff_cost.csv and .md")
+
+
+def loadavg_now() -> str:
+    from machine import loadavg
+
+    return loadavg()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     g = ap.add_mutually_exclusive_group()
@@ -707,6 +827,9 @@ def main(argv=None):
         help="records of 1 ms (default 300: 0.3 s; fewer only to try the script)",
     )
     ap.add_argument("--n", type=int, default=None, help="base packing size (to try the script)")
+    ap.add_argument("--cost", action="store_true", help="only the interleaved per-step cost study")
+    ap.add_argument("--cost-steps", type=int, default=1000)
+    ap.add_argument("--cost-rounds", type=int, default=5)
     ap.add_argument("--worker", nargs=2, metavar=("SPECS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -725,6 +848,18 @@ def main(argv=None):
     t_start = time.perf_counter()
     load_start = loadavg()
     date = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    if args.cost:
+        cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+        info = {
+            "cmd": cmd,
+            "date": date,
+            "load_start": load_start,
+            "nproc": os.cpu_count(),
+            "cpu": cpu_model(),
+            "jax": jax.__version__,
+            "engine": engine_description(),
+        }
+        return cost_study(size, args.cost_steps, args.cost_rounds, args.out, info)
     n_records = args.records
     n0 = SIZES[size]["n"]
     want = set(args.only) if args.only else None
