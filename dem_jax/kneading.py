@@ -150,7 +150,7 @@ def _sym_sums(dx, w):
     return {(a, b): jnp.sum(w * dx[a] * dx[b], axis=0) for a in range(d) for b in range(a, d)}
 
 
-def velocity_gradient(dx, dv, mask):
+def velocity_gradient(dx, dv, mask, min_spread: float | None = None):
     """Least-squares velocity gradient of each particle from its neighbours.
 
     dx: (d, S, P) m, relative positions x_j - x_i of the neighbours in the slots;
@@ -159,8 +159,12 @@ def velocity_gradient(dx, dv, mask):
     L = B A^-1 with A = sum dx (x) dx, B = sum dv (x) dx (d = 2, 3; inverse by the adjugate).
     An affine field v = L x + v0 is recovered exactly wherever the neighbours span d
     dimensions. Regularised: a particle whose neighbours do not span d dimensions (fewer than
-    d neighbours, or det A <= sqrt(eps) (tr A / d)^d: collinear / coplanar neighbours) gets
-    L = 0, with finite gradients.
+    d neighbours, or det A <= min_spread (tr A / d)^d: collinear / coplanar neighbours) gets
+    L = 0, with finite gradients. min_spread (static): det A / (tr A / d)^d is 1 for neighbours
+    spread evenly in every direction and 0 for collinear ones (2D: 4 c / (1 + c)^2, c the ratio
+    of the eigenvalues of A); None means sqrt(eps) of the dtype (only exact degeneracy is
+    rejected). As a flow measure, a nearly collinear neighbour set fits the noise of the
+    velocities with a large L: min_spread ~ 0.05-0.1 discards such particles (L = 0 then).
     """
     dx, dv = jnp.asarray(dx), jnp.asarray(dv)
     d = dx.shape[0]
@@ -189,7 +193,7 @@ def velocity_gradient(dx, dv, mask):
         det = a(0, 0) * c00 + a(0, 1) * c01 + a(0, 2) * c02
         adj = [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
     scale = sum(a(i, i) for i in range(d)) / d
-    tol = math.sqrt(float(jnp.finfo(dx.dtype).eps))
+    tol = math.sqrt(float(jnp.finfo(dx.dtype).eps)) if min_spread is None else float(min_spread)
     count = jnp.sum(w, axis=0)
     ok = (count >= d) & (det > tol * scale**d) & (scale > 0)
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)

@@ -129,6 +129,19 @@ def test_velocity_gradient_too_few_or_degenerate_neighbours_is_zero(d):
     assert np.all(np.isfinite(got)) and np.any(got[3] != 0.0)
 
 
+def test_velocity_gradient_min_spread_rejects_nearly_collinear_neighbours():
+    # two neighbours 2 degrees apart from opposite sides: det A / (tr A / 2)^2 = sin^2(2 deg)
+    # ~ 1.2e-3: kept (and fitted exactly) by default, rejected with min_spread = 0.05
+    a = math.radians(2.0)
+    dx = np.array([[1.0, -math.cos(a)], [0.0, -math.sin(a)]])[:, :, None]  # (2, 2, 1)
+    L = np.array([[0.3, 1.0], [-0.5, 0.2]])
+    dv = np.einsum("ab,bsp->asp", L, dx)
+    mask = np.ones((2, 1), bool)
+    np.testing.assert_allclose(np.asarray(_vgrad(dx, dv, mask))[0], L, atol=1e-10)
+    got = np.asarray(jax.jit(kn.velocity_gradient, static_argnums=3)(dx, dv, mask, 0.05))
+    assert np.all(got == 0.0)
+
+
 def test_shear_rate_of_simple_shear_rotation_and_expansion():
     g = 3.7
     for d in (2, 3):
