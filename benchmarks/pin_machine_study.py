@@ -277,9 +277,12 @@ def revision() -> str:
     return git("rev-parse", "--short", "HEAD") + (f" (modified: {dirty!r})" if dirty else "")
 
 
+REVISION = revision()
+
+
 def header(args_line: str, extra: str = "") -> str:
     return (
-        f"- command: `{args_line}`; code at {revision()}\n"
+        f"- command: `{args_line}`; code at {REVISION} (at the start of the run)\n"
         f"- date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC; machine: "
         f"{machine.cpu_model()}, {os.cpu_count()} cores; load average at start "
         f"{extra}; Python {platform.python_version()}, JAX {jax.__version__}, float64\n"
@@ -721,6 +724,10 @@ def study_localise(args) -> None:
             "top10_share": top,
             "spearman_factor_strain": rho,
             "outer_inner_strain": float(np.mean(strain[outer]) / np.mean(strain[~outer])),
+            "median_strain": float(np.median(strain)),
+            "p90_p50_strain": float(np.percentile(strain, 90) / np.median(strain)),
+            "outer_inner_median": float(np.median(strain[outer]) / np.median(strain[~outer])),
+            "max_over_mean_strain": float(np.max(strain) / np.mean(strain)),
             "lacey_end": float(rec["lacey"][-1]),
             "mean_torque": float(np.mean(rec["torque"][half])),
             "pressure_p99": float(np.mean(rec["pressure_stats"][half][:, 3])),
@@ -742,7 +749,10 @@ def study_localise(args) -> None:
         "- strain: accumulated shear strain per particle (sum of the shear rate sampled at the "
         "records x record interval); top10_share: fraction of the total strain carried by the "
         "10% most strained particles; cv: std / mean; outer_inner_strain: mean strain of the "
-        "particles starting in the outer half of the gap over that of the inner half; "
+        "particles starting in the outer half of the gap over that of the inner half "
+        "(outer_inner_median: the same with medians); p90_p50: 90th percentile over median of "
+        "the strain (robust spread); max_over_mean: the largest particle's strain over the mean "
+        "(a few outliers dominate mean, cv and top10 when it is large); "
         "spearman: rank correlation of a particle's parameter factor (its k_maxwell over the "
         "uniform one) and its strain relative to the mean of its starting radial quarter; "
         "dt: the run's step (s; a field with stiffer particles needs a smaller one, records at "
@@ -752,7 +762,11 @@ def study_localise(args) -> None:
         f"- load average at the end {machine.loadavg()}\n\n"
     )
     keys = [
+        "median_strain",
+        "p90_p50_strain",
+        "outer_inner_median",
         "mean_strain",
+        "max_over_mean_strain",
         "cv_strain",
         "top10_share",
         "outer_inner_strain",
@@ -767,7 +781,9 @@ def study_localise(args) -> None:
     for k in keys:
         md.append(f"| {k} | " + " | ".join(f"{r[k]:.4g}" for r in results.values()) + " |\n")
     md.append(
-        "\nMean accumulated strain by starting radius r0 (m):\n\n| r0 | "
+        "\nPer-particle strains and factors: `pin_machine_localisation_strain"
+        f"{args.suffix}.csv` (columns _0, _1, _2 in the order of the table).\n"
+        "\nMedian accumulated strain by starting radius r0 (m):\n\n| r0 | "
         + " | ".join(results)
         + " |\n|---|"
         + "---|" * len(results)
@@ -777,9 +793,15 @@ def study_localise(args) -> None:
         cells = []
         for r in results.values():
             sel = (r0 >= a) & (r0 < b)
-            cells.append(f"{np.mean(r['strain'][sel]):.4g}" if sel.any() else "-")
+            cells.append(f"{np.median(r['strain'][sel]):.4g}" if sel.any() else "-")
         md.append(f"| {a:.4g}-{b:.4g} | " + " | ".join(cells) + " |\n")
     write_text(RESULTS / f"pin_machine_localisation{args.suffix}.md", "".join(md))
+    per = [{"particle": i, "r0_m": float(r0[i])} for i in range(n)]
+    for j, r in enumerate(results.values()):
+        for i in range(n):
+            per[i][f"factor_{j}"] = float(r["fac"][i])
+            per[i][f"strain_{j}"] = float(r["strain"][i])
+    write_csv(RESULTS / f"pin_machine_localisation_strain{args.suffix}.csv", per)
     _plot_localise(results, geo, base, RESULTS / f"pin_machine_localisation{args.suffix}.png")
 
 
@@ -828,8 +850,8 @@ def _plot_localise(results: dict, geo: dict, setup, path: Path) -> None:
         lim = geo["r_barrel"] * 1e3 * 1.05
         a.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="x, mm", ylabel="y, mm")
         a.set_title(
-            f"{name}\ntop-10% share {r['top10_share']:.2f}, outer/inner "
-            f"{r['outer_inner_strain']:.2f}",
+            f"{name}\nmedian strain {r['median_strain']:.3g}, p90/p50 {r['p90_p50_strain']:.2f}, "
+            f"outer/inner (medians) {r['outer_inner_median']:.2f}",
             fontsize=10,
         )
     fig.colorbar(pc, ax=ax, label="accumulated shear strain (log scale)", shrink=0.85)
