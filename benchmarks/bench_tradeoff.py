@@ -830,6 +830,11 @@ def main(argv=None):
     ap.add_argument("--cost", action="store_true", help="only the interleaved per-step cost study")
     ap.add_argument("--cost-steps", type=int, default=1000)
     ap.add_argument("--cost-rounds", type=int, default=5)
+    ap.add_argument(
+        "--skip-reference",
+        action="store_true",
+        help="no reference run (for --only particles linear lattice peg)",
+    )
     ap.add_argument("--worker", nargs=2, metavar=("SPECS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -844,6 +849,7 @@ def main(argv=None):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_gradient import engine_description
     from machine import cpu_model, loadavg
+    from tradeoff_report import atomic_write
 
     t_start = time.perf_counter()
     load_start = loadavg()
@@ -867,6 +873,9 @@ def main(argv=None):
     curves: dict = {}
 
     def log(r):
+        # every row on disk as soon as it exists: a later failure loses nothing
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write(args.out / "tradeoff.partial.csv", csv_text(rows, FIELDS))
         print(
             f"{r['study']:9s} {r['variant']:34s} wall {r['wall_s']!s:>8} s  compile "
             f"{r['compile_s']!s:>5} s  err {r['rel_rms_err'] or '-':>9} / "
@@ -890,31 +899,37 @@ def main(argv=None):
     ref_spec = spec_of(
         {**ref_v, "name": "reference", "fraction": args.ref_fraction}, limits, n_records
     )
-    ref = simulate(ref_spec)
-    ref_tj = (np.asarray(ref["time"]), np.asarray(ref["J"]))
     ramp = _load(CREEP_CFG, [])["load"]["ramp"]
     t_min = 2 * ramp
-    rows.append(
-        row({**ref_v, "name": "reference"}, ref_spec, ref, ref_tj, t_min, "ref", "the reference")
-    )
-    log(rows[-1])
-    curves["reference"] = ref_tj
-    half = spec_of(
-        {**ref_v, "name": "reference, dt/2", "fraction": args.ref_fraction / 2}, limits, n_records
-    )
-    res = simulate(half)
-    rows.append(
-        row(
-            {**ref_v, "name": "reference, dt/2"},
-            half,
-            res,
-            ref_tj,
-            t_min,
-            "ref",
-            "convergence of the reference",
+    ref_tj = ((np.arange(n_records) + 1) * RECORD_S, None)
+    if not args.skip_reference:
+        ref = simulate(ref_spec)
+        ref_tj = (np.asarray(ref["time"]), np.asarray(ref["J"]))
+        rows.append(
+            row(
+                {**ref_v, "name": "reference"}, ref_spec, ref, ref_tj, t_min, "ref", "the reference"
+            )
         )
-    )
-    log(rows[-1])
+        log(rows[-1])
+        curves["reference"] = ref_tj
+        half = spec_of(
+            {**ref_v, "name": "reference, dt/2", "fraction": args.ref_fraction / 2},
+            limits,
+            n_records,
+        )
+        res = simulate(half)
+        rows.append(
+            row(
+                {**ref_v, "name": "reference, dt/2"},
+                half,
+                res,
+                ref_tj,
+                t_min,
+                "ref",
+                "convergence of the reference",
+            )
+        )
+        log(rows[-1])
 
     todo = [v for v in variants(size) if want is None or v["study"] in want]
     specs = [spec_of(v, limits, n_records) for v in todo]
@@ -934,7 +949,11 @@ def main(argv=None):
     if want is None or "particles" in want:
         pv = particle_variants(size)
         pres = [(v, s, simulate(s)) for v in pv for s in [spec_of(v, limits, n_records)]]
-        big = next(r for v, s, r in pres if v["n"] == max(SIZES[size]["counts"]) and v["seed"] == 0)
+        big = next(
+            r
+            for v, s, r in pres
+            if v["n"] == max(SIZES[size]["counts"]) and v["seed"] == SIZES[size]["seed"]
+        )
         big_tj = (np.asarray(big["time"]), np.asarray(big["J"]))
         for v, s, res in pres:
             rows.append(row(v, s, res, big_tj, t_min, v["error_vs"]))
@@ -942,15 +961,15 @@ def main(argv=None):
             curves[v["name"]] = (np.asarray(res["time"]), np.asarray(res["J"]))
 
     if want is None or "linear" in want:
-        rows.append(linear_creep_row(n0, SIZES[size]["seed"], *ref_tj, n_records, log))
+        rows.append(linear_creep_row(n0, SIZES[size]["seed"], ref_tj[0], None, n_records, log))
     if want is None or "lattice" in want:
         rows += lattice_study(n_records, log)
-    peg = peg_kelvin_fits() if want is None or "kelvin" in want else []
+    peg = peg_kelvin_fits() if want is None or "peg" in want else []
 
     load_end = loadavg()
     total = time.perf_counter() - t_start
     args.out.mkdir(parents=True, exist_ok=True)
-    from tradeoff_report import atomic_write, write_report
+    from tradeoff_report import write_report
 
     atomic_write(args.out / "tradeoff.csv", csv_text(rows, FIELDS))
     if peg:
