@@ -17,7 +17,7 @@ def _set_dtype(dtype: str) -> None:
 
 def _run(args) -> int:
     _set_dtype(args.dtype)
-    if args.sweep:
+    if args.sweep or args.ensemble:
         from dem_jax.ensemble import run_from_args
 
         return run_from_args(args)

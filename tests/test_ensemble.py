@@ -256,8 +256,8 @@ def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path, member_2e3
 
 
 def test_cli_hook_arguments_and_run(tmp_path, capsys):
-    """The functions the ``dem-jax run`` parser calls for ``--sweep`` / ``--ensemble`` (see
-    dem_jax/cli.py): the parsed arguments, a CSV run, errors as exit status 2 on stderr."""
+    """The ``dem-jax run`` hook for ``--sweep`` / ``--ensemble``: the parsed arguments, a CSV run
+    through ``dem_jax.cli.main``, errors as exit status 2 on stderr."""
     import argparse
 
     ap = argparse.ArgumentParser()
@@ -271,8 +271,10 @@ def test_cli_hook_arguments_and_run(tmp_path, capsys):
     assert args.ensemble is None and not args.distributed
     out = tmp_path / "cli.h5"
     csv = _csv(tmp_path, "contact.normal.c_maxwell\n1e3\n2e3\n")
-    args = ap.parse_args([CONFIG, "--out", str(out), "--ensemble", csv] + sets)
-    assert ensemble.run_from_args(args) == 0
+    # the CSV run through the real command line: `dem-jax run CONFIG --ensemble FILE.csv`
+    from dem_jax import cli
+
+    assert cli.main(["run", CONFIG, "--out", str(out), "--ensemble", csv] + sets) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["ensemble_size"] == 2 and len(summary["compliance_final_per_Pa"]) == 2
     assert summary["batches"] == 1 and summary["processes"] == 1
