@@ -64,6 +64,7 @@ import json
 import math
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -806,10 +807,108 @@ def cost_study(size: str, steps: int, rounds: int, out: Path, info: dict) -> Non
     print(f"wrote {out}/tradeoff_cost.csv and .md")
 
 
+LOG_LINE = re.compile(
+    r"^(\w+)\s+(.+?)\s+wall\s+(\S+) s\s+compile\s+(\S+) s\s+err\s+(\S+) /\s+(\S+)\s+vs ?(.*)$"
+)
+
+
+def rows_from_log(log_path: Path, size: str, ref_fraction: float, n_records: int) -> list[dict]:
+    """Rows of a run that stopped before writing its CSV, rebuilt from its printed lines (wall,
+    compile, errors as measured) and its variants' specs (dt, steps: recomputed, deterministic).
+    J_end is not printed: left empty."""
+    names = {v["name"]: v for v in variants(size)}
+    ref_v = dict(
+        scene="creep_test",
+        n=SIZES[size]["n"],
+        scheme="exponential",
+        dtype="float64",
+        mass=1.0,
+        skin=0.1,
+        seed=SIZES[size]["seed"],
+        n_kelvin=2,
+        study="reference",
+    )
+    names["reference"] = {**ref_v, "name": "reference", "fraction": ref_fraction}
+    names["reference, dt/2"] = {**ref_v, "name": "reference, dt/2", "fraction": ref_fraction / 2}
+    limits: dict = {}
+    rows = []
+    for line in Path(log_path).read_text().splitlines():
+        m = LOG_LINE.match(line)
+        if not m or m.group(2) not in names:
+            continue
+        study, name, wall, comp, e1, e2, vs = m.groups()
+        v = names[name]
+        spec = spec_of(v, limits, n_records)
+        steps = spec["k"] * n_records
+        rows.append(
+            {
+                "study": study,
+                "variant": name,
+                "scene": "creep_test",
+                "particles": v["n"],
+                "scheme": v["scheme"],
+                "dtype": v["dtype"],
+                "dt_fraction": round(spec["dt"] / spec["limit"], 4),
+                "dt_s": f"{spec['dt']:.4g}",
+                "mass_scaling": v["mass"],
+                "n_kelvin": v["n_kelvin"],
+                "skin": v["skin"],
+                "seed": v["seed"],
+                "steps": steps,
+                "wall_s": float(wall),
+                "compile_s": float(comp),
+                "particle_steps_per_s": f"{steps * v['n'] / float(wall):.3g}",
+                "rel_rms_err": "" if e1 == "-" else e1,
+                "max_rel_err": "" if e2 == "-" else e2,
+                "error_vs": vs.strip(),
+                "J_end_per_Pa": "",
+                "note": "recovered from the log of run 1",
+            }
+        )
+    return rows
+
+
 def loadavg_now() -> str:
     from machine import loadavg
 
     return loadavg()
+
+
+def merge(args, size, cpu_model, loadavg, engine_description) -> None:
+    """Report of run 1 (its log) + run 2 (its folder's tradeoff.csv, tradeoff_peg_kelvin.csv)."""
+    import jax
+    from tradeoff_report import atomic_write, write_report
+
+    log, part2 = Path(args.merge[0]), Path(args.merge[1])
+    rows = rows_from_log(log, size, args.ref_fraction, args.records)
+    with open(part2 / "tradeoff.csv") as fh:
+        rows += list(csv.DictReader(fh))
+    peg = []
+    if (part2 / "tradeoff_peg_kelvin.csv").exists():
+        with open(part2 / "tradeoff_peg_kelvin.csv") as fh:
+            peg = list(csv.DictReader(fh))
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(args.out / "tradeoff.csv", csv_text(rows, FIELDS))
+    if peg:
+        atomic_write(args.out / "tradeoff_peg_kelvin.csv", csv_text(peg, list(peg[0])))
+    info = {
+        "cmd": args.merge_cmd,
+        "date": args.merge_date,
+        "size": size,
+        "n0": SIZES[size]["n"],
+        "load_start": args.merge_load[0],
+        "load_end": args.merge_load[1],
+        "total_s": args.merge_total,
+        "cpu": cpu_model(),
+        "nproc": os.cpu_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "engine": engine_description(),
+        "ref_fraction": args.ref_fraction,
+        "t_min": 2 * _load(CREEP_CFG, [])["load"]["ramp"],
+    }
+    write_report(args.out, rows, peg, gradient_summary(), {}, info)
+    print(f"wrote {args.out}/tradeoff.csv, tradeoff.md, tradeoff_pareto.png ({len(rows)} rows)")
 
 
 def main(argv=None):
@@ -835,6 +934,16 @@ def main(argv=None):
         action="store_true",
         help="no reference run (for --only particles linear lattice peg)",
     )
+    ap.add_argument(
+        "--merge",
+        nargs=2,
+        metavar=("LOG", "PART2"),
+        help="write the report from a run's log (rows_from_log) and a second run's folder",
+    )
+    ap.add_argument("--merge-cmd", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--merge-date", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--merge-load", nargs=2, default=["?", "?"], help=argparse.SUPPRESS)
+    ap.add_argument("--merge-total", type=float, default=0.0, help=argparse.SUPPRESS)
     ap.add_argument("--worker", nargs=2, metavar=("SPECS", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -854,6 +963,8 @@ def main(argv=None):
     t_start = time.perf_counter()
     load_start = loadavg()
     date = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    if args.merge:
+        return merge(args, size, cpu_model, loadavg, engine_description)
     if args.cost:
         cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
         info = {
