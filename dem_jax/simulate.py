@@ -146,8 +146,46 @@ def _harmonic(a, b):
     return 2.0 * a * b / (a + b)
 
 
+def _check_representable(name: str, params, dt: float, scheme: str) -> None:
+    """Reject a law whose parameters or step coefficients do not fit the float type the run
+    computes in (float32 unless ``jax_enable_x64``): a value that overflows to inf or flushes to
+    0 in that type, or a coefficient that comes out inf / NaN (e.g. 2 c overflowing). Without
+    this a float32 run of c_kelvin = 1e39 N s/m gave NaN forces from the first step.
+    Traced parameters are skipped (see :func:`creep.validate`)."""
+    leaves = [getattr(params, f.name) for f in dataclasses.fields(params)]
+    if any(isinstance(v, jax.core.Tracer) for v in leaves):
+        return
+    dtype = jnp.zeros(()).dtype
+    fi = np.finfo(dtype)
+    key = f"contact.{name.replace('_', '.')}"
+    fix = (
+        "rescale the units (e.g. mm, g, ms) or run in float64 (dem-jax run --dtype float64)"
+        if dtype == np.float32
+        else "rescale the units"
+    )
+    for f in dataclasses.fields(params):
+        v = np.asarray(getattr(params, f.name), float)
+        if np.any(v > fi.max) or np.any(v < fi.tiny):
+            raise ValueError(
+                f"{key}.{f.name} = {v} is outside the normal range of {dtype.name} "
+                f"({fi.tiny:.3g} .. {fi.max:.3g}); {fix}"
+            )
+    cast = type(params)(
+        **{f.name: jnp.asarray(getattr(params, f.name), dtype) for f in dataclasses.fields(params)}
+    )
+    coeffs = creep.coefficients(cast, jnp.asarray(dt, dtype), scheme)
+    bad = [k for k, a in coeffs._asdict().items() if not np.all(np.isfinite(np.asarray(a)))]
+    if bad:
+        raise ValueError(
+            f"{key}: the {scheme} step coefficients {bad} are not finite in {dtype.name} at "
+            f"dt = {dt:.4g} s; bring k and c closer to the scales of the scene, {fix}"
+        )
+
+
 def check_material(scene: Scene, material: Material) -> None:
-    """Clear errors for a material that does not fit the scene (concrete values only)."""
+    """Clear errors for a material that does not fit the scene (concrete values only): missing
+    or mistyped laws, non-physical values (:func:`creep.validate`), and values or step
+    coefficients that do not fit the run's float type (:func:`_check_representable`)."""
     want = creep.LinearParams if scene.scheme == "linear" else creep.CreepParams
     pairs = [("normal", True), ("shear", scene.shear)]
     if scene.walls:
@@ -160,6 +198,7 @@ def check_material(scene: Scene, material: Material) -> None:
             raise TypeError(f"material.{name} must be {want.__name__} for scheme {scene.scheme!r}")
         if needed:
             creep.validate(p, scene.dt)
+            _check_representable(name, p, scene.dt, scene.scheme)
     if scene.friction and material.mu is None:
         raise ValueError("scene uses friction: set material.mu (Coulomb coefficient)")
     if scene.walls and scene.wall_friction and material.wall_mu is None:
