@@ -50,7 +50,7 @@ differences and where the granular flow's sensitivity to the parameters makes it
 Writes ``benchmarks/results/pin_machine_gradient{suffix}.{csv,md}``.
 
 (c) ``localise``: uniform parameters vs a random per-particle field (every creep parameter of
-the normal and shear laws times exp(s z), z standard normal per particle, s = ``--spread``)
+the normal and shear laws times its own exp(s z), z standard normal, s = ``--spread``)
 vs a zone field (particles starting in the outer half of the annulus get every parameter
 times ``--zone-factor``), each mixed per contact by the harmonic mean
 (:class:`dem_jax.simulate.Material`). Per run: accumulated shear strain per particle, its
@@ -741,11 +741,13 @@ def study_localise(args) -> None:
     md.append(
         f"- scene: `{os.path.relpath(args.config, ROOT)}` {' '.join(args.set or [])}; {n} "
         f"particles, {base.steps} steps of {base.sim.scene.dt:.3g} s "
-        f"({base.steps * base.sim.scene.dt:.3g} s). Fields multiply every creep parameter "
-        "(k_maxwell, c_maxwell, k_kelvin, c_kelvin) of the normal and shear particle laws, so "
-        "the time constants stay and only the stiffness scale varies; wall laws uniform. "
-        f"Random: [contact.field] spread {args.spread:g}, seed {args.seed}; zones: "
-        f"[contact.zones] radii = [{r_mid:.4g}] m, factors = [1, {args.zone_factor:g}]\n"
+        f"({base.steps * base.sim.scene.dt:.3g} s). Fields act on every creep parameter "
+        "(k_maxwell, c_maxwell, k_kelvin, c_kelvin) of the normal and shear particle laws; wall "
+        f"laws uniform. Random: [contact.field] spread {args.spread:g}, seed {args.seed}: every "
+        "parameter (and Kelvin unit) of every particle gets its own log-normal factor, so "
+        "stiffnesses and time constants vary; zones: [contact.zones] radii = "
+        f"[{r_mid:.4g}] m, factors = [1, {args.zone_factor:g}]: one factor for all parameters, "
+        "so the time constants stay and only the stiffness scale changes\n"
         "- strain: accumulated shear strain per particle (sum of the shear rate sampled at the "
         "records x record interval); top10_share: fraction of the total strain carried by the "
         "10% most strained particles; cv: std / mean; outer_inner_strain: mean strain of the "
@@ -827,13 +829,13 @@ def _plot_localise(results: dict, geo: dict, setup, path: Path) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         from matplotlib.collections import PatchCollection
-        from matplotlib.colors import LogNorm
+        from matplotlib.colors import Normalize
     except ImportError:
         print("matplotlib not installed (extra 'plot'): no PNG", file=sys.stderr)
         return
     allv = np.concatenate([r["strain"] for r in results.values()])
-    norm = LogNorm(vmin=max(np.percentile(allv, 2), 1e-6), vmax=np.percentile(allv, 99.5))
-    fig, ax = plt.subplots(1, len(results), figsize=(5.2 * len(results), 5.0))
+    norm = Normalize(vmin=0.0, vmax=np.percentile(allv, 99.5))
+    fig, ax = plt.subplots(1, len(results), figsize=(5.2 * len(results), 5.4))
     c = geo["center"]
     rad = np.asarray(setup.sim.scene.radius)
     r_mid = 0.5 * (geo["r_shaft"] + geo["r_barrel"])
@@ -850,11 +852,11 @@ def _plot_localise(results: dict, geo: dict, setup, path: Path) -> None:
         lim = geo["r_barrel"] * 1e3 * 1.05
         a.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="x, mm", ylabel="y, mm")
         a.set_title(
-            f"{name}\nmedian strain {r['median_strain']:.3g}, p90/p50 {r['p90_p50_strain']:.2f}, "
-            f"outer/inner (medians) {r['outer_inner_median']:.2f}",
+            f"{name}\nmedian strain {r['median_strain']:.3g}, p90/p50 {r['p90_p50_strain']:.2f}"
+            f"\nouter/inner (medians) {r['outer_inner_median']:.2f}",
             fontsize=10,
         )
-    fig.colorbar(pc, ax=ax, label="accumulated shear strain (log scale)", shrink=0.85)
+    fig.colorbar(pc, ax=ax, label="accumulated shear strain", shrink=0.85)
     with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
