@@ -261,7 +261,7 @@ def run(setup, measure, steps: int | None = None):
 
 
 def revision() -> str:
-    """git HEAD and the scene files that differ from it (the results' code)."""
+    """git HEAD and the files of dem_jax/ and the config that differ from it."""
     import subprocess
 
     def git(*a):
@@ -272,7 +272,7 @@ def revision() -> str:
         except (OSError, subprocess.CalledProcessError):
             return "unknown"
 
-    files = ["dem_jax/scenes/pin_machine.py", "configs/pin_machine_2d.toml", "dem_jax/filling.py"]
+    files = ["dem_jax", "configs/pin_machine_2d.toml"]
     dirty = git("status", "--short", "--", *files)
     return git("rev-parse", "--short", "HEAD") + (f" (modified: {dirty!r})" if dirty else "")
 
