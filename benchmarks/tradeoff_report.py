@@ -4,6 +4,7 @@ tradeoff_pareto.png (error vs wall time, log-log, labelled points, front drawn).
 from __future__ import annotations
 
 import os
+import textwrap
 from pathlib import Path
 
 from bench_tradeoff import pareto_front
@@ -138,14 +139,13 @@ def plot(path: Path, rows, info) -> None:
     )
     ax.legend(fontsize=8, loc="best")
     ax.grid(True, which="both", alpha=0.3)
-    fig.text(
-        0.01,
-        0.005,
+    footer = textwrap.fill(
         f"{info['cmd']}  |  {info['cpu']}, nproc {info['nproc']}, jax {info['jax']}  |  "
         f"load {info['load_start']} -> {info['load_end']}  |  {info['date']}",
-        fontsize=6.5,
+        190,
     )
-    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    fig.text(0.01, 0.005, footer, fontsize=6.5, va="bottom")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
     plt.close(fig)
