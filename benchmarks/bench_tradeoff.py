@@ -24,18 +24,22 @@ analytic_compliance`), ``""`` (cost-only rows: N Kelvin units, a different mater
 Studies (one knob at a time from the base: exponential, float64, dt = 0.9 of the stable step,
 mass scaling 1, skin 0.1 R, N = 2, and a few combinations):
 
-* ``dt``: dt fraction 0.9 / 0.5 / 0.25, trapezoid and exponential;
+* ``dt``: dt fraction 0.9 / 0.5 / 0.25 (trapezoid), 0.9 / 0.5 (exponential; its 0.1 is the
+  reference);
+* ``chaos``: the base run with its initial positions multiplied by 1 + 1e-12: the chaos floor,
+  below which no difference between variants means anything (a random packing is chaotic);
 * ``mass``: time.mass_scaling 10 / 100 / 1000 at dt = 0.9 of its (larger) stable step;
 * ``dtype``: float32 (a worker process: x64 is process-wide) vs float64;
-* ``kelvin``: N = 1..4 Kelvin units (same total Kelvin compliance, time constants log-spaced over
-  0.01..0.1 s): cost only; how well N units represent the PEG 1500 data is the closed-form bulk
-  fit (:func:`fitting.bulk.fit_bulk`, ``tradeoff_peg_kelvin.csv``), with a spring || dashpot
-  (the linear law) as N = 0;
-* ``particles``: 50..400 (quick) or 100..800 (full) particles, seeds 1, 2 at the base size: how
-  J(t) converges with the packing size against the sample-to-sample spread, and the cost;
-* ``skin``: neighbour skin 0 (rebuild every step) / 0.05 / 0.3 R at the base dt;
+* ``kelvin``: N = 1, 3, 4 Kelvin units (exponential; same total Kelvin compliance, time
+  constants log-spaced over 0.01..0.1 s): cost only; how well N units represent the PEG 1500
+  data is the closed-form bulk fit (:func:`fitting.bulk.fit_bulk`, study ``peg``,
+  ``tradeoff_peg_kelvin.csv``), with a spring || dashpot (the linear law) as N = 0;
+* ``particles``: 50..400 (quick) or 100..800 (full) particles, the other seeds of 0, 1, 2 at
+  the base size: how J(t) converges with the packing size against the sample-to-sample
+  spread, and the cost;
+* ``skin``: neighbour skin 0 (rebuild every step) / 0.3 R at the base dt;
 * ``linear``: the spring || dashpot law (``contact.scheme = "linear"``) fitted to the contact
-  creep law over the record window. Its explicit stable step (dashpot included) is ~1e-3 of the
+  creep law over the record window. Its explicit stable step (dashpot included) is ~5e-4 of the
   creep law's, so a full rollout is not run: its cost is *projected* from a short run at its
   stable step (flagged in the CSV), its error is that of the closed form (lattice formula with
   the linear contact law against the creep law's);
@@ -43,12 +47,17 @@ mass scaling 1, skin 0.1 R, N = 2, and a few combinations):
 * gradients / checkpointing: not re-measured; ``benchmarks/results/gradient_cost.csv``
   (``benchmarks/bench_gradient.py``) is read and summarised in the report.
 
-Sizes: ``--quick`` (default): 100-sphere packing; ``--full``: the shipped 400-sphere scene
-(configs/creep_test.toml), ~6x the cost. Both: 0.3 s of creep, 300 records.
+Sizes: ``--quick`` (default): 100-sphere packing (seed 1, see ``SIZES``); ``--full``: the
+shipped 400-sphere scene (configs/creep_test.toml), ~6x the cost. Both: 0.3 s of creep, 300
+records. Single wall times on a loaded machine are noisy; ``--cost`` (:func:`cost_study`) times
+the per-step cost of the knobs with interleaved rounds instead (``tradeoff_cost.{csv,md}``).
+Rows are written to ``tradeoff.partial.csv`` as they come; ``--merge LOG DIR`` rebuilds the
+report from a stopped run's log and a second run's folder (``--skip-reference --only ...``).
 
 Usage:
     python benchmarks/bench_tradeoff.py --quick
     python benchmarks/bench_tradeoff.py --full
+    python benchmarks/bench_tradeoff.py --quick --cost
 
 Writes ``benchmarks/results/tradeoff.csv``, ``tradeoff.md``, ``tradeoff_pareto.png`` and
 ``tradeoff_peg_kelvin.csv``.

@@ -168,8 +168,8 @@ def write_report(out: Path, rows, peg, grad_lines, curves, info) -> None:
         f"at start {info['load_start']}, at end {info['load_end']}",
         f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']} (cpu), "
         f"Python {info['python']}; engine: {info['engine']}",
-        "- the machine (2 cores) is shared with other jobs: wall times are +-20 % (sometimes "
-        "1.8x); each rollout is timed once",
+        "- the machine (2 cores) is shared with other jobs: at load 10-20 a wall time is "
+        "uncertain by up to ~3x; each rollout is timed once",
         "  (runs under 3 s: median of up to 3), compile apart (`jit(...).lower().compile()`).",
         f"- errors: `rel rms err` = rms(J - J_ref) / rms(J_ref) over all 300 records (t = 1 ms .. "
         f"0.3 s); `max rel err` = max |J - J_ref| / J_ref over t >= {info['t_min']:g} s (2 load "
