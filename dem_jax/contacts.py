@@ -111,7 +111,18 @@ def dot(a, b):
 
 def _to_plane(x, n):
     """Project vectors x ((dim,) + B, or (N, dim) + B) onto the plane normal to n ((dim,) + B),
-    keeping their length (the history turns with the contact)."""
+    keeping their length (the history turns with the contact).
+
+    The rescale sqrt(|x|^2 / |x_proj|^2) = 1 / sqrt(1 - (x.n / |x|)^2) is applied only while x
+    lies within 45 degrees of the plane (|x_proj|^2 > |x|^2 / 2); otherwise (x = 0, x along
+    n, or any x more than 45 degrees out of the plane, which a physical history cannot be: it
+    turns by the contact's rotation in one step, a tiny angle) the projection is returned
+    unscaled. This keeps the value and the gradient bounded: the rescale's derivative grows as
+    scale^3 / |x|, and a round-off-sized history (|x| ~ 1e-25 m at a head-on contact) pointing
+    along n gave gradients of 1e35 (tests/test_stability.py). Scale 1 (not 0) where x = 0 keeps
+    the gradient right there: a head-on contact (zero tangential velocity and history) passes
+    d(history) on to the next step, so d(loss)/d(v_t) matches finite differences; scale 0
+    dropped it every step."""
     if x.ndim == n.ndim:
         comps = [x[c] for c in range(n.shape[0])]
     else:
@@ -120,8 +131,8 @@ def _to_plane(x, n):
     proj = [xc - along * nc for xc, nc in zip(comps, n, strict=True)]
     old2 = sum(xc * xc for xc in comps)
     new2 = sum(pc * pc for pc in proj)
-    ok = (new2 > 0) & (old2 > 0)
-    scale = jnp.where(ok, jnp.sqrt(jnp.where(ok, old2 / jnp.where(ok, new2, 1.0), 1.0)), 0.0)
+    ok = (new2 > 0.5 * old2) & (old2 > 0)  # turned by < 45 degrees: see the docstring
+    scale = jnp.where(ok, jnp.sqrt(jnp.where(ok, old2 / jnp.where(ok, new2, 1.0), 1.0)), 1.0)
     return jnp.stack([pc * scale for pc in proj], axis=0 if x.ndim == n.ndim else 1)
 
 
