@@ -111,7 +111,7 @@ def _bound_run(factor, steps=100_000):
     # Quasi-static bound. Each column carries F_c = sigma a t (a: lateral spacing, t: disc
     # thickness 2R) through n_z - 1 particle and 2 wall contacts; at a held force F a creep
     # element stores at most F^2 (1/k_M + sum 1/k_i) / 2 (every Kelvin spring at F / k_i) and
-    # its overlap is F J(t). Measured at 0.9: energy 1.000 x and overlap 1.000 x these static
+    # its overlap is F J(t). Measured at 0.9: energy 1.0000 x and overlap 0.9985 x these static
     # values (the smoothstep ramp excites almost no ringing); the bounds allow 2 x for a
     # dynamic overshoot. An unstable run grows exponentially past any such bound.
     r = cfg["particles"]["radius"]
@@ -127,7 +127,7 @@ def _bound_run(factor, steps=100_000):
 def test_bounded_at_0p9_of_the_stable_step_and_blows_up_at_1p5():
     """1e5 steps of the loaded column at 0.9 x stable_dt stay finite, with energy and overlap
     below the quasi-static bounds; the same run at 1.5 x (allow_unstable_dt) exceeds them (the
-    bound is conservative: 1.2 x stays bounded, the column's own limit is ~1.43 x)."""
+    bound is conservative: measured, 1.4 x stays bounded; the column's own limit is ~1.43 x)."""
     rec, e_bound, ov_bound = _bound_run(0.9)
     assert np.all(rec["finite"])
     assert np.max(rec["energy"]) < e_bound and np.max(rec["overlap"]) < ov_bound
