@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 
 from dem_jax import creep
+from dem_jax.neighbors import _materialize as materialize
 
 
 class ContactState(NamedTuple):
@@ -160,13 +161,18 @@ def pair_law(
     state = reset(state, active)
     du_n = jnp.where(active, overlap - state.delta, 0.0)
     normal, f_n = scalar_step(coeffs_n, state.normal, du_n, per_contact)
-    f_applied = jnp.where(active, jnp.maximum(f_n, 0.0), 0.0)
+    # Stored once (no-op scatters, see neighbors._materialize): f_applied, v_t and the trial
+    # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
+    # in, re-reading the whole shear history (engine_profile.md, "Fewer passes": 1.3-1.4x).
+    f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
     force = -f_applied * n
     shear, f_t = None, None
     if coeffs_t is not None:
-        v_t = v_rel - dot(v_rel, n) * n
+        v_t = materialize(v_rel - dot(v_rel, n) * n)
         old = creep.CreepState(_to_plane(state.shear.f, n), _to_plane(state.shear.u_k, n))
         shear, f_t = scalar_step(coeffs_t, old, v_t * dt, per_contact, lead=1)
+        f_t = materialize(f_t)
+        shear = creep.CreepState(f_t, shear.u_k)
         if mu is not None:
             cap = mu * f_applied
             mag2 = dot(f_t, f_t)

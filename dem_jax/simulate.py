@@ -376,6 +376,12 @@ def make_simulation(scene: Scene) -> Simulation:
         r_i, r_j = rad[None, :], rad[j]
         overlap = jnp.where(ok, r_i + r_j - dist2 * inv_dist, 0.0)
         active = ok & (overlap > 0)
+        # Store the shared geometry once, in two stages (n, overlap, active; then v_rel and the
+        # arm, computed from the stored geometry): XLA:CPU would otherwise recompute it inside
+        # each of the ~20 fusions that read it (stored at all: 1.5x in float64, 1.3x in float32,
+        # 67c0519 vs 64651be; in two stages: part of the 1.3-1.4x of the pass cuts in
+        # benchmarks/results/engine_profile.md, "Fewer passes").
+        n, overlap, active = materialize(n, overlap, active)
         v_rel = vel_t[:, j] - vel_t[:, None, :]
         if scene.rotation:
             # contact point at the middle of the overlap: lever arms sum to the distance, so the
@@ -386,10 +392,7 @@ def make_simulation(scene: Scene) -> Simulation:
             arm_i = (r_i - 0.5 * overlap) * n
             arm_j = (r_j - 0.5 * overlap) * n
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
-        # Store the shared geometry once: XLA:CPU would otherwise recompute it inside each of
-        # the ~20 fusions that read it (engine 1.5x faster in float64, 1.3x in float32:
-        # benchmarks/results/engine_throughput.md, 67c0519 vs 64651be).
-        n, overlap, active, v_rel = materialize(n, overlap, active, v_rel)
+        v_rel = materialize(v_rel)
         if scene.rotation:
             arm_i = materialize(arm_i)
         if scene.heterogeneous:
