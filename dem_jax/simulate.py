@@ -392,9 +392,7 @@ def make_simulation(scene: Scene) -> Simulation:
             arm_i = (r_i - 0.5 * overlap) * n
             arm_j = (r_j - 0.5 * overlap) * n
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
-        v_rel = materialize(v_rel)
-        if scene.rotation:
-            arm_i = materialize(arm_i)
+        v_rel = materialize(v_rel)  # arm_i is not stored: recomputed from the stored n, overlap
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j)
             ctt = slot_coeffs(prep.shear, j) if scene.shear else None
