@@ -91,6 +91,9 @@ FIELDS = [
     "load_start",
     "load_end",
     "command",
+    "cpu_median_s",
+    "cpu_min_s",
+    "paired_ratio_median",
 ]
 MAIN_SIZES = (10, 16, 20, 24)  # the sizes of the "main" slope (same steps); "all" adds the rest
 
@@ -236,16 +239,18 @@ class Worker:
             compiled = fn.lower(setup.material, setup.system).compile()
             self.cache[key] = (compiled, setup, time.perf_counter() - t0)
         compiled, setup, t_compile = self.cache[key]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         system, rec = compiled(setup.material, setup.system)
         jax.block_until_ready(system.pos)
         seconds = time.perf_counter() - t0
+        cpu = time.process_time() - c0  # all threads of the worker; less sensitive to load
         if bool(rec["overflow"][-1]):
             raise RuntimeError(f"neighbour overflow in {spec}; raise neighbors.capacity")
         p = setup.sim.scene.n
         return {
             "particles": p,
             "seconds": seconds,
+            "cpu_s": cpu,
             "compile_s": t_compile,
             "contacts": int(rec["contacts"][-1]),
             "n_builds": int(rec["n_builds"][-1]),
@@ -387,6 +392,7 @@ def run_throughput(args) -> list[dict]:
     date = datetime.datetime.now().isoformat(timespec="seconds")
     pool = WorkerPool(sorted({c[2] for c in configs}))
     times: dict[int, list] = {i: [] for i in range(len(configs))}
+    cpus: dict[int, list] = {i: [] for i in range(len(configs))}
     info: dict[int, dict] = {}
     try:
         for r in range(max(c[4] for c in configs)):
@@ -395,6 +401,7 @@ def run_throughput(args) -> list[dict]:
                     continue
                 res = pool.call(key, {"cmd": "run", "spec": spec})
                 times[i].append(res["seconds"])
+                cpus[i].append(res["cpu_s"])
                 info[i] = res
                 print(
                     f"round {r} {section:9s} {variant:18s} n={spec['n']:3d} {key} "
@@ -406,6 +413,12 @@ def run_throughput(args) -> list[dict]:
     load_end = loadavg()
     cmd = command_line()
     rows = []
+    # engines: per round, time of the first revision / time of this one (same round, so the
+    # same load), median over rounds: steadier than ratios of medians on a loaded machine
+    first = {}
+    for i, (section, _v, key, _spec, _reps) in enumerate(configs):
+        if section == "engines":
+            first.setdefault(key.partition("@")[0], i)
     for i, (section, variant, key, spec, _reps) in enumerate(configs):
         res, ts = info[i], times[i]
         dt = key.partition("@")[0]
@@ -437,9 +450,21 @@ def run_throughput(args) -> list[dict]:
                 "load_start": load_start,
                 "load_end": load_end,
                 "command": cmd,
+                "cpu_median_s": round(statistics.median(cpus[i]), 4),
+                "cpu_min_s": round(min(cpus[i]), 4),
+                "paired_ratio_median": (
+                    round(statistics.median(_per_round(times[first[dt]], ts)), 3)
+                    if section == "engines"
+                    else ""
+                ),
             }
         )
     return rows
+
+
+def _per_round(base: list, ts: list) -> list:
+    """base[r] / ts[r]: the speed-up within each round (same load)."""
+    return [a / b for a, b in zip(base, ts, strict=True)]
 
 
 def _key(r):
@@ -597,6 +622,8 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
         sel = [r for r in rows if r["section"] == section]
         if not sel:
             return []
+        if section == "engines":
+            return engines_table(sel, title, note)
         out = [
             "",
             f"## {title}",
@@ -622,6 +649,45 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
                 f"{_g(r['particle_steps_per_s_best'])} | {_g(r['median_s'], '.4f')} | "
                 f"{_g(r['min_s'], '.4f')} | {r['n_builds']} | {sp} |"
             )
+        return out
+
+    def engines_table(sel, title, note):
+        out = ["", f"## {title}", "", note, ""]
+        by_run = {}
+        for r in sel:
+            by_run.setdefault(r["date"], []).append(r)
+        for date, rs in sorted(by_run.items()):
+            base = rs[0]["variant"]
+            out += [
+                f"Run {date} (load average at start {rs[0]['load_start']}, at end "
+                f"{rs[0]['load_end']}); speed-ups vs {base} of the same run:",
+                "",
+                "| variant | dtype | n | steps | particle-steps/s | best | median s | min s | "
+                "CPU s median | CPU s min | builds | speed-up (median; min) | speed-up CPU "
+                "(median; min) | per-round speed-up, median |",
+                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            ]
+            for r in sorted(rs, key=lambda r: r["dtype"]):
+                b = next(x for x in rs if x["variant"] == base and x["dtype"] == r["dtype"])
+                cpu = r.get("cpu_median_s") not in (None, "")
+
+                def q(key, b=b, r=r):
+                    return f"{float(b[key]) / float(r[key]):.2f}"
+
+                out.append(
+                    f"| {r['variant']} | {r['dtype']} | {r['n']} | {r['steps']} | "
+                    f"{_g(r['particle_steps_per_s'])} | {_g(r['particle_steps_per_s_best'])} | "
+                    f"{_g(r['median_s'], '.4f')} | {_g(r['min_s'], '.4f')} | "
+                    + (
+                        f"{_g(r['cpu_median_s'], '.4f')} | {_g(r['cpu_min_s'], '.4f')} | "
+                        if cpu
+                        else " | | "
+                    )
+                    + f"{r['n_builds']} | {q('median_s')}; {q('min_s')} | "
+                    + (f"{q('cpu_median_s')}; {q('cpu_min_s')}" if cpu else "")
+                    + f" | {r.get('paired_ratio_median') or ''} |"
+                )
+            out.append("")
         return out
 
     md += reading(rows)
