@@ -491,6 +491,11 @@ def slope(rows, key="median_s") -> float | None:
     return sum((x - mx) * (y - my) for x, y in pts) / sxx
 
 
+def _cpu(r, key) -> str:
+    v = r.get(key)
+    return "" if v in (None, "") else _g(v, ".4f")
+
+
 def _g(x, fmt=".3g"):
     return format(float(x), fmt)
 
@@ -586,9 +591,12 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
         "",
         "## Scaling",
         "",
+        "CPU s: the worker's CPU time (`time.process_time`; steadier than the wall time on a",
+        "loaded machine; empty for runs before it was recorded).",
+        "",
         "| n | particles | dtype | scheme | steps | particle-steps/s | best | contact updates/s "
-        "| median s | min s | compile s | builds |",
-        "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| median s | min s | CPU s median | CPU s min | compile s | builds | engine |",
+        "|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     sc = [r for r in rows if r["section"] == "scaling"]
     sc.sort(key=lambda r: (r["dtype"], r["scheme"], int(r["n"])))
@@ -597,7 +605,9 @@ def throughput_md(rows: list[dict], info: dict, main_sizes=MAIN_SIZES) -> str:
             f"| {r['n']} | {r['particles']} | {r['dtype']} | {r['scheme']} | {r['steps']} | "
             f"{_g(r['particle_steps_per_s'])} | {_g(r['particle_steps_per_s_best'])} | "
             f"{_g(r['contact_updates_per_s'])} | {_g(r['median_s'], '.4f')} | "
-            f"{_g(r['min_s'], '.4f')} | {_g(r['compile_s'], '.2f')} | {r['n_builds']} |"
+            f"{_g(r['min_s'], '.4f')} | {_cpu(r, 'cpu_median_s')} | {_cpu(r, 'cpu_min_s')} | "
+            f"{_g(r['compile_s'], '.2f')} | {r['n_builds']} | "
+            f"{(r.get('engine') or '').split(' ')[0]} |"
         )
     md += [
         "",
