@@ -163,7 +163,8 @@ def pair_law(
     normal, f_n = scalar_step(coeffs_n, state.normal, du_n, per_contact)
     # Stored once (no-op scatters, see neighbors._materialize): f_applied, v_t and the trial
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
-    # in, re-reading the whole shear history (engine_profile.md, "Fewer passes": 1.3-1.4x).
+    # in, re-reading the whole shear history (with the two-stage geometry of the step: 1.4-1.5x,
+    # benchmarks/results/engine_profile.md, section 2026-12-12).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
     force = -f_applied * n
     shear, f_t = None, None
