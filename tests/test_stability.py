@@ -61,7 +61,7 @@ def _column(dt, steps, *extra):
 
 def test_dt_above_the_limit_is_rejected_with_the_limit():
     """API: check_dt raises above stable_dt, naming the limit; passes at 0.999 of it and with
-    allow_unstable. Config and the command line: the same message, exit status 2."""
+    allow_unstable; through a config (scenes.build) the same error names the override."""
     _, s = _column(1e-5, 1000)
     scene, mat = s.sim.scene, s.material
     limit = stable_dt(scene, mat)
@@ -406,14 +406,12 @@ def test_compliance_independent_of_the_load_over_seven_decades():
     """Linear contacts: strain / stress of the column is the same for 5e-4 .. 5e3 Pa (500 Pa
     x 1e-6 .. 10; overlaps from 4e-12 m to 4e-5 m = 0.04 R). Tolerance: the positions' round-off
     (eps |x| ~ 2e-18 m) over the smallest overlap, x 10: 5e-6."""
-    cfg = scenes.load_config(LATTICE, EXTREME)
-    s = scenes.build(cfg)
-    every = cfg["time"]["record_every"]
-    h0 = float(s.measure(s.material, s.system)["height"])
     out = {}
     for sigma in (5e-4, 500.0, 5e3):
         c2 = scenes.load_config(LATTICE, EXTREME + [f"load.stress={sigma}"])
         s2 = scenes.build(c2)
+        every = c2["time"]["record_every"]
+        h0 = float(s2.measure(s2.material, s2.system)["height"])
         _, rec = jax.jit(make_rollout(s2.sim, s2.measure, every, s2.steps // every))(
             s2.material, s2.system
         )
