@@ -486,3 +486,22 @@ def test_trapezoid_ringing_is_announced_when_a_creep_test_is_set_up():
         warnings.simplefilter("always")
         scenes.build(scenes.load_config(CREEP_TEST, ring + ["contact.scheme=exponential"]))
     assert not [w for w in quiet if "rings" in str(w.message)]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_creep_below_the_position_resolution_is_announced(dtype):
+    """The float32 creep test of the trade study (benchmarks/results/tradeoff.md): 3e-10 m of
+    creep per step in a 1 cm sample, where float32 positions are spaced by ~1e-9 m, gave J(t)
+    14-15 % off. Such a run warns after it (the ratio is < 10 spacings); the same record in
+    float64 (spacing 1.7e-18 m) does not."""
+    from dem_jax.scenes.common import warn_unresolved_creep
+
+    every, h0 = 50, 0.01
+    plate = (3e-10 * every * np.arange(40)).astype(dtype)  # 3e-10 m per step, creeping
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ratio = warn_unresolved_creep(plate, every, h0, "creep_test")
+    # float32 rounds the record itself, so the measured per-step creep is 3e-10 to ~1 %
+    assert ratio == pytest.approx(3e-10 / np.spacing(dtype(h0)), rel=0.02)
+    named = [w for w in caught if "creep_test" in str(w.message) and "float64" in str(w.message)]
+    assert len(named) == (1 if dtype is np.float32 else 0)

@@ -331,3 +331,35 @@ def apply_zones(
         return type(p)(**out)
 
     return material._replace(normal=scale(material.normal), shear=scale(material.shear))
+
+
+def warn_unresolved_creep(plate, every: int, size: float, where: str) -> float:
+    """Warn when the positions cannot resolve the creep of a run (float32 creep tests).
+
+    plate: (R,) recorded plate position or displacement, m, in the run's float type; every:
+    steps per record; size: the largest coordinate of the scene (e.g. the sample height), m.
+    The creep over the second half of the run, per step, is compared with the spacing of
+    floating-point numbers at ``size`` (``np.spacing``): a particle's position cannot move by
+    less than that in one step, so below ~10 spacings the per-step creep increments are rounded
+    and the curve is wrong. Measured (benchmarks/results/tradeoff.md): float32 creep test,
+    3e-10 m per step against a 1e-9 m spacing -> 14-15 % error in J(t). Returns the ratio
+    (per-step creep / spacing); inf when there is nothing to compare.
+    """
+    x = np.asarray(plate)
+    r = x.shape[0]
+    if r < 4 or not np.issubdtype(x.dtype, np.floating):
+        return math.inf
+    spacing = float(np.spacing(np.asarray(size, x.dtype)))
+    per_step = abs(float(x[-1]) - float(x[r // 2])) / ((r - 1 - r // 2) * every)
+    ratio = per_step / spacing if spacing > 0 else math.inf
+    if ratio < 10.0:
+        import warnings
+
+        warnings.warn(
+            f"{where}: the creep per step ({per_step:.2g} m) is only {ratio:.2g} x the "
+            f"{x.dtype} spacing of positions ({spacing:.2g} m at {size:.3g} m): the creep "
+            "increments are rounded and the curve is unreliable; run in float64 "
+            "(--dtype float64) or use a larger time step",
+            stacklevel=2,
+        )
+    return ratio

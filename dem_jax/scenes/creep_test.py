@@ -71,6 +71,7 @@ from dem_jax.scenes.common import (
     material_from_cfg,
     n_steps,
     scene_from_cfg,
+    warn_unresolved_creep,
 )
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import (
@@ -243,6 +244,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
     ref_overlap = float(jnp.max(system.contacts.delta)) / r_mean
 
     def post(rec):
+        warn_unresolved_creep(rec["plate_displacement"], every, h0, "creep_test")
         return {"creep": creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)}
 
     measure = make_measure(scene, mode, h0)

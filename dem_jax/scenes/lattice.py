@@ -37,6 +37,7 @@ from dem_jax.scenes.common import (
     material_from_cfg,
     n_steps,
     scene_from_cfg,
+    warn_unresolved_creep,
 )
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import check_dt, check_material, energies, make_simulation
@@ -142,6 +143,7 @@ def build_creep(cfg: dict) -> Setup:
         }
 
     def post(rec):
+        warn_unresolved_creep(rec["height"], cfg["time"]["record_every"], height, "lattice_creep")
         t = rec["time"]
         strain = (height - rec["height"]) / height
         from dem_jax.walls import ramp_factor
