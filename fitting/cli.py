@@ -147,6 +147,12 @@ def data_path(spec: str, base_dir: Path) -> Path:
 # --------------------------------------------------------------------------- bulk mode
 
 
+def _bulk_options(f: dict) -> dict:
+    """The optimiser options of the ``[fit]`` table, as fit_bulk / fit_bulk_many take them."""
+    keys = ("criterion", "starts", "max_iter", "adam_steps", "learning_rate", "seed")
+    return dict({k: f[k] for k in keys + ("weighting", "ftol")}, n_max=min(f["n_max"], 4))
+
+
 def run_bulk(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     """Load the curve, fit, write HDF5 (+ PNG); return the JSON summary."""
     from fitting.bulk import fit_bulk
@@ -154,20 +160,7 @@ def run_bulk(cfg: dict, data: Path, out: Path, progress=None) -> dict:
 
     f = cfg["fit"]
     curve = load_curve(data, kind=f["kind"] or None, stress_Pa=f["stress_Pa"])
-    res = fit_bulk(
-        curve,
-        f["n_kelvin"],
-        n_max=min(f["n_max"], 4),
-        criterion=f["criterion"],
-        starts=f["starts"],
-        max_iter=f["max_iter"],
-        adam_steps=f["adam_steps"],
-        learning_rate=f["learning_rate"],
-        seed=f["seed"],
-        weighting=f["weighting"],
-        ftol=f["ftol"],
-        progress=progress,
-    )
+    res = fit_bulk(curve, f["n_kelvin"], **_bulk_options(f), progress=progress)
     write_bulk_h5(out, res, curve, cfg)
     summary = res.summary()
     summary["material"] = curve.label
@@ -188,20 +181,7 @@ def run_bulk_many(cfg: dict, paths: list[Path], out: Path, progress=None) -> dic
 
     f = cfg["fit"]
     curves = [load_curve(p, kind=f["kind"] or None, stress_Pa=f["stress_Pa"]) for p in paths]
-    fits = fit_bulk_many(
-        curves,
-        f["n_kelvin"],
-        n_max=min(f["n_max"], 4),
-        criterion=f["criterion"],
-        starts=f["starts"],
-        max_iter=f["max_iter"],
-        adam_steps=f["adam_steps"],
-        learning_rate=f["learning_rate"],
-        seed=f["seed"],
-        weighting=f["weighting"],
-        ftol=f["ftol"],
-        progress=progress,
-    )
+    fits = fit_bulk_many(curves, f["n_kelvin"], **_bulk_options(f), progress=progress)
     write_bulk_many_h5(out, fits, curves, cfg)
     rows = []
     for i, (res, curve) in enumerate(zip(fits, curves, strict=True)):
