@@ -193,7 +193,7 @@ def test_cli_default_fit(tmp_path, capsys, monkeypatch):
         assert key in res
     assert res["n_kelvin"] == 2 and len(res["J"]) == 2 and len(res["tau"]) == 2
     np.testing.assert_allclose([res["J0"], *res["J"]], [1.82e-5, 2.90e-5, 1.64e-5], rtol=0.02)
-    try:  # the plot is an optional extra ("plot"); the test extra does not install it
+    try:  # the plot is an optional extra ("plot", also in "test"); without it: no PNG
         import matplotlib  # noqa: F401
     except ImportError:
         assert res["plot"] is None and not out.with_suffix(".png").exists()
