@@ -23,7 +23,6 @@ import argparse
 import csv
 import datetime
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -36,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from machine import cpu_model  # noqa: E402  (benchmarks/machine.py)
+from machine import machine_info  # noqa: E402  (benchmarks/machine.py)
 
 from dem_jax import creep  # noqa: E402
 
@@ -111,19 +110,6 @@ def bench_one(scheme, dtype, per_contact, n_contacts, n_steps, n_kelvin, repeats
         "median_s": round(med, 4),
         "min_s": round(min(times), 4),
         "updates_per_s": float(f"{n_contacts * n_steps / med:.4g}"),
-    }
-
-
-def machine_info() -> dict:
-    cpu = cpu_model()
-    return {
-        "nproc": os.cpu_count(),
-        "cpu": cpu,
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "devices": ", ".join(str(d) for d in jax.devices()),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
     }
 
 

@@ -53,7 +53,6 @@ import datetime
 import json
 import math
 import os
-import platform
 import re
 import shlex
 import statistics
@@ -62,7 +61,7 @@ import sys
 import time
 from pathlib import Path
 
-from machine import cpu_model, loadavg  # benchmarks/machine.py
+from machine import loadavg, machine_info  # benchmarks/machine.py
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ROOT = Path(__file__).resolve().parent.parent
@@ -108,21 +107,6 @@ def _markers(label: str) -> tuple[str, str]:
 
 
 # ----------------------------------------------------------------------------- machine
-
-
-def machine_info() -> dict:
-    import jax
-    import numpy as np
-
-    cpu = cpu_model()
-    return {
-        "nproc": os.cpu_count(),
-        "cpu": cpu,
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-    }
 
 
 def pin_engine(rev: str) -> tuple[Path, str]:

@@ -53,7 +53,6 @@ import csv
 import datetime
 import math
 import os
-import platform
 import shlex
 import statistics
 import subprocess
@@ -115,7 +114,7 @@ jax.config.update("jax_enable_x64", True)  # as the DEM fit (fitting/dem_cli.py)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from machine import cpu_model, loadavg  # noqa: E402  (benchmarks/machine.py)
+from machine import loadavg, machine_info  # noqa: E402  (benchmarks/machine.py)
 
 from dem_jax import creep  # noqa: E402
 from fitting import dem  # noqa: E402
@@ -153,18 +152,6 @@ VARIANTS = [
     "residuals (forward)",
     "jacfwd",
 ]
-
-
-def machine_info() -> dict:
-    cpu = cpu_model()
-    return {
-        "nproc": os.cpu_count(),
-        "cpu": cpu,
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-    }
 
 
 def sqrt_divisor(steps: int) -> int:

@@ -35,7 +35,6 @@ import csv
 import datetime
 import json
 import os
-import platform
 import shutil
 import statistics
 import struct
@@ -47,7 +46,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # benchmarks/machine.py, also when loaded from tests/
-from machine import cpu_model  # noqa: E402
+from machine import loadavg  # noqa: E402
+from machine import machine_info as base_machine_info  # noqa: E402
 
 SOURCE = HERE / "reference" / "lattice_dem.c"
 RESULTS = HERE / "results"
@@ -224,27 +224,13 @@ def run_jax(n: int, steps: int, dtype: str) -> dict:
 
 
 def machine_info(cc: str = "gcc") -> dict:
-    import jax
-
-    cpu = cpu_model()
+    """machine.machine_info() plus the C compiler and the load average."""
     try:
         gcc = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
         gcc = gcc.splitlines()[0]
     except (OSError, IndexError):
         gcc = "unknown"
-    try:
-        load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        load = "unknown"
-    return {
-        "nproc": os.cpu_count(),
-        "cpu": cpu,
-        "gcc": gcc,
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "loadavg": load,
-    }
+    return dict(base_machine_info(), gcc=gcc, loadavg=loadavg())
 
 
 def summarise(engine, build, dtype, n, runs, ref_force=None) -> dict:

@@ -22,3 +22,22 @@ def loadavg() -> str:
         return " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "unknown"
+
+
+def machine_info() -> dict:
+    """CPU, core count and software versions (jax imported here, after the caller's flags)."""
+    import os
+    import platform
+
+    import jax
+    import numpy as np
+
+    return {
+        "nproc": os.cpu_count(),
+        "cpu": cpu_model(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": ", ".join(str(d) for d in jax.devices()),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
