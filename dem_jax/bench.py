@@ -7,7 +7,6 @@ import tomllib
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import scenes
@@ -70,14 +69,8 @@ def run_bench(cfg: dict, dtype: str = "float64") -> dict:
     setup = scenes.build(cfg, dtype=dt)
     steps = setup.steps
 
-    def measure(mat, s):
-        act = s.contacts.delta > 0
-        fn = jnp.where(act, jnp.maximum(s.contacts.normal.f, 0.0), 0.0)
-        return {
-            "mean_normal_force": jnp.sum(fn) / jnp.maximum(jnp.sum(act), 1),
-            "contacts": jnp.sum(act),
-            "overflow": s.nbrs.overflow,
-        }
+    def measure(mat, s):  # the scene's records (mean normal force, contacts) + overflow
+        return dict(setup.measure(mat, s), overflow=s.nbrs.overflow)
 
     fn = jax.jit(make_rollout(setup.sim, measure, steps, 1))
     t0 = time.perf_counter()
