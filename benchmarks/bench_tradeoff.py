@@ -883,11 +883,35 @@ def loadavg_now() -> str:
     return loadavg()
 
 
-def merge(args, size, cpu_model, loadavg, engine_description) -> None:
-    """Report of run 1 (its log) + run 2 (its folder's tradeoff.csv, tradeoff_peg_kelvin.csv)."""
+def machine_fields() -> dict:
+    """cpu, nproc, jax, python, engine: the machine and code lines of every report."""
     import jax
+    from bench_gradient import engine_description
+    from machine import cpu_model
+
+    return {
+        "cpu": cpu_model(),
+        "nproc": os.cpu_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "engine": engine_description(),
+    }
+
+
+def write_results(out: Path, rows, peg, curves, run: dict) -> None:
+    """tradeoff.csv, tradeoff_peg_kelvin.csv (if any), tradeoff.md and the Pareto plot; ``run``:
+    cmd, date, size, n0, load_start, load_end, total_s, ref_fraction, t_min."""
     from tradeoff_report import atomic_write, write_report
 
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "tradeoff.csv", csv_text(rows, FIELDS))
+    if peg:
+        atomic_write(out / "tradeoff_peg_kelvin.csv", csv_text(peg, list(peg[0])))
+    write_report(out, rows, peg, gradient_summary(), curves, dict(run, **machine_fields()))
+
+
+def merge(args, size) -> None:
+    """Report of run 1 (its log) + run 2 (its folder's tradeoff.csv, tradeoff_peg_kelvin.csv)."""
     log, part2 = Path(args.merge[0]), Path(args.merge[1])
     rows = rows_from_log(log, size, args.ref_fraction, args.records)
     with open(part2 / "tradeoff.csv") as fh:
@@ -896,11 +920,7 @@ def merge(args, size, cpu_model, loadavg, engine_description) -> None:
     if (part2 / "tradeoff_peg_kelvin.csv").exists():
         with open(part2 / "tradeoff_peg_kelvin.csv") as fh:
             peg = list(csv.DictReader(fh))
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out / "tradeoff.csv", csv_text(rows, FIELDS))
-    if peg:
-        atomic_write(args.out / "tradeoff_peg_kelvin.csv", csv_text(peg, list(peg[0])))
-    info = {
+    run = {
         "cmd": args.merge_cmd,
         "date": args.merge_date,
         "size": size,
@@ -908,15 +928,10 @@ def merge(args, size, cpu_model, loadavg, engine_description) -> None:
         "load_start": args.merge_load[0],
         "load_end": args.merge_load[1],
         "total_s": args.merge_total,
-        "cpu": cpu_model(),
-        "nproc": os.cpu_count(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-        "engine": engine_description(),
         "ref_fraction": args.ref_fraction,
         "t_min": 2 * _load(CREEP_CFG, [])["load"]["ramp"],
     }
-    write_report(args.out, rows, peg, gradient_summary(), {}, info)
+    write_results(args.out, rows, peg, {}, run)
     print(f"wrote {args.out}/tradeoff.csv, tradeoff.md, tradeoff_pareto.png ({len(rows)} rows)")
 
 
@@ -965,26 +980,17 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_gradient import engine_description
-    from machine import cpu_model, loadavg
+    from machine import loadavg
     from tradeoff_report import atomic_write
 
     t_start = time.perf_counter()
     load_start = loadavg()
     date = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     if args.merge:
-        return merge(args, size, cpu_model, loadavg, engine_description)
+        return merge(args, size)
     if args.cost:
         cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
-        info = {
-            "cmd": cmd,
-            "date": date,
-            "load_start": load_start,
-            "nproc": os.cpu_count(),
-            "cpu": cpu_model(),
-            "jax": jax.__version__,
-            "engine": engine_description(),
-        }
+        info = dict(machine_fields(), cmd=cmd, date=date, load_start=load_start)
         return cost_study(size, args.cost_steps, args.cost_rounds, args.out, info)
     n_records = args.records
     n0 = SIZES[size]["n"]
@@ -1088,14 +1094,8 @@ def main(argv=None):
 
     load_end = loadavg()
     total = time.perf_counter() - t_start
-    args.out.mkdir(parents=True, exist_ok=True)
-    from tradeoff_report import write_report
-
-    atomic_write(args.out / "tradeoff.csv", csv_text(rows, FIELDS))
-    if peg:
-        atomic_write(args.out / "tradeoff_peg_kelvin.csv", csv_text(peg, list(peg[0])))
     cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
-    info = {
+    run = {
         "cmd": cmd,
         "date": date,
         "size": size,
@@ -1103,15 +1103,10 @@ def main(argv=None):
         "load_start": load_start,
         "load_end": load_end,
         "total_s": total,
-        "cpu": cpu_model(),
-        "nproc": os.cpu_count(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-        "engine": engine_description(),
         "ref_fraction": args.ref_fraction,
         "t_min": t_min,
     }
-    write_report(args.out, rows, peg, gradient_summary(), curves, info)
+    write_results(args.out, rows, peg, curves, run)
     print(f"wrote {args.out}/tradeoff.csv, tradeoff.md, tradeoff_pareto.png in {total:.0f} s")
 
 
