@@ -102,18 +102,12 @@ def measure_one(path: Path) -> list[dict]:
 
         import numpy as np
 
-        from dem_jax import creep
+        from dem_jax.scenes.common import law_from_cfg
         from fitting import dem
 
         with open(path, "rb") as fh:
             raw = tomllib.load(fh)
-        law = cfg["contact"]["normal"]
-        guess = creep.CreepParams(
-            k_maxwell=law["k_maxwell"],
-            c_maxwell=law["c_maxwell"],
-            k_kelvin=law["k_kelvin"],
-            c_kelvin=law["c_kelvin"],
-        )
+        guess = law_from_cfg(cfg["contact"]["normal"], cfg["contact"]["scheme"], "contact.normal")
         ramp = cfg["load"]["ramp"]
         t_data = np.geomspace(2 * ramp, cfg["time"]["duration"] - 0.5 * ramp, 20)
         t0 = time.perf_counter()

@@ -601,13 +601,9 @@ def linear_creep_row(n: int, seed: int, ref_t, ref_j, n_records: int, log) -> di
     per_step = res["wall_s"] / short
     # error: bulk ~ contact compliance shape (a linear network of one law shape): the best-fit
     # linear contact curve against the creep contact curve, rescaled to the reference's level
-    pn = cfg["contact"]["normal"]
-    p = creep.CreepParams(
-        k_maxwell=pn["k_maxwell"],
-        c_maxwell=pn["c_maxwell"],
-        k_kelvin=pn["k_kelvin"],
-        c_kelvin=pn["c_kelvin"],
-    )
+    from dem_jax.scenes.common import law_from_cfg
+
+    p = law_from_cfg(cfg["contact"]["normal"], "exponential", "contact.normal")  # creep keys
     jc = np.asarray(creep.compliance(p, t))
     jl = np.asarray(creep.compliance(creep.LinearParams(*laws["normal"]), t))
     t10 = 10 * t[-1]
