@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_rigid_walls import _rot  # rotation about e_z, shared with the rigid-wall tests
 
 from dem_jax import scenes
 from dem_jax import walls as wl
@@ -99,15 +100,6 @@ def test_3d_config_builds_and_fills():
     assert float(jnp.max(ov / fill.radius)) < tol
     z = fill.pos[:, 2]
     assert z.min() >= 0 and z.max() < machine.region.length
-
-
-def _rot(p, c, angle):
-    x, y = p[..., 0] - c[0], p[..., 1] - c[1]
-    co, si = np.cos(angle), np.sin(angle)
-    out = np.array(p, float)
-    out[..., 0] = c[0] + co * x - si * y
-    out[..., 1] = c[1] + si * x + co * y
-    return out
 
 
 def test_short_2d_run_rigid_pins_torque_balance_containment(setup2d):
