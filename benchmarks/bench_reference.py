@@ -22,7 +22,7 @@ C builds (all single thread, ``-DNK=<Kelvin units>``):
   ``-fno-math-errno`` only lets ``sqrt`` vectorise; results stay IEEE.
 
 Usage:
-    python benchmarks/bench_reference.py --sizes 16 20 24 --steps 1000 --repeats 3
+    python benchmarks/bench_reference.py --sizes 16 20 24 --steps 1000 --repeats 3 --one-core
 
 Only the helpers (:func:`compile_reference`, :func:`write_input`, :func:`run_reference`,
 :func:`read_dump`) are imported by tests/test_reference_dem.py.
@@ -201,19 +201,22 @@ def read_dump(path: Path) -> dict:
 # --------------------------------------------------------------------------- the JAX side
 
 
-def jax_command(n: int, steps: int, dtype: str) -> list[str]:
+def jax_command(n: int, steps: int, dtype: str, one_core: bool = False) -> list[str]:
+    """The JAX bench command; ``one_core``: pinned to CPU 0 with ``taskset`` (Linux), the same
+    single core the C reference uses (XLA:CPU otherwise spreads a step over all cores)."""
     exe = shutil.which("dem-jax")
     base = (
         [exe]
         if exe
         else [sys.executable, "-c", "import sys; from dem_jax.cli import main; sys.exit(main())"]
     )
-    return base + ["bench", "lattice", "--n", str(n), "--steps", str(steps), "--dtype", dtype]
+    pin = ["taskset", "-c", "0"] if one_core else []
+    return pin + base + ["bench", "lattice", "--n", str(n), "--steps", str(steps), "--dtype", dtype]
 
 
-def run_jax(n: int, steps: int, dtype: str) -> dict:
+def run_jax(n: int, steps: int, dtype: str, one_core: bool = False) -> dict:
     """One ``dem-jax bench lattice`` in a fresh process (its timing excludes compilation)."""
-    cmd = jax_command(n, steps, dtype)
+    cmd = jax_command(n, steps, dtype, one_core)
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr[-2000:]}")
@@ -279,6 +282,7 @@ def table(rows) -> str:
     for r in rows:
         ratio = r["particle_steps_per_s"] / base[r["n"]] if r["n"] in base else float("nan")
         what = r["build"] if r["engine"] == "c-reference" else f"jax {r['dtype']}"
+        what += " (1 core)" if r["build"] == "jit-1core" else ""
         rel = r["rel_diff_vs_c"]
         cpu = r["particle_steps_per_cpu_s"]
         lines.append(
@@ -299,6 +303,11 @@ def main(argv=None):
     ap.add_argument("--builds", nargs="+", default=list(BUILDS), choices=list(BUILDS))
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"], help="JAX dtypes")
     ap.add_argument("--no-jax", action="store_true", help="only the C reference")
+    ap.add_argument(
+        "--one-core",
+        action="store_true",
+        help="also run the JAX bench pinned to one core (taskset -c 0), like the C reference",
+    )
     ap.add_argument("--cc", default="gcc")
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder for the .csv and .md")
     ap.add_argument("--note", default="", help="free text added to the .md (e.g. machine load)")
@@ -326,6 +335,8 @@ def main(argv=None):
         confs = [("c-reference", b, "float64") for b in args.builds]
         if not args.no_jax:
             confs += [("dem-jax", "jit", dt) for dt in args.dtypes]
+            if args.one_core:
+                confs += [("dem-jax", "jit-1core", dt) for dt in args.dtypes]
         runs = {c: [] for c in confs}
         for rep in range(args.repeats):
             for c in confs:
@@ -333,7 +344,7 @@ def main(argv=None):
                 if engine == "c-reference":
                     r = run_reference(exes[build], inp, args.steps)
                 else:
-                    r = run_jax(n, args.steps, dtype)
+                    r = run_jax(n, args.steps, dtype, one_core=build == "jit-1core")
                 runs[c].append(r)
                 print(
                     f"n={n} rep={rep} {engine:12s} {build:18s} {dtype:8s} "
@@ -384,7 +395,8 @@ def main(argv=None):
         "  1.8x; compare rows of one run. particle-steps/s is from the median wall time, best run",
         "  from the fastest; per CPU-s (C only) from the median CPU time of the C process's time",
         "  loop, the figure least disturbed by the other work. The JAX bench reports wall time",
-        "  only (XLA:CPU may use both cores).",
+        "  only (XLA:CPU may use both cores); rows marked (1 core) ran under `taskset -c 0`,",
+        "  one core like the C loop (`--one-core`).",
         "- float32 (JAX only): the mean force differs from float64 by ~1e-4 relative, the float32",
         "  resolution of a 2e-5 m overlap computed from positions of up to n x 2 mm.",
         "- rel. diff vs C: |f_JAX - f_C| / f_C of the mean applied normal force over the active",
