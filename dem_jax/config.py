@@ -25,7 +25,7 @@ class Field:
     """One config value.
 
     kind: ``float``, ``int``, ``bool``, ``str``, ``"floats"`` (list of float), ``"ints"``,
-      ``"bools"`` or ``"any"``.
+      ``"bools"``, ``"auto_bool"`` (true, false or the string ``"auto"``) or ``"any"``.
     positive / nonneg: numeric bounds (each element for lists).
     choices: allowed values of a ``str``.
     length: required list length (``None``: any, at least one).
@@ -111,6 +111,10 @@ def _check_field(key: str, v, field: Field):
     if k is bool:
         if not isinstance(v, bool):
             raise ConfigError(f"{key} must be true or false, got {v!r}")
+        return v
+    if k == "auto_bool":
+        if not isinstance(v, bool) and v != "auto":
+            raise ConfigError(f'{key} must be true, false or "auto", got {v!r}')
         return v
     if k is str:
         if not isinstance(v, str):

@@ -13,19 +13,21 @@ import numpy as np
 from dem_jax import rollout, scenes
 from dem_jax import walls as wl
 from dem_jax.output import atomic_h5, write_config, write_particles, write_walls
+from dem_jax.simulate import positions
 
 WALL_KEYS = ("_wall_origin", "_wall_angle")  # records the driver moves to /walls
 
 
 def output_measure(setup, frames: bool):
     """The scene's measures plus what every output file records: ``overlap_max`` (m) and, with
-    ``frames``, ``positions`` (m) and ``velocities`` (m/s)."""
+    ``frames``, ``positions`` (m; ``pos + pos_lo`` in a compensated scene, rounded to the working
+    dtype) and ``velocities`` (m/s)."""
 
     def measure(mat, s):
         m = setup.measure(mat, s)
         m["overlap_max"] = jnp.max(s.contacts.delta)
         if frames:
-            m["positions"], m["velocities"] = s.pos, s.vel
+            m["positions"], m["velocities"] = positions(s), s.vel
         return m
 
     return measure
@@ -37,7 +39,7 @@ def with_wall_state(measure):
 
     def m(mat, s):
         out = measure(mat, s)
-        out["_wall_origin"] = s.walls.origin
+        out["_wall_origin"] = wl.origins(s.walls)
         if s.walls.angle is not None:
             out["_wall_angle"] = s.walls.angle
         return out

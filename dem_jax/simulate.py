@@ -9,6 +9,17 @@ Time integration is velocity Verlet in kick-drift-kick form, for translation and
 v^{n+1/2} = v^n + dt/2 a^n; x^{n+1} = x^n + dt v^{n+1/2}; forces at (x^{n+1}, v^{n+1/2});
 v^{n+1} = v^{n+1/2} + dt/2 a^{n+1}. The contacts' displacement increments are those of the
 drift: du_n = overlap^{n+1} - overlap^n, du_t = v_t^{n+1/2} dt.
+
+Compensated positions (``Scene.compensated``, docs/stability.md): the position of a particle is
+the unevaluated sum ``pos + pos_lo`` of two numbers of the working dtype (a double-float: ``pos``
+the high part, ``pos_lo`` the low part, |pos_lo| <= ulp(pos) / 2 after every drift). The drift
+is an error-free addition (:func:`two_sum`): pos + (dt v^{n+1/2} + pos_lo) is split into its
+rounded sum (the new ``pos``) and the exact rounding error (the new ``pos_lo``), so a float32
+run keeps displacements far below the spacing of its positions (creep of 3e-10 m per step in a
+1 cm sample, where float32 positions are 9e-10 m apart). Pair displacements take the minimum
+image of the high difference and add the low difference; the periodic wrap acts on ``pos`` and
+moves its own rounding error into ``pos_lo``. Neighbour lists use ``pos`` alone. Without the
+option ``pos_lo`` is None and the step is the plain one.
 """
 
 from __future__ import annotations
@@ -28,7 +39,7 @@ from dem_jax import creep
 from dem_jax import walls as wl
 from dem_jax.neighbors import NeighborList, neighbor_list
 from dem_jax.neighbors import _materialize as materialize
-from dem_jax.space import displacement_fn, wrap_fn
+from dem_jax.space import displacement_fn, two_sum, wrap_fn
 
 
 class Material(NamedTuple):
@@ -74,6 +85,10 @@ class Scene:
     real ``lax.cond`` branch (a per-member predicate turns it into a ``select`` that evaluates
     the rebuild every step). An early rebuild is always valid. A step built with a name runs
     only inside a ``vmap`` (or ``shard_map``) that binds it.
+    compensated: positions and the walls' origins carried as double-float (high + low part,
+    module docstring): ``System.pos_lo`` and ``WallState.origin_lo``. False (default): no low
+    parts, no extra work. Configs: ``numerics.compensated`` ("auto": on in float32 only;
+    :func:`dem_jax.scenes.common.compensated_for`).
     """
 
     dim: int
@@ -98,6 +113,7 @@ class Scene:
     cell_capacity: int | None = None
     damping: float = 0.0
     ensemble_axis: str | None = None
+    compensated: bool = False
 
     @property
     def n(self) -> int:
@@ -111,7 +127,9 @@ class System(NamedTuple):
     """Dynamic state. pos, vel, force (P, dim); omega, torque (P, 3) in 3D, (P,) in 2D (None
     without rotation); contacts over slot-major (capacity, P) (layout: :mod:`dem_jax.contacts`);
     wall_contacts over (W, P) (None without
-    walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push."""
+    walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push.
+    pos_lo (P, dim): the low part of the positions (true position pos + pos_lo) when the scene
+    is ``compensated``, else None (:func:`positions` gives the sum)."""
 
     pos: jax.Array
     vel: jax.Array
@@ -124,6 +142,13 @@ class System(NamedTuple):
     wall_force: jax.Array | None
     nbrs: NeighborList
     time: jax.Array
+    pos_lo: jax.Array | None = None
+
+
+def positions(sys: System) -> jax.Array:
+    """The particle positions (P, dim) m: ``pos + pos_lo`` rounded to the working dtype
+    (compensated scenes), else ``pos``. What outputs write."""
+    return sys.pos if sys.pos_lo is None else sys.pos + sys.pos_lo
 
 
 class Prepared(NamedTuple):
@@ -323,6 +348,7 @@ def remap_contacts(old_idx, new_idx, cs, sentinel: int):
 def make_simulation(scene: Scene) -> Simulation:
     """Build the pure step of ``scene`` (a factory: everything static is closed over)."""
     dim, dt, p_count = scene.dim, scene.dt, scene.n
+    comp = scene.compensated
     radius = jnp.asarray(scene.radius)
     disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
     wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
@@ -358,10 +384,13 @@ def make_simulation(scene: Scene) -> Simulation:
             wcs = ct.init_contacts(
                 (len(walls), p_count), _n_units(material.wall_normal), wt, dim, dtype
             )
-            wst = wl.init_walls(walls, dtype)
+            wst = wl.init_walls(walls, dtype, scene.compensated)
             wf = jnp.zeros((len(walls), dim), dtype)
         zero = jnp.zeros((), dtype)
-        return System(pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero)
+        lo = jnp.zeros_like(pos) if scene.compensated else None
+        return System(
+            pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero, lo
+        )
 
     def maybe_rebuild(pos, nbrs, cs):
         d = disp(nbrs.ref_pos, pos)
@@ -382,6 +411,21 @@ def make_simulation(scene: Scene) -> Simulation:
         return creep.coefficients(mixed, dt, scene.scheme)
 
     box = np.asarray(scene.box, float)
+    per = np.asarray(scene.periodic, bool)
+
+    def drift(hi, lo, dx):
+        """Compensated drift: (hi, lo) + dx as a new (hi, lo), then the periodic wrap of hi with
+        its rounding error moved into lo (the shift is a whole number k of box sides; the
+        residual (hi - k L) - wrap(hi) is formed error-free by :func:`two_sum`)."""
+        hi, lo = two_sum(hi, dx + lo)
+        if not per.any():
+            return hi, lo
+        wrapped = wrap(hi)
+        side = jnp.asarray(np.where(per, box, 0.0), hi.dtype)
+        inv = jnp.asarray(np.where(per, 1.0 / box, 0.0), hi.dtype)
+        shift = side * jnp.round((hi - wrapped) * inv)  # k L, exact for small k
+        s, e = two_sum(hi, -shift)
+        return wrapped, lo + ((s - wrapped) + e)
 
     def min_image(d):
         """Minimum image per periodic component of d (dim,) + X."""
@@ -401,7 +445,10 @@ def make_simulation(scene: Scene) -> Simulation:
         g = 0.0 if gravity is None else gravity.astype(dtype)
         keep = 1.0 - 0.5 * dt * scene.damping  # trapezoidal drag: first half of the kick
         v_half = (keep * sys.vel if scene.damping else sys.vel) + 0.5 * dt * (sys.force * inv_m + g)
-        pos = wrap(sys.pos + dt * v_half)
+        if comp:
+            pos, pos_lo = drift(sys.pos, sys.pos_lo, dt * v_half)
+        else:
+            pos, pos_lo = wrap(sys.pos + dt * v_half), None
         w_half = None
         if scene.rotation:
             inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
@@ -417,6 +464,9 @@ def make_simulation(scene: Scene) -> Simulation:
         j = jnp.where(valid, jt, 0)
         pos_t, vel_t = pos.T, v_half.T  # (dim, P)
         d = min_image(pos_t[:, j] - pos_t[:, None, :])
+        if comp:  # the image of the high difference (nearly exact), plus the low difference
+            lo_t = pos_lo.T
+            d = [dc + (lo_t[c][j] - lo_t[c][None, :]) for c, dc in enumerate(d)]
         dist2 = sum(dc * dc for dc in d)
         ok = valid & (dist2 > 0)
         inv_dist = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
@@ -459,7 +509,7 @@ def make_simulation(scene: Scene) -> Simulation:
             wst = wl.advance(
                 walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp, scene.damping
             )
-            ov, nw, vw = wl.geometry(walls, wst, pos_t, rad)
+            ov, nw, vw = wl.geometry(walls, wst, pos_t, rad, lo_t if comp else None)
             v_rel_w = vw - vel_t[:, None, :]
             if scene.rotation:
                 arm_w = (rad[None, :] - 0.5 * ov) * nw
@@ -490,7 +540,7 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.damping:  # second half of the trapezoidal drag, implicit
             vel = vel / (1.0 + 0.5 * dt * scene.damping)
             omega = None if omega is None else omega / (1.0 + 0.5 * dt * scene.damping)
-        return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new)
+        return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new, pos_lo)
 
     return Simulation(scene, init, step, nfns)
 

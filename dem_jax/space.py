@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["check_geometry", "displacement_fn", "min_image", "wrap_fn"]
+__all__ = ["check_geometry", "displacement_fn", "min_image", "two_sum", "wrap_fn"]
 
 
 def check_geometry(box, periodic: Sequence[bool]) -> tuple[np.ndarray, tuple[bool, ...]]:
@@ -122,3 +122,15 @@ def wrap_fn(box, periodic: Sequence[bool]) -> Callable[[jax.Array], jax.Array]:
         return jnp.where(mask & (y >= side), y - side, y)
 
     return wrap
+
+
+def two_sum(a, b):
+    """Error-free sum: ``(s, e)`` with ``s = fl(a + b)`` and ``s + e = a + b`` exactly (Knuth's
+    TwoSum: any magnitudes and signs, six operations). Needs IEEE round-to-nearest arithmetic
+    without reassociation, which is how XLA compiles it (tests/test_compensated.py checks the
+    jitted result). The derivative flows through ``s``; that of ``e`` is 0. Used by the
+    compensated (double-float) positions of :mod:`dem_jax.simulate` and :mod:`dem_jax.walls`.
+    """
+    s = a + b
+    bb = s - a
+    return s, (a - (s - bb)) + (b - bb)

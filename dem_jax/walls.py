@@ -29,6 +29,12 @@ wall state then also carries the present angular velocity of every wall (``WallS
 which the surface velocity and :func:`drive_power` use. Without any spin-up the state has no
 such leaf and the walls turn at their constant omega, as before.
 
+Compensated scenes (``Scene.compensated``, :mod:`dem_jax.simulate`): the wall state also
+carries ``origin_lo``, the low part of the origins (true origin ``origin + origin_lo``), advanced
+by the same error-free drift as the particles, so a platen creeping by less than the spacing of
+its coordinate moves; :func:`geometry` takes the particles' low parts and forms every
+particle-wall difference from the high parts first, then adds the low parts.
+
 2D pins: a disc (``b`` None) or a capsule in the plane (the points within ``radius`` of the
 segment a-b), e.g. a radial pin of a pin machine's cross-section.
 """
@@ -41,6 +47,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dem_jax.space import two_sum
 
 
 @dataclass(frozen=True)
@@ -172,13 +180,21 @@ class WallState(NamedTuple):
     also angle (W,) rad, the angle turned since t = 0 (wrapped to [0, 2 pi)), and torque (W,)
     N m, the particles' torque on each wall about its axis at the last step (0 for planes);
     omega (W,) rad/s, the present angular velocity, only when some wall spins up (``spinup`` >
-    0). Scenes of plane walls only carry None there (no extra leaf)."""
+    0). Scenes of plane walls only carry None there (no extra leaf). origin_lo (W, dim) m: the
+    low part of the origins in a compensated scene (module docstring), else None."""
 
     origin: jax.Array
     velocity: jax.Array
     angle: jax.Array | None = None
     torque: jax.Array | None = None
     omega: jax.Array | None = None
+    origin_lo: jax.Array | None = None
+
+
+def origins(state: WallState) -> jax.Array:
+    """The wall origins (W, dim) m: ``origin + origin_lo`` rounded to the working dtype in a
+    compensated scene, else ``origin``. What outputs write."""
+    return state.origin if state.origin_lo is None else state.origin + state.origin_lo
 
 
 def _curved(walls) -> bool:
@@ -207,26 +223,45 @@ def spin(walls: tuple, t):
     return angle, jnp.where(ramped, om * ramp_factor(t / safe), om)
 
 
-def init_walls(walls: tuple, dtype) -> WallState:
+def init_walls(walls: tuple, dtype, compensated: bool = False) -> WallState:
+    """The walls' state at t = 0; ``compensated``: with ``origin_lo`` (zeros)."""
     origin = jnp.asarray([w.origin for w in walls], dtype).reshape(len(walls), -1)
     velocity = jnp.asarray([w.velocity for w in walls], dtype).reshape(len(walls), -1)
+    lo = jnp.zeros_like(origin) if compensated else None
     if not _curved(walls):
-        return WallState(origin, velocity)
+        return WallState(origin, velocity, origin_lo=lo)
     z = jnp.zeros((len(walls),), dtype)
     if not np.any(_spinups(walls) > 0):
-        return WallState(origin, velocity, z, z)
+        return WallState(origin, velocity, z, z, origin_lo=lo)
     om0 = jnp.asarray(np.where(_spinups(walls) > 0, 0.0, _omegas(walls)), dtype)
-    return WallState(origin, velocity, z, z, om0)
+    return WallState(origin, velocity, z, z, om0, lo)
 
 
-def _plane_geometry(normals, origin, velocity, pos_t, radius):
+def _low(pos_lo_t, origin_lo, c: int):
+    """The low-part correction of particle coordinate c minus wall coordinate c, (W, P) or
+    (P,) for one wall (``origin_lo`` (W, dim) or (dim,)); None when neither has a low part."""
+    if pos_lo_t is None and origin_lo is None:
+        return None
+    if origin_lo is None:
+        return pos_lo_t[c]
+    o = origin_lo[..., c]
+    if pos_lo_t is None:
+        return -o[..., None] if o.ndim else -o
+    return pos_lo_t[c] - (o[..., None] if o.ndim else o)
+
+
+def _plane_geometry(normals, origin, velocity, pos_t, radius, pos_lo_t=None, origin_lo=None):
     """Planes (W of them, static ``normals`` (W, dim)): see :func:`geometry`."""
     dim = pos_t.shape[0]
     s = 0.0
     for c in range(dim):
         if np.any(normals[:, c] != 0):
             nc = jnp.asarray(normals[:, c], pos_t.dtype)[:, None]
-            s = s + (pos_t[c][None, :] - origin[:, c][:, None]) * nc
+            d = pos_t[c][None, :] - origin[:, c][:, None]
+            low = _low(pos_lo_t, origin_lo, c)
+            if low is not None:  # high difference first (nearly exact), then the low parts
+                d = d + low
+            s = s + d * nc
     overlap = radius[None, :] - s
     shape = (dim,) + overlap.shape
     n = jnp.broadcast_to(jnp.asarray(-normals.T, pos_t.dtype)[:, :, None], shape)
@@ -261,12 +296,18 @@ def _safe_unit(d, dist2):
     return [dc * inv for dc in d], dist2 * inv
 
 
-def _curved_geometry(wall, state: WallState, w: int, pos_t, radius):
+def _curved_geometry(wall, state: WallState, w: int, pos_t, radius, pos_lo_t=None):
     """One cylinder or pin: overlap (P,), normal (dim, P), surface velocity (dim, P)."""
     dim = pos_t.shape[0]
     origin = state.origin[w]
+    olo = None if state.origin_lo is None else state.origin_lo[w]
+
+    def low(c):  # low part of (particle - wall point) along c, or None
+        return _low(pos_lo_t, olo, c)
+
     if isinstance(wall, Cylinder):
         d = [pos_t[c] - origin[c] for c in range(2)]  # radial part, axis along z
+        d = [dc if low(c) is None else dc + low(c) for c, dc in enumerate(d)]
         e, rho = _safe_unit(d, d[0] * d[0] + d[1] * d[1])
         if wall.inside:  # barrel: the wall lies outward
             overlap = rho + radius - wall.radius
@@ -287,6 +328,7 @@ def _curved_geometry(wall, state: WallState, w: int, pos_t, radius):
             t = jnp.clip(t, 0.0, 1.0)
             q = [a[c] + t * ab[c] for c in range(dim)]
         d = [q[c] - pos_t[c] for c in range(dim)]  # particle -> axis of the capsule
+        d = [dc if low(c) is None else dc - low(c) for c, dc in enumerate(d)]
         n, dist = _safe_unit(d, sum(dc * dc for dc in d))
         overlap = wall.radius + radius - dist
     lever = radius - 0.5 * overlap
@@ -299,24 +341,34 @@ def _curved_geometry(wall, state: WallState, w: int, pos_t, radius):
     return overlap, jnp.stack(n), jnp.stack(v)
 
 
-def geometry(walls: tuple, state: WallState, pos_t, radius):
+def geometry(walls: tuple, state: WallState, pos_t, radius, pos_lo_t=None):
     """Per wall and particle (structure of arrays, ``pos_t`` (dim, P)): overlap (W, P) m, unit
     normal from particle to wall (dim, W, P), wall surface velocity at the contact point
-    (dim, W, P) m/s."""
+    (dim, W, P) m/s. ``pos_lo_t`` (dim, P): the particles' low parts (compensated scenes; the
+    walls' own are ``state.origin_lo``)."""
+    olo = state.origin_lo
     if not _curved(walls):
         normals = np.asarray([w.normal for w in walls], float)  # (W, dim), static
-        return _plane_geometry(normals, state.origin, state.velocity, pos_t, radius)
+        return _plane_geometry(normals, state.origin, state.velocity, pos_t, radius, pos_lo_t, olo)
     planes = [i for i, w in enumerate(walls) if isinstance(w, PlaneWall)]
     rows = {}
     if planes:
         normals = np.asarray([walls[i].normal for i in planes], float)
         idx = np.asarray(planes)
-        ov, n, v = _plane_geometry(normals, state.origin[idx], state.velocity[idx], pos_t, radius)
+        ov, n, v = _plane_geometry(
+            normals,
+            state.origin[idx],
+            state.velocity[idx],
+            pos_t,
+            radius,
+            pos_lo_t,
+            None if olo is None else olo[idx],
+        )
         for k, i in enumerate(planes):
             rows[i] = (ov[k], n[:, k], v[:, k])
     for i, w in enumerate(walls):
         if i not in rows:
-            rows[i] = _curved_geometry(w, state, i, pos_t, radius)
+            rows[i] = _curved_geometry(w, state, i, pos_t, radius, pos_lo_t)
     ov, n, v = (jnp.stack([rows[i][k] for i in range(len(walls))], axis=-2) for k in range(3))
     return ov, n, v
 
@@ -362,7 +414,9 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
 
     force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
     velocity is updated first, then the position), consistent with the particles' leapfrog;
-    ``damping`` (1/s) is the scene's background drag on the controlled components.
+    ``damping`` (1/s) is the scene's background drag on the controlled components. With
+    ``state.origin_lo`` (a compensated scene) the position update is the error-free drift of
+    the particles (:func:`dem_jax.space.two_sum`).
     """
     ctrl = jnp.asarray([w.controlled for w in walls])
     if bool(np.any([w.controlled for w in walls])):
@@ -383,4 +437,7 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
     elif angle is not None:  # curved walls turn at their prescribed omega
         om = jnp.asarray(_omegas(walls), angle.dtype)
         angle = jnp.remainder(angle + dt * om, 2.0 * np.pi)
-    return WallState(state.origin + dt * vel, vel, angle, state.torque, omega)
+    if state.origin_lo is None:
+        return WallState(state.origin + dt * vel, vel, angle, state.torque, omega)
+    hi, lo = two_sum(state.origin, dt * vel + state.origin_lo)
+    return WallState(hi, vel, angle, state.torque, omega, lo)

@@ -493,7 +493,9 @@ def test_creep_below_the_position_resolution_is_announced(dtype):
     """The float32 creep test of the trade study (benchmarks/results/tradeoff.md): 3e-10 m of
     creep per step in a 1 cm sample, where float32 positions are spaced by ~1e-9 m, gave J(t)
     14-15 % off. Such a run warns after it (the ratio is < 10 spacings); the same record in
-    float64 (spacing 1.7e-18 m) does not."""
+    float64 (spacing 1.7e-18 m) does not. The scenes call the check for uncompensated runs only
+    (numerics.compensated = false): compensated float32, the default, resolves such creep and
+    does not warn (tests/test_compensated.py)."""
     from dem_jax.scenes.common import warn_unresolved_creep
 
     every, h0 = 50, 0.01

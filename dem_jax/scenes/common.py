@@ -82,7 +82,29 @@ def base_schema() -> dict:
             "chunk_records": Field(int, 100, positive=True),
             "frames": Field(bool, True, doc="write positions/velocities every record"),
         },
+        "numerics": {
+            "compensated": Field(
+                "auto_bool",
+                "auto",
+                doc='double-float positions: true, false or "auto" (on in float32 only)',
+            ),
+        },
     }
+
+
+def compensated_for(setting, dtype=None) -> bool:
+    """Resolve ``numerics.compensated`` for a run computing in ``dtype``: True / False as given;
+    ``"auto"``: on when the working dtype is float32 (off in float64, where the step is exactly
+    the uncompensated one). ``dtype`` None or a requested dtype is canonicalised as JAX will
+    (float64 asked with x64 off is float32), so the option follows ``dem-jax run --dtype``."""
+    if isinstance(setting, bool):
+        return setting
+    if setting != "auto":
+        raise ConfigError(f'numerics.compensated must be true, false or "auto", got {setting!r}')
+    import jax
+
+    work = jax.dtypes.canonicalize_dtype(np.float64 if dtype is None else dtype)
+    return bool(np.dtype(work) == np.float32)
 
 
 def law_from_cfg(tab: dict, scheme: str, where: str):
@@ -222,9 +244,12 @@ def n_steps(cfg: dict) -> int:
     return int(math.ceil(steps / k) * k)
 
 
-def scene_from_cfg(cfg, dim, box, periodic, b, walls, material, heterogeneous=False) -> Scene:
+def scene_from_cfg(
+    cfg, dim, box, periodic, b, walls, material, heterogeneous=False, dtype=None
+) -> Scene:
     """The static :class:`Scene` of a resolved config: features from the material (shear,
-    friction), neighbour settings, time step, damping, gravity, the load ramp."""
+    friction), neighbour settings, time step, damping, gravity, the load ramp, and the
+    compensated positions for a run computing in ``dtype`` (:func:`compensated_for`)."""
     nb = cfg["neighbors"]
     shear = material.shear is not None
     return Scene(
@@ -249,6 +274,7 @@ def scene_from_cfg(cfg, dim, box, periodic, b, walls, material, heterogeneous=Fa
         damping=cfg["time"]["damping"],
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,
+        compensated=compensated_for(cfg.get("numerics", {}).get("compensated", "auto"), dtype),
     )
 
 
@@ -343,7 +369,9 @@ def warn_unresolved_creep(plate, every: int, size: float, where: str) -> float:
     less than that in one step, so below ~10 spacings the per-step creep increments are rounded
     and the curve is wrong. Measured (benchmarks/results/tradeoff.md): float32 creep test,
     3e-10 m per step against a 1e-9 m spacing -> 14-15 % error in J(t). Returns the ratio
-    (per-step creep / spacing); inf when there is nothing to compare.
+    (per-step creep / spacing); inf when there is nothing to compare. Scenes call it for
+    uncompensated runs only: compensated positions (``numerics.compensated``, on by default in
+    float32) carry the sub-spacing increments (docs/stability.md).
     """
     x = np.asarray(plate)
     r = x.shape[0]
@@ -358,8 +386,8 @@ def warn_unresolved_creep(plate, every: int, size: float, where: str) -> float:
         warnings.warn(
             f"{where}: the creep per step ({per_step:.2g} m) is only {ratio:.2g} x the "
             f"{x.dtype} spacing of positions ({spacing:.2g} m at {size:.3g} m): the creep "
-            "increments are rounded and the curve is unreliable; run in float64 "
-            "(--dtype float64) or use a larger time step",
+            "increments are rounded and the curve is unreliable; set numerics.compensated = "
+            'true (or "auto"), run in float64 (--dtype float64) or use a larger time step',
             stacklevel=2,
         )
     return ratio

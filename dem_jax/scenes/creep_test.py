@@ -233,7 +233,8 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
     walls = (PlaneWall(normal=tuple(ez), origin=(0.0,) * dim), top)
     material = material_from_cfg(cfg, walls=True)
     box = tuple(float(x) for x in lateral) + (float(h0),)
-    scene = scene_from_cfg(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material)
+    per = (True,) * (dim - 1) + (False,)
+    scene = scene_from_cfg(cfg, dim, box, per, b, walls, material, dtype=dtype)
     scene = scene.replace(capacity=max(scene.capacity, _capacity_needed(pack, scene.skin) + 2))
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
@@ -244,7 +245,8 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
     ref_overlap = float(jnp.max(system.contacts.delta)) / r_mean
 
     def post(rec):
-        warn_unresolved_creep(rec["plate_displacement"], every, h0, "creep_test")
+        if not scene.compensated:  # compensated positions resolve sub-spacing creep
+            warn_unresolved_creep(rec["plate_displacement"], every, h0, "creep_test")
         return {"creep": creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)}
 
     measure = make_measure(scene, mode, h0)
@@ -265,10 +267,16 @@ def make_measure(scene: Scene, mode: str, h0: float):
     def measure(mat, s):
         e = energies(scene, mat, s)
         ke_plate = 0.5 * m_w * jnp.sum(s.walls.velocity[1] ** 2)
+        o, lo = s.walls.origin, s.walls.origin_lo
         if mode == "shear":  # the plate starts at x = 0; the particles resist its motion
-            disp, force = s.walls.origin[1, 0], -s.wall_force[1, axis]
+            disp, force = o[1, 0], -s.wall_force[1, axis]
+            if lo is not None:
+                disp = disp + lo[1, 0]
         else:  # the particles push the platen up
-            disp = h0 - (s.walls.origin[1, -1] - s.walls.origin[0, -1])
+            # compensated: the high parts' gap from H0 first (exact), then the low parts
+            disp = h0 - (o[1, -1] - o[0, -1])
+            if lo is not None:
+                disp = disp - (lo[1, -1] - lo[0, -1])
             force = s.wall_force[1, axis]
         return {
             "time": s.time,

@@ -134,6 +134,8 @@ def build_creep(cfg: dict) -> Setup:
     def measure(mat, s):
         e = energies(scene, mat, s)
         gap = s.walls.origin[1, -1] - s.walls.origin[0, -1]
+        if s.walls.origin_lo is not None:  # compensated: the high parts' gap, then the low parts
+            gap = gap + (s.walls.origin_lo[1, -1] - s.walls.origin_lo[0, -1])
         return {
             "time": s.time,
             "height": gap,
@@ -143,7 +145,9 @@ def build_creep(cfg: dict) -> Setup:
         }
 
     def post(rec):
-        warn_unresolved_creep(rec["height"], cfg["time"]["record_every"], height, "lattice_creep")
+        if not scene.compensated:  # compensated positions resolve sub-spacing creep
+            every = cfg["time"]["record_every"]
+            warn_unresolved_creep(rec["height"], every, height, "lattice_creep")
         t = rec["time"]
         strain = (height - rec["height"]) / height
         from dem_jax.walls import ramp_factor
@@ -190,7 +194,7 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     vel = np.random.default_rng(cfg["scene"]["seed"]).uniform(-v0, v0, size=pos.shape)
     b = bodies(np.full(len(pos), r), cfg)
     material, het = apply_field(material_from_cfg(cfg, walls=False), cfg, len(pos))
-    scene = scene_from_cfg(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het)
+    scene = scene_from_cfg(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het, dtype)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)

@@ -345,7 +345,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         material = apply_zones(material, keys, factor, cfg["contact"]["scheme"], hetero)
         hetero = True
     scene = scene_from_cfg(
-        cfg_laws, dim, machine.box, machine.periodic, b, machine.walls, material, hetero
+        cfg_laws, dim, machine.box, machine.periodic, b, machine.walls, material, hetero, dtype
     )
     r_mean = float(np.mean(fill.radius))
     i, j = close_pairs(pos, 2.0 * float(np.max(fill.radius)) + scene.skin, machine.region.length)
