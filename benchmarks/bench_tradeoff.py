@@ -29,7 +29,9 @@ mass scaling 1, skin 0.1 R, N = 2, and a few combinations):
 * ``chaos``: the base run with its initial positions multiplied by 1 + 1e-12: the chaos floor,
   below which no difference between variants means anything (a random packing is chaotic);
 * ``mass``: time.mass_scaling 10 / 100 / 1000 at dt = 0.9 of its (larger) stable step;
-* ``dtype``: float32 (a worker process: x64 is process-wide) vs float64;
+* ``dtype``: float32 (a worker process: x64 is process-wide) vs float64; float32 with the
+  default compensated positions (``numerics.compensated = "auto"``: on in float32) and with
+  ``numerics.compensated = false`` (rows "... float32 uncompensated");
 * ``kelvin``: N = 1, 3, 4 Kelvin units (exponential; same total Kelvin compliance, time
   constants log-spaced over 0.01..0.1 s): cost only; how well N units represent the PEG 1500
   data is the closed-form bulk fit (:func:`fitting.bulk.fit_bulk`, study ``peg``,
@@ -389,6 +391,13 @@ def variants(size: str) -> list[dict]:
     add("combo", "exponential mass x100 dt 0.5", mass=100.0, fraction=0.5)
     for scheme in ("trapezoid", "exponential"):
         add("dtype", f"{scheme} float32", scheme=scheme, dtype="float32")
+        add(
+            "dtype",
+            f"{scheme} float32 uncompensated",
+            scheme=scheme,
+            dtype="float32",
+            compensated=False,
+        )
     add("combo", "exponential float32 mass x100", dtype="float32", mass=100.0)
     for nk in (1, 3, 4):
         add("kelvin", f"exponential N={nk}", n_kelvin=nk, error_vs="")
@@ -423,6 +432,8 @@ def particle_variants(size: str) -> list[dict]:
 def spec_of(v: dict, limit_cache: dict, n_records: int) -> dict:
     """A runnable spec: the variant's dt from its stable step (skin variants: the base skin's)."""
     ov = creep_overrides(v["n"], v["scheme"], v["mass"], v["skin"], v["seed"], v["n_kelvin"])
+    if v.get("compensated") is False:  # default "auto": compensated positions in float32
+        ov.append("numerics.compensated=false")
     ov_lim = creep_overrides(v["n"], v["scheme"], v["mass"], 0.1, v["seed"], v["n_kelvin"])
     key = tuple(ov_lim)
     if key not in limit_cache:

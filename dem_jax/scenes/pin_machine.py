@@ -436,7 +436,8 @@ def _forces(scene: Scene, walls, s):
     if scene.shear:
         force = force + jnp.where(act, cs.shear.f, 0.0)
     arm = (rad[None, :] - 0.5 * cs.delta) * n
-    ov, nw, _ = wl.geometry(walls, s.walls, s.pos.T, rad)
+    lo_t = None if s.pos_lo is None else s.pos_lo.T
+    ov, nw, _ = wl.geometry(walls, s.walls, s.pos.T, rad, lo_t)
     wc = s.wall_contacts
     wact = wc.delta > 0
     fw = jnp.where(wact, jnp.maximum(wc.normal.f, 0.0), 0.0)
