@@ -31,7 +31,9 @@ mass scaling 1, skin 0.1 R, N = 2, and a few combinations):
 * ``mass``: time.mass_scaling 10 / 100 / 1000 at dt = 0.9 of its (larger) stable step;
 * ``dtype``: float32 (a worker process: x64 is process-wide) vs float64; float32 with the
   default compensated positions (``numerics.compensated = "auto"``: on in float32) and with
-  ``numerics.compensated = false`` (rows "... float32 uncompensated");
+  ``numerics.compensated = false`` (rows "... float32 uncompensated"); and both again on the
+  packing made in float64 (rows "..., float64 packing"): the packing is made in the working
+  dtype, so a plain float32 run is also a different random sample;
 * ``kelvin``: N = 1, 3, 4 Kelvin units (exponential; same total Kelvin compliance, time
   constants log-spaced over 0.01..0.1 s): cost only; how well N units represent the PEG 1500
   data is the closed-form bulk fit (:func:`fitting.bulk.fit_bulk`, study ``peg``,
@@ -288,6 +290,11 @@ def simulate(spec: dict) -> dict:
         if spec["dtype"] == "float32" and spec["scene"] == "creep_test"
         else {}
     )
+    if spec.get("packing64"):  # the float64 runs' sample (packings are made in the run's dtype)
+        from dem_jax.scenes import creep_test
+
+        with jax.enable_x64(True):
+            kw["packing"] = creep_test.packing_from_cfg(cfg)
     setup = scenes.build(cfg, **kw)
     sim, system = setup.sim, setup.system
     if spec.get("perturb"):
@@ -398,6 +405,16 @@ def variants(size: str) -> list[dict]:
             dtype="float32",
             compensated=False,
         )
+    for scheme in ("trapezoid", "exponential"):
+        for comp, tag in ((True, ""), (False, " uncompensated")):
+            add(
+                "dtype",
+                f"{scheme} float32{tag}, float64 packing",
+                scheme=scheme,
+                dtype="float32",
+                compensated=comp,
+                packing64=True,
+            )
     add("combo", "exponential float32 mass x100", dtype="float32", mass=100.0)
     for nk in (1, 3, 4):
         add("kelvin", f"exponential N={nk}", n_kelvin=nk, error_vs="")
@@ -452,6 +469,7 @@ def spec_of(v: dict, limit_cache: dict, n_records: int) -> dict:
         "limit": lim,
         "allow_unstable": v["skin"] > 0.1,
         "perturb": v.get("perturb", 0.0),
+        "packing64": bool(v.get("packing64")),
     }
 
 

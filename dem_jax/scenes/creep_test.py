@@ -203,7 +203,10 @@ def contacts_at_rest(sim, material, system: System) -> System:
     return out
 
 
-def build(cfg: dict, dtype=np.float64) -> Setup:
+def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Setup:
+    """The creep test of a resolved config. ``packing``: a packing to use instead of making the
+    config's (:func:`packing_from_cfg`, which runs in the working dtype, so a float32 run makes
+    a different sample); e.g. the float64 one for a float32 run of the same sample."""
     dim = check_dim(cfg)
     load = cfg["load"]
     mode, sigma, ramp = load["mode"], load["stress"], load["ramp"]
@@ -214,7 +217,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
             "load.mode = 'shear' needs packing.overlaps = 'keep': a stress-free packing without "
             "overlaps has no contact with the plates, which could not grip it"
         )
-    pack = packing_from_cfg(cfg)
+    pack = packing_from_cfg(cfg) if packing is None else packing
     b = bodies(pack.radius, cfg)
     h0 = pack.height
     lateral = pack.box[:-1]
