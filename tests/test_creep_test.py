@@ -5,6 +5,7 @@ near a minute on two busy cores; each setup compiles once and is reused for the 
 elastic material (the material is a leaf). "After the transient" is t >= 1.5 ramp.
 """
 
+import dataclasses
 from functools import cache
 
 import h5py
@@ -132,6 +133,23 @@ def test_mass_scaling_shows_in_the_inertia_indicator():
     c = ctm.make_runner(s)()
     late1, late = c1["time"] >= 1.5 * RAMP, c["time"] >= 1.5 * RAMP
     assert np.max(c["kinetic_to_elastic"][late]) > 100 * np.max(c1["kinetic_to_elastic"][late1])
+
+
+def test_build_takes_a_given_packing():
+    """``build(cfg, packing=...)`` runs that packing instead of making the config's (what the
+    trade study uses to run float32 on the float64 sample): the config's own packing gives the
+    same setup; a shifted copy moves the particles with it."""
+    cfg = config(2, "compression")
+    pack = ctm.packing_from_cfg(cfg)  # cached in memory: the packing of setup(2, ...)
+    same = ctm.build(cfg, packing=pack)
+    np.testing.assert_array_equal(
+        np.asarray(same.system.pos), np.asarray(setup(2, "compression").system.pos)
+    )
+    up = 1e-6 * np.eye(2)[-1]  # along the free axis (no wrap)
+    moved = ctm.build(cfg, packing=dataclasses.replace(pack, pos=pack.pos + up))
+    np.testing.assert_allclose(
+        np.asarray(moved.system.pos), np.asarray(same.system.pos) + up, atol=1e-15
+    )
 
 
 def test_driver_writes_the_creep_group(tmp_path):
