@@ -290,7 +290,9 @@ def simulate(spec: dict) -> dict:
         if spec["dtype"] == "float32" and spec["scene"] == "creep_test"
         else {}
     )
-    if spec.get("packing64"):  # the float64 runs' sample (packings are made in the run's dtype)
+    if spec.get("packing64"):  # the float64 runs' sample, given explicitly (packing_from_cfg
+        # makes it in float64 for every dtype since the f32-compensated merge; before, a float32
+        # run made its own packing: the "its own (float32)" rows of compensated_positions.md)
         from dem_jax.scenes import creep_test
 
         with jax.enable_x64(True):

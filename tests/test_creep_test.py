@@ -9,6 +9,7 @@ import dataclasses
 from functools import cache
 
 import h5py
+import jax
 import numpy as np
 import pytest
 
@@ -150,6 +151,21 @@ def test_build_takes_a_given_packing():
     np.testing.assert_allclose(
         np.asarray(moved.system.pos), np.asarray(same.system.pos) + up, atol=1e-15
     )
+
+
+def test_float32_run_creeps_the_float64_sample():
+    """The packing is made in float64 whatever the run's dtype (made in float32 the random
+    compression ends in another sample, 15 % stiffer in the trade study): with x64 off, the
+    config's packing and the float32 setup's positions are the float64 packing's."""
+    cfg = config(2, "compression")
+    pack = ctm.packing_from_cfg(cfg)
+    with jax.enable_x64(False):
+        pack32 = ctm.packing_from_cfg(cfg)
+        s32 = ctm.build(cfg, dtype=np.float32)
+        pos32 = np.asarray(s32.system.pos)
+    np.testing.assert_array_equal(pack32.pos, pack.pos)
+    assert pos32.dtype == np.float32
+    np.testing.assert_array_equal(pos32, pack.pos.astype(np.float32))
 
 
 def test_driver_writes_the_creep_group(tmp_path):

@@ -127,22 +127,27 @@ def schema() -> dict:
 
 
 def packing_from_cfg(cfg: dict) -> pk.Packing:
-    """The packing of a resolved config (cached in memory per process)."""
+    """The packing of a resolved config (cached in memory per process). Always made in float64
+    (``jax.enable_x64`` around the packing only), whatever the run's dtype, so that a float32
+    run creeps the same sample as a float64 one (made in float32, the random compression ends
+    in another packing: 15 % stiffer in the trade study, benchmarks/results/
+    compensated_positions.md)."""
     p = cfg["packing"]
     try:
-        return pk.make_packing(
-            dim=cfg["scene"]["dim"],
-            n_particles=p["n_particles"],
-            radius=cfg["particles"]["radius"],
-            polydispersity=cfg["particles"]["polydispersity"],
-            seed=p["seed"],
-            aspect=p["aspect"],
-            insert_fraction=p["insert_fraction"] or None,
-            pressure=p["pressure"] or PRESSURE[cfg["scene"]["dim"]],
-            final_pressure=p["final_pressure"],
-            overlaps=p["overlaps"],
-            max_steps=p["max_steps"],
-        )
+        with jax.enable_x64(True):
+            return pk.make_packing(
+                dim=cfg["scene"]["dim"],
+                n_particles=p["n_particles"],
+                radius=cfg["particles"]["radius"],
+                polydispersity=cfg["particles"]["polydispersity"],
+                seed=p["seed"],
+                aspect=p["aspect"],
+                insert_fraction=p["insert_fraction"] or None,
+                pressure=p["pressure"] or PRESSURE[cfg["scene"]["dim"]],
+                final_pressure=p["final_pressure"],
+                overlaps=p["overlaps"],
+                max_steps=p["max_steps"],
+            )
     except ValueError as e:
         raise ConfigError(f"packing: {e}") from None
 
@@ -205,8 +210,8 @@ def contacts_at_rest(sim, material, system: System) -> System:
 
 def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Setup:
     """The creep test of a resolved config. ``packing``: a packing to use instead of making the
-    config's (:func:`packing_from_cfg`, which runs in the working dtype, so a float32 run makes
-    a different sample); e.g. the float64 one for a float32 run of the same sample."""
+    config's (:func:`packing_from_cfg`, made in float64 whatever ``dtype``), e.g. one made
+    elsewhere or edited."""
     dim = check_dim(cfg)
     load = cfg["load"]
     mode, sigma, ramp = load["mode"], load["stress"], load["ramp"]
