@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_stability import COLUMN, LATTICE
 
 from dem_jax import creep, scenes
 from dem_jax import walls as wl
@@ -180,14 +181,8 @@ def test_float32_creep_column_matches_float64_with_compensation():
 
 # --------------------------------------------------------------------------- the option
 
-LATTICE = "configs/lattice_creep.toml"
-COLUMN = [
-    "scene.dim=2",
-    "lattice.counts=[2, 8]",
-    "lattice.gap=0.2",
-    "neighbors.capacity=2",
-    "time.record_every=500",
-]
+# the 2 x 8 disc column of test_stability.py, recorded every 500 steps
+COLUMN = [*COLUMN[:-1], "time.record_every=500"]
 
 
 def _lattice(*extra):
