@@ -455,6 +455,14 @@ def _scaled(material, name, factor):
     return material._replace(**{field: type(p)(**{**p.__dict__, k: v})})
 
 
+def _central_difference(f_loss, material, name, h, *args) -> float:
+    """d loss / d leaf ``name`` by central differences with relative step h (first output of
+    ``f_loss(material, *args)``)."""
+    up = float(f_loss(_scaled(material, name, 1 + h), *args)[0])
+    dn = float(f_loss(_scaled(material, name, 1 - h), *args)[0])
+    return (up - dn) / (2 * h * float(_get_leaf(material, name)))
+
+
 def study_gradient(args) -> None:
     load0 = machine.loadavg()
     raw = load_raw(args.config, args.set)
@@ -513,12 +521,9 @@ def study_gradient(args) -> None:
         (("normal", "c_maxwell", None), (1e-6,)),
     ]
     for nm, steps_h in fd_plan:
-        theta = float(_get_leaf(mat0, nm))
         g_ad = float(_get_leaf(grad, nm))
         for h in steps_h:
-            up = float(f_loss(_scaled(mat0, nm, 1 + h))[0])
-            dn = float(f_loss(_scaled(mat0, nm, 1 - h))[0])
-            g_fd = (up - dn) / (2 * h * theta)
+            g_fd = _central_difference(f_loss, mat0, nm, h)
             fd_rows.append(
                 {
                     "parameter": f"{nm[0]}.{nm[1]}",
@@ -602,7 +607,6 @@ def study_horizon(args) -> None:
     f_loss = jax.jit(loss)
     g_loss = jax.jit(jax.grad(lambda m, k: loss(m, k)[0]))
     nm = ("normal", "k_maxwell", None)
-    theta = float(_get_leaf(mat0, nm))
     rows = []
     t_ad = t_fd = 0.0
     for k in horizons:
@@ -617,9 +621,7 @@ def study_horizon(args) -> None:
         row["ad"] = g_ad
         tic = time.perf_counter()
         for h in args.fd_steps:
-            up = float(f_loss(_scaled(mat0, nm, 1 + h), k)[0])
-            dn = float(f_loss(_scaled(mat0, nm, 1 - h), k)[0])
-            row[f"fd_{h:g}"] = (up - dn) / (2 * h * theta)
+            row[f"fd_{h:g}"] = _central_difference(f_loss, mat0, nm, h, k)
         t_fd += time.perf_counter() - tic
         rows.append(row)
         print(row, flush=True)

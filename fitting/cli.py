@@ -149,8 +149,8 @@ def data_path(spec: str, base_dir: Path) -> Path:
 
 def _bulk_options(f: dict) -> dict:
     """The optimiser options of the ``[fit]`` table, as fit_bulk / fit_bulk_many take them."""
-    keys = ("criterion", "starts", "max_iter", "adam_steps", "learning_rate", "seed")
-    return dict({k: f[k] for k in keys + ("weighting", "ftol")}, n_max=min(f["n_max"], 4))
+    keys = "criterion starts max_iter adam_steps learning_rate seed weighting ftol".split()
+    return dict({k: f[k] for k in keys}, n_max=min(f["n_max"], 4))
 
 
 def run_bulk(cfg: dict, data: Path, out: Path, progress=None) -> dict:

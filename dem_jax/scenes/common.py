@@ -96,11 +96,10 @@ def compensated_for(setting, dtype=None) -> bool:
     """Resolve ``numerics.compensated`` for a run computing in ``dtype``: True / False as given;
     ``"auto"``: on when the working dtype is float32 (off in float64, where the step is exactly
     the uncompensated one). ``dtype`` None or a requested dtype is canonicalised as JAX will
-    (float64 asked with x64 off is float32), so the option follows ``dem-jax run --dtype``."""
+    (float64 asked with x64 off is float32), so the option follows ``dem-jax run --dtype``.
+    The config value is validated by its Field (kind ``"auto_bool"``)."""
     if isinstance(setting, bool):
         return setting
-    if setting != "auto":
-        raise ConfigError(f'numerics.compensated must be true, false or "auto", got {setting!r}')
     import jax
 
     work = jax.dtypes.canonicalize_dtype(np.float64 if dtype is None else dtype)
@@ -274,7 +273,7 @@ def scene_from_cfg(
         damping=cfg["time"]["damping"],
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,
-        compensated=compensated_for(cfg.get("numerics", {}).get("compensated", "auto"), dtype),
+        compensated=compensated_for(cfg["numerics"]["compensated"], dtype),
     )
 
 
