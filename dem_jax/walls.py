@@ -239,14 +239,11 @@ def init_walls(walls: tuple, dtype, compensated: bool = False) -> WallState:
 
 def _low(pos_lo_t, origin_lo, c: int):
     """The low-part correction of particle coordinate c minus wall coordinate c, (W, P) or
-    (P,) for one wall (``origin_lo`` (W, dim) or (dim,)); None when neither has a low part."""
-    if pos_lo_t is None and origin_lo is None:
-        return None
-    if origin_lo is None:
-        return pos_lo_t[c]
-    o = origin_lo[..., c]
+    (P,) for one wall (``origin_lo`` (W, dim) or (dim,)); None in an uncompensated scene. A
+    compensated scene carries both low parts (:func:`init_walls`, ``System.pos_lo``)."""
     if pos_lo_t is None:
-        return -o[..., None] if o.ndim else -o
+        return None
+    o = origin_lo[..., c]
     return pos_lo_t[c] - (o[..., None] if o.ndim else o)
 
 
