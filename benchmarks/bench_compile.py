@@ -14,8 +14,16 @@ Per config (``configs/lattice_creep.toml``, ``lattice_bench.toml``, ``creep_test
   scene's 0.3 s creep curve at 20 times, checkpointed rollout, 6 log parameters of the normal
   law): ``jit(value_and_grad(loss))``, lowered and compiled, and the forward loss for scale.
 
+Cache (``--cache``): ``off`` (default) compiles with the persistent cache disabled, as the
+first versions of this benchmark did; ``cold-warm`` gives each repeat a new empty cache folder
+(``DEM_JAX_CACHE_DIR``, :mod:`dem_jax.cache`), runs the config once in a fresh process (cold:
+compiles and writes the cache) and again in another fresh process (warm: what a second
+``dem-jax run`` of the same scene sees). The ``compile_s`` of a warm row is the time
+``lowered.compile()`` takes when XLA's work is loaded from the cache.
+
 Usage:
     python benchmarks/bench_compile.py --repeats 2
+    python benchmarks/bench_compile.py --repeats 1 --cache cold-warm
 
 Writes ``benchmarks/results/compile_times.csv`` and ``.md``.
 """
@@ -40,6 +48,7 @@ STANDARD = ["lattice_creep.toml", "lattice_bench.toml", "creep_test.toml"]
 FIELDS = [
     "config",
     "program",
+    "cache",
     "particles",
     "steps_per_chunk",
     "repeats",
@@ -73,7 +82,9 @@ def measure_one(path: Path) -> list[dict]:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from dem_jax import scenes
+    from dem_jax import cache, scenes
+
+    cache.enable()
     from dem_jax.driver import output_measure
     from dem_jax.rollout import make_rollout
 
@@ -142,10 +153,11 @@ def _child(path: str) -> None:
     print("RESULT " + json.dumps(rows), flush=True)
 
 
-def run_child(path: Path) -> list[dict]:
+def run_child(path: Path, cache_dir: str = "off") -> list[dict]:
     t0 = time.perf_counter()
+    env = {**os.environ, "DEM_JAX_CACHE_DIR": cache_dir}
     p = subprocess.run(
-        [sys.executable, __file__, "--child", str(path)], capture_output=True, text=True
+        [sys.executable, __file__, "--child", str(path)], capture_output=True, text=True, env=env
     )
     total = time.perf_counter() - t0
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -162,6 +174,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=2, help="fresh processes per config")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--cache", choices=("off", "cold-warm"), default="off")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -173,18 +186,24 @@ def main(argv=None):
     date = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     paths = configs()
     runs: dict = {}
+    import tempfile
+
+    modes = ["off"] if args.cache == "off" else ["cold", "warm"]
     for r in range(args.repeats):
         for p in paths:
-            for row in run_child(p):
-                runs.setdefault((row["config"], row["program"]), []).append(row)
-                print(
-                    f"round {r} {row['config']:24s} {row['program']:42s} "
-                    f"compile {row.get('compile_s', float('nan')):6.1f} s  "
-                    f"{row.get('error', '')}",
-                    flush=True,
-                )
+            folder = tempfile.mkdtemp(prefix="dem-jax-cache-")
+            for mode in modes:
+                for row in run_child(p, "off" if mode == "off" else folder):
+                    row["cache"] = mode
+                    runs.setdefault((row["config"], row["program"], mode), []).append(row)
+                    print(
+                        f"round {r} {mode:4s} {row['config']:24s} {row['program']:42s} "
+                        f"compile {row.get('compile_s', float('nan')):6.1f} s  "
+                        f"{row.get('error', '')}",
+                        flush=True,
+                    )
     rows = []
-    for (cfg, prog), rs in runs.items():
+    for (cfg, prog, mode), rs in runs.items():
         ok = [x for x in rs if not x.get("error")]
         if not ok:
             rows.append(
@@ -192,6 +211,7 @@ def main(argv=None):
                     **{f: "" for f in FIELDS},
                     "config": cfg,
                     "program": prog,
+                    "cache": mode,
                     "error": rs[0]["error"],
                     "repeats": len(rs),
                 }
@@ -205,6 +225,7 @@ def main(argv=None):
             {
                 "config": cfg,
                 "program": prog,
+                "cache": mode,
                 "particles": ok[0]["particles"],
                 "steps_per_chunk": ok[0]["steps_per_chunk"],
                 "repeats": len(ok),
@@ -221,7 +242,8 @@ def main(argv=None):
     from bench_tradeoff import csv_text
     from tradeoff_report import atomic_write
 
-    atomic_write(args.out / "compile_times.csv", csv_text(rows, FIELDS))
+    stem = "compile_times" if args.cache == "off" else "compile_times_cache"
+    atomic_write(args.out / f"{stem}.csv", csv_text(rows, FIELDS))
     import jax
 
     cmd = "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
@@ -243,19 +265,22 @@ def main(argv=None):
         "compile: XLA; total: the",
         "  whole process (imports, build, every program of the row's config).",
         "",
-        "| config | program | particles | steps per program | build s | lower s | compile s | "
-        "compile min s | process total s | error |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        f"- cache: {args.cache} (see the docstring)",
+        "",
+        "| config | program | cache | particles | steps per program | build s | lower s | "
+        "compile s | compile min s | process total s | error |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         md.append(
-            f"| {r['config']} | {r['program']} | {r['particles']} | {r['steps_per_chunk']} | "
+            f"| {r['config']} | {r['program']} | {r['cache']} | {r['particles']} | "
+            f"{r['steps_per_chunk']} | "
             f"{r['build_s']} | {r['lower_s']} | {r['compile_s']} | {r['compile_min_s']} | "
             f"{r['total_s']} | {r['error']} |"
         )
     md.append("")
-    atomic_write(args.out / "compile_times.md", "\n".join(md) + "\n")
-    print(f"wrote {args.out / 'compile_times.csv'} and .md")
+    atomic_write(args.out / f"{stem}.md", "\n".join(md) + "\n")
+    print(f"wrote {args.out / stem}.csv and .md")
 
 
 if __name__ == "__main__":

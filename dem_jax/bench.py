@@ -9,7 +9,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dem_jax import scenes
+from dem_jax import cache, scenes
 from dem_jax.rollout import make_rollout
 
 # The benchmark scene of issue 3 (also shipped as configs/lattice_bench.toml; a test checks
@@ -65,6 +65,7 @@ def bench_config(n=20, steps=1000, scheme="trapezoid", overrides=None) -> dict:
 
 def run_bench(cfg: dict, dtype: str = "float64") -> dict:
     """Compile once, run once; time both. Returns the JSON record of issue 3."""
+    cache.enable()  # before the first compile: a later process loads it
     dt = np.float64 if dtype == "float64" else np.float32
     setup = scenes.build(cfg, dtype=dt)
     steps = setup.steps

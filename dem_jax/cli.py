@@ -163,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from dem_jax import cache
+
+    cache.enable()
     try:
         return args.func(args)
     except (ValueError, TypeError) as e:  # config / input errors: a clear message, no traceback

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax import rollout, scenes
+from dem_jax import cache, rollout, scenes
 from dem_jax import walls as wl
 from dem_jax.output import atomic_h5, write_config, write_particles, write_walls
 from dem_jax.simulate import positions
@@ -80,6 +80,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     removed. Returns the scene
     outputs, the records and ``xdmf`` (the XDMF path written, or None).
     """
+    cache.enable()  # before the first compile: a later process loads it
     setup = scenes.build(cfg)
     frames = cfg["output"]["frames"]
     walls = setup.sim.scene.walls

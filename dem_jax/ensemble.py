@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dem_jax import scenes
+from dem_jax import cache, scenes
 from dem_jax.config import ConfigError, parse_override
 from dem_jax.rollout import CapacityError, Progress, grow, make_rollout
 from dem_jax.scenes.common import apply_field, material_from_cfg
@@ -630,6 +630,7 @@ def run_ensemble(
     Returns {"records", "groups", "sim", "systems", "configs", "points", "seconds", "info"}
     (``sim``/``systems``: of the first batch).
     """
+    cache.enable()  # before the first compile: a later process loads it
     import json
     import time
 

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dem_jax import creep, scenes
+from dem_jax import cache, creep, scenes
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.setup import Setup
 
@@ -520,6 +520,7 @@ def fit_dem(
     calibrated guess and ``starts - 1`` jittered copies (log spread ``start_spread``) are each
     refined; the lowest final loss wins, every start is reported in ``DemFit.starts``. Cost:
     ``starts`` refinements (the compiled Jacobian is shared)."""
+    cache.enable()  # before the first compile: a later process loads it
     from fitting.bulk import fit_bulk
 
     t0 = time.perf_counter()

@@ -1,0 +1,97 @@
+"""The persistent compilation cache (dem_jax.cache): where it lives, that a second process
+loads what the first compiled, and that a bad folder or a corrupt entry degrades to compiling."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from dem_jax import cache
+
+# One process: enable the cache the way the drivers do, compile a small program, report the
+# cache events JAX recorded (public jax.monitoring listener) and the result.
+CHILD = textwrap.dedent(
+    """
+    import json, warnings
+    import jax, jax.numpy as jnp
+    events = []
+    jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    from dem_jax import cache
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        folder = cache.enable()
+        y = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + 1.0)(jnp.ones((8, 8)))
+    print(json.dumps({
+        "dir": None if folder is None else str(folder),
+        "hits": sum(e.endswith("cache_hits") for e in events),
+        "misses": sum(e.endswith("cache_misses") for e in events),
+        "warnings": [str(x.message) for x in w],
+        "y": float(y[0, 0]),
+    }))
+    """
+)
+
+
+def _child(env_value, **extra_env):
+    env = {**os.environ, "DEM_JAX_CACHE_DIR": env_value, **extra_env}
+    p = subprocess.run(
+        [sys.executable, "-c", CHILD], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_cache_dir_from_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv(cache.ENV, "off")
+    assert cache.cache_dir() is None
+    monkeypatch.setenv(cache.ENV, " OFF ")
+    assert cache.cache_dir() is None
+    monkeypatch.setenv(cache.ENV, str(tmp_path / "c"))
+    assert cache.cache_dir() == tmp_path / "c"
+    monkeypatch.delenv(cache.ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache.cache_dir() == tmp_path / "dem-jax" / "xla"
+
+
+def test_second_process_loads_the_compiled_program(tmp_path):
+    folder = tmp_path / "xla"
+    first = _child(str(folder))
+    assert first["dir"] == str(folder) and first["hits"] == 0 and first["misses"] >= 1
+    assert any(folder.iterdir()), "the first process wrote no cache entry"
+    second = _child(str(folder))
+    assert second["hits"] >= 1 and second["misses"] == 0
+    assert second["y"] == first["y"]
+
+
+def test_off_writes_nothing(tmp_path):
+    # the per-user default folder would be under tmp_path: "off" must leave it empty
+    res = _child("off", XDG_CACHE_HOME=str(tmp_path))
+    assert res["dir"] is None and res["hits"] == 0
+    assert not list(tmp_path.iterdir())
+    on = _child("", XDG_CACHE_HOME=str(tmp_path))  # unset: the default folder is used
+    assert on["dir"] == str(tmp_path / "dem-jax" / "xla") and on["misses"] >= 1
+
+
+def test_unwritable_folder_warns_and_compiles(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    res = _child(str(blocker / "xla"))  # its parent is a file: cannot be created
+    assert res["dir"] is None
+    assert any("compilation cache off" in m and "DEM_JAX_CACHE_DIR" in m for m in res["warnings"])
+    assert res["y"] == pytest.approx(_child("off")["y"], rel=0, abs=0)
+
+
+def test_corrupt_entry_warns_and_compiles(tmp_path):
+    folder = tmp_path / "xla"
+    good = _child(str(folder))
+    entries = [p for p in folder.iterdir() if p.is_file()]
+    assert entries
+    for p in entries:
+        p.write_bytes(b"not an executable")
+    res = _child(str(folder))
+    assert res["y"] == good["y"]
+    assert any("cache" in m.lower() for m in res["warnings"]), res
