@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import tomllib
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import cache, scenes
@@ -96,6 +98,81 @@ def run_bench(cfg: dict, dtype: str = "float64") -> dict:
         "particle_steps_per_s": p * steps / seconds,
         "contact_updates_per_s": pairs * steps / seconds,
         "mean_normal_force_final": float(rec["mean_normal_force"][-1]),
+        "backend": jax.default_backend(),
+    }
+
+
+def _best_of(fn, *args, repeats: int) -> float:
+    """Smallest wall time of ``repeats`` calls of a compiled ``fn`` (results blocked on)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run_grad_bench(
+    cfg: dict, dtype: str = "float64", block: int | None = None, repeats: int = 3
+) -> dict:
+    """Reverse mode against the forward run, on the scene of ``cfg``.
+
+    Scalar: the mean normal force (N) after ``time.steps`` steps; parameters: the logs of the
+    normal law's leaves (k_maxwell, c_maxwell, k_kelvin, c_kelvin). Forward: the plain rollout
+    (what ``run_bench`` times); gradient: ``jax.value_and_grad`` of the checkpointed rollout
+    (blocks of ``block`` steps, default ~sqrt(steps), rematerialised in the backward pass, as
+    the DEM fit runs it). Both compiled first, then ``repeats`` calls each, interleaved; the
+    best time of each. ``grad_fd_rel_err``: the k_maxwell component against a central
+    difference in log k_maxwell (step 1e-5 in float64, 1e-2 in float32).
+    """
+    cache.enable()
+    dt = np.float64 if dtype == "float64" else np.float32
+    setup = scenes.build(cfg, dtype=dt)
+    steps = setup.steps
+    block = block or max(d for d in range(1, int(steps**0.5) + 1) if steps % d == 0)
+    mat = setup.material
+
+    def scalar(rollout):
+        def f(theta):
+            normal = jax.tree.map(jnp.exp, theta)
+            _, rec = rollout(mat._replace(normal=normal), setup.system)
+            return rec["mean_normal_force"][-1]
+
+        return f
+
+    theta = jax.tree.map(lambda x: jnp.log(jnp.asarray(x, dt)), mat.normal)
+    forward = jax.jit(scalar(make_rollout(setup.sim, setup.measure, steps, 1)))
+    ckpt = make_rollout(setup.sim, setup.measure, block, steps // block, checkpoint=True)
+    grad = jax.jit(jax.value_and_grad(scalar(ckpt)))
+    t0 = time.perf_counter()
+    forward = forward.lower(theta).compile()
+    grad = grad.lower(theta).compile()
+    t_compile = time.perf_counter() - t0
+    t_fwd, t_grad = float("inf"), float("inf")
+    for _ in range(repeats):  # interleaved: the machine's load changes between calls
+        t_fwd = min(t_fwd, _best_of(forward, theta, repeats=1))
+        t_grad = min(t_grad, _best_of(grad, theta, repeats=1))
+    value, g = grad(theta)
+    h = 1e-5 if dtype == "float64" else 1e-2
+
+    def shifted(d):
+        return dataclasses.replace(theta, k_maxwell=theta.k_maxwell + d)
+
+    fd = (float(forward(shifted(h))) - float(forward(shifted(-h)))) / (2 * h)
+    ad = float(g.k_maxwell)
+    return {
+        "particles": setup.sim.scene.n,
+        "steps": steps,
+        "checkpoint_block": block,
+        "dtype": dtype,
+        "scheme": cfg["contact"]["scheme"],
+        "value": float(value),
+        "forward_seconds": t_fwd,
+        "grad_seconds": t_grad,
+        "grad_over_forward": t_grad / t_fwd,
+        "compile_seconds": t_compile,
+        "dvalue_dlog_k_maxwell": ad,
+        "grad_fd_rel_err": abs(ad - fd) / max(abs(fd), 1e-300),
         "backend": jax.default_backend(),
     }
 

@@ -66,10 +66,14 @@ def _render(args) -> int:
 
 def _bench(args) -> int:
     _set_dtype(args.dtype)
-    from dem_jax.bench import bench_config, run_bench
+    from dem_jax.bench import bench_config, run_bench, run_grad_bench
 
     cfg = bench_config(args.n, args.steps, args.scheme, args.set)
-    print(json.dumps(run_bench(cfg, args.dtype)))
+    rec = run_bench(cfg, args.dtype)
+    if args.grad:
+        g = run_grad_bench(cfg, args.dtype)
+        rec.update({k: g[k] for k in g if k not in rec or k == "steps"})
+    print(json.dumps(rec))
     return 0
 
 
@@ -149,6 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     b.add_argument("--scheme", choices=("trapezoid", "exponential"), default="trapezoid")
     b.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE")
+    b.add_argument(
+        "--grad",
+        action="store_true",
+        help="also time jax.value_and_grad of the final mean normal force w.r.t. the normal "
+        "law (checkpointed) against the forward run: grad_seconds, forward_seconds, "
+        "grad_over_forward, grad_fd_rel_err",
+    )
     b.set_defaults(func=_bench)
 
     d = sub.add_parser("creep-demo", help="creep curve of one contact under a held unit force")

@@ -124,3 +124,17 @@ def test_bench_prints_the_issue_keys(capsys):
     ):
         assert k in rec
     assert rec["particles"] == 216 and rec["contacts_mean"] == 6.0
+
+
+def test_bench_grad_times_reverse_mode_and_checks_it(capsys):
+    """--grad: the reverse-mode gradient of the final mean normal force through the
+    checkpointed rollout equals a central difference (float64: both to ~1e-9 here)."""
+    assert main(["bench", "lattice", "--n", "4", "--steps", "16", "--grad"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["particles"] == 64 and rec["steps"] == 16 and rec["checkpoint_block"] == 4
+    assert rec["grad_seconds"] > 0 and rec["forward_seconds"] > 0
+    assert rec["grad_over_forward"] == rec["grad_seconds"] / rec["forward_seconds"]
+    # the gradient bench's own forward value is the plain bench's
+    assert rec["value"] == pytest.approx(rec["mean_normal_force_final"], rel=1e-12)
+    assert rec["dvalue_dlog_k_maxwell"] != 0.0
+    assert rec["grad_fd_rel_err"] < 1e-6
