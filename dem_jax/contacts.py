@@ -33,10 +33,9 @@ particle slots, or ``(W, P)``: walls); vectors carry their component axis first,
 ``(dim,) + B``, and Kelvin states their unit axis first, ``(N,) + B`` / ``(N, dim) + B``. Dot
 products, norms and sums over units are written out component by component: on XLA:CPU a
 reduction over a small trailing axis compiles to a slow loop, while these stay fused
-elementwise arithmetic (first seen with a throw-away micro-benchmark: the projection onto the
-contact plane as trailing-axis sums took 7.3 ms of a 17 ms step at 8000 particles; the pieces
-of the current step are timed in benchmarks/results/engine_profile.md). Sums over the slot axis
-stay ``jnp.sum``: written out by hand they were slower (same profile).
+elementwise arithmetic (the pieces of the step are timed in
+benchmarks/results/engine_profile.md). Sums over the slot axis stay ``jnp.sum``: written out by
+hand they were slower (same profile).
 """
 
 from __future__ import annotations
@@ -174,8 +173,7 @@ def pair_law(
     normal, f_n = scalar_step(coeffs_n, state.normal, du_n, per_contact)
     # Stored once (no-op scatters, see neighbors._materialize): f_applied, v_t and the trial
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
-    # in, re-reading the whole shear history (with the two-stage geometry of the step: 1.4-1.5x,
-    # benchmarks/results/engine_profile.md, section 2026-12-12).
+    # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
     force = -f_applied * n
     shear, f_t = None, None

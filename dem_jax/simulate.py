@@ -477,9 +477,7 @@ def make_simulation(scene: Scene) -> Simulation:
         active = ok & (overlap > 0)
         # Store the shared geometry once, in two stages (n, overlap, active; then v_rel, computed
         # from them): XLA:CPU would otherwise recompute it inside each of the ~20 fusions that
-        # read it (stored at all: 1.5x in float64, 1.3x in float32, 67c0519 vs 64651be; in two
-        # stages, with the stores in ct.pair_law: 1.4-1.5x more, benchmarks/results/
-        # engine_profile.md, section 2026-12-12).
+        # read it (measured: benchmarks/results/engine_profile.md).
         n, overlap, active = materialize(n, overlap, active)
         v_rel = vel_t[:, j] - vel_t[:, None, :]
         if scene.rotation:
