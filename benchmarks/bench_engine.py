@@ -746,7 +746,7 @@ def profile_pieces(setup, sys0, prep) -> dict:
 
     from dem_jax import contacts as ct
     from dem_jax import creep
-    from dem_jax.neighbors import _materialize
+    from dem_jax.fusion import materialize as _materialize
     from dem_jax.rollout import make_rollout
     from dem_jax.simulate import remap_contacts
     from dem_jax.space import displacement_fn, wrap_fn

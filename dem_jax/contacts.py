@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 
 from dem_jax import creep
-from dem_jax.neighbors import _materialize as materialize
+from dem_jax.fusion import materialize
 
 
 class ContactState(NamedTuple):

@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.fusion import materialize
 from dem_jax.space import check_geometry, displacement_fn, min_image, wrap_fn
 
 __all__ = ["METHODS", "NeighborFns", "NeighborList", "match_slots", "neighbor_list"]
@@ -163,25 +164,6 @@ def _take_along_rows(arr: jax.Array, idx: jax.Array) -> jax.Array:
     return _take(arr.reshape(-1), rows + idx)
 
 
-def _materialize(*xs):
-    """Store small shared intermediates in memory (a no-op scatter XLA cannot fuse away).
-
-    XLA:CPU otherwise recomputes a cheap producer chain (e.g. the cell coordinates from the
-    positions) inside every fusion that reads it, up to once per candidate.
-    ``lax.optimization_barrier`` does not help there: XLA:CPU removes it before fusion.
-    """
-    out = []
-    for x in xs:
-        if _MATERIALIZE:  # a one-element scatter: its operand must exist as a buffer
-            first = (0,) * x.ndim
-            x = x.at[first].set(x[first], mode="promise_in_bounds")
-        out.append(x)
-    return tuple(out) if len(out) > 1 else out[0]
-
-
-_MATERIALIZE = True
-
-
 def _sort_rows(x: jax.Array) -> jax.Array:
     """Sort each row of a small-width int array ``(P, S)`` ascending.
 
@@ -193,7 +175,7 @@ def _sort_rows(x: jax.Array) -> jax.Array:
     before = (x[:, None, :] < x[:, :, None]) | (
         (x[:, None, :] == x[:, :, None]) & (s[None, None, :] < s[None, :, None])
     )
-    rank = _materialize(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
+    rank = materialize(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
     return jnp.sum(jnp.where(rank[:, None, :] == s[None, :, None], x[:, None, :], 0), axis=2)
 
 
@@ -257,6 +239,282 @@ def _max_strip(counts: np.ndarray, periodic_last: bool) -> int:
     return int(total.max())
 
 
+# ----------------------------------------------------------------------------- cell-list stages
+#
+# The cell search as module-level stages with explicit static arguments (box, periodic, grid,
+# strip width), in the order the build runs them: cell_order -> strip_table -> strip_ranges ->
+# candidate_hits -> select_slots. Each is a pure jnp function, testable and timeable alone.
+
+
+class CellOrder(NamedTuple):
+    """Particles grouped by cell (stage 1 of the cell build); ``P`` particles.
+
+    u: (P, dim) int32 cell coordinates; row: (P,) int32 the row of cells (all axes but the
+    last) of each particle; c: (P,) int32 its cell along the last axis; ids: (P,) int32
+    arange; order: (P,) int32 particle ids in cell order (ids ascending within a cell);
+    start: (n_cells + 1,) int32 first sorted index of each cell; rank: (P,) int32 sorted
+    position of each particle; seg, seg_len: (P,) int32 first sorted index and length of
+    each particle's row.
+    """
+
+    u: jax.Array
+    row: jax.Array
+    c: jax.Array
+    ids: jax.Array
+    order: jax.Array
+    start: jax.Array
+    rank: jax.Array
+    seg: jax.Array
+    seg_len: jax.Array
+
+
+def cell_coords(pos: jax.Array, grid: tuple[int, ...], box: np.ndarray, periodic) -> jax.Array:
+    """Integer cell coordinates (P, dim) int32 of positions (P, dim) m, folded into the box on
+    periodic axes, clamped to the first/last layer on free ones (NaN -> cell 0)."""
+    n = np.asarray(grid)
+    scale = jnp.asarray(n / box, dtype=pos.dtype)
+    u = jnp.floor(wrap_fn(box, periodic)(pos) * scale)
+    u = jnp.where(jnp.isnan(u), 0, u)  # keeps every table index in range even for NaN input
+    u = jnp.clip(u, 0, jnp.asarray(n - 1, dtype=pos.dtype))
+    return u.astype(jnp.int32)
+
+
+def linear_cell(u: jax.Array, grid: tuple[int, ...]) -> jax.Array:
+    """Row-major linear cell index of cell coordinates ``u`` (..., dim)."""
+    strides = np.cumprod((grid[1:] + (1,))[::-1])[::-1]
+    lin = u[..., 0] * int(strides[0])
+    for a in range(1, len(grid)):
+        lin = lin + u[..., a] * int(strides[a])
+    return lin
+
+
+def sort_by_cell(lin: jax.Array, n_cells: int) -> tuple[jax.Array, jax.Array]:
+    """Permutation grouping particles by linear cell id ``lin`` (P,) (ids ascending within a
+    cell), and the cell starts: ``order`` (P,) int32, ``start`` (n_cells + 1,) int32 with
+    ``start[-1] == P``."""
+    n_part = lin.shape[0]
+    ids = jnp.arange(n_part, dtype=jnp.int32)
+    if n_cells * n_part < _PACKED_KEY_LIMIT:  # one packed int32 key (faster than argsort)
+        key = jax.lax.sort(lin * n_part + ids, is_stable=False)  # keys are unique
+        order = jax.lax.rem(key, jnp.int32(n_part))
+    elif jax.config.jax_enable_x64 and _PACKED_KEY_LIMIT > 0:
+        key = lin.astype(jnp.int64) * n_part + ids
+        order = jax.lax.rem(jax.lax.sort(key, is_stable=False), jnp.int64(n_part))
+        order = order.astype(jnp.int32)
+    else:
+        order = jax.lax.sort((lin, ids), num_keys=2, is_stable=False)[1]
+    counts = jnp.zeros(n_cells, jnp.int32).at[lin].add(1)
+    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts, dtype=jnp.int32)])
+    return order, start
+
+
+def cell_order(pos: jax.Array, grid: tuple[int, ...], box: np.ndarray, periodic) -> CellOrder:
+    """Stage 1: cells of the particles, sorted, and each one's place in its row of cells."""
+    n_part, dim = pos.shape
+    n_last = grid[-1]
+    ids = jnp.arange(n_part, dtype=jnp.int32)
+    u = cell_coords(pos, grid, box, periodic)
+    row = jnp.zeros((n_part,), jnp.int32)
+    for a in range(dim - 1):
+        row = row * grid[a] + u[:, a]
+    c = u[:, -1]
+    u, row, c = materialize(u, row, c)
+    order, start = sort_by_cell(row * n_last + c, int(np.prod(grid)))
+    rank = jnp.zeros(n_part, jnp.int32).at[order].set(ids)  # sorted position of each id
+    seg = _take(start, row * n_last)  # first sorted index of the particle's row
+    seg_len = _take(start, (row + 1) * n_last) - seg
+    return CellOrder(u, row, c, ids, order, start, rank, seg, seg_len)
+
+
+def strip_table(
+    pos: jax.Array, radius: jax.Array, co: CellOrder, mode: str, width: int
+) -> tuple[jax.Array, jax.Array]:
+    """Stage 2: the table the strips read from, in cell order.
+
+    Returns ``source`` (n_src,) int32, the particle id at each table entry, and ``table``
+    (dim + 1, n_src + width): rows x, (y, (z,)) r (m), padded by ``width``. For a periodic
+    last axis (``mode == "double"``) every row of cells is stored twice in a row, so that a
+    strip that wraps round the box is contiguous. Rows of components (SoA) because slices
+    of them gather faster than rows of a (n, dim) array.
+    """
+    dim = pos.shape[1]
+    if mode == "double":
+        first = _take(co.seg, co.order) + co.ids  # 2 seg + (p - seg) for the particle at sorted p
+        second = first + _take(co.seg_len, co.order)
+        source = jnp.zeros(2 * pos.shape[0], jnp.int32)
+        source = source.at[first].set(co.order, mode="promise_in_bounds")
+        source = source.at[second].set(co.order, mode="promise_in_bounds")
+    else:
+        source = co.order
+    table = jnp.stack(
+        [jnp.pad(_take(pos[:, a], source), (0, width)) for a in range(dim)]
+        + [jnp.pad(_take(radius, source), (0, width))],
+        axis=0,
+    )
+    return source, table
+
+
+def strip_ranges(
+    co: CellOrder, grid: tuple[int, ...], periodic, mode: str
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Stage 3: where each particle's strips lie in the table.
+
+    One strip per offset of the stencil over the other axes (:func:`_stencil`); strip ``m`` of
+    particle ``i`` is ``table[:, lo[i, m] : lo[i, m] + n_in[i, m]]``. Returns ``lo``, ``n_in``
+    (P, M) int32 and ``own`` (P,) int32, the particle's own table entry (not its own partner).
+    """
+    n_part, dim = co.u.shape
+    n_last = grid[-1]
+    u, c, start, rank = co.u, co.c, co.start, co.rank
+    stencil = _stencil(grid[:-1], periodic[:-1])
+    n_stencil = stencil.shape[0]
+    ok = jnp.ones((n_part, n_stencil), dtype=bool)
+    rn = jnp.zeros((n_part, n_stencil), jnp.int32)
+    for a in range(dim - 1):
+        ca = u[:, a][:, None] + jnp.asarray(stencil[:, a])[None, :]
+        if periodic[a]:
+            ca = jnp.where(ca < 0, ca + grid[a], jnp.where(ca >= grid[a], ca - grid[a], ca))
+        else:
+            ok = ok & (ca >= 0) & (ca < grid[a])
+        rn = rn * grid[a] + ca
+    rn, ok = materialize(jnp.where(ok, rn, 0) * n_last, ok)  # first cell of each row
+    if mode == "clip":
+        a0 = jnp.maximum(c - _SUBDIV, 0)[:, None]
+        b0 = jnp.minimum(c + _SUBDIV + 1, n_last)[:, None]
+        lo = _take(start, rn + a0)
+        hi = _take(start, rn + b0)
+        own = rank
+    elif mode == "whole":
+        lo = _take(start, rn)
+        hi = _take(start, rn + n_last)
+        own = rank
+    else:
+        wraps = c < _SUBDIV
+        a0 = jnp.where(wraps, c - _SUBDIV + n_last, c - _SUBDIV)[:, None]
+        b0 = a0 + 2 * _SUBDIV + 1  # in [1, 2 n_last)
+        s0 = _take(start, rn)
+        row_len = _take(start, rn + n_last) - s0
+        lo = s0 + _take(start, rn + a0)  # = 2 s0 + (start[a0] - s0)
+        hi = jnp.where(
+            b0 <= n_last,
+            s0 + _take(start, rn + jnp.minimum(b0, n_last)),
+            s0 + row_len + _take(start, rn + jnp.maximum(b0 - n_last, 0)),
+        )
+        own = co.seg + rank + jnp.where(wraps, co.seg_len, 0)  # 2 seg + offset (+ row if wrapped)
+    n_in = jnp.where(ok, hi - lo, 0)  # (P, M)
+    lo = jnp.where(ok, lo, 0)
+    return materialize(lo, n_in, own)
+
+
+def candidate_hits(
+    pos: jax.Array,
+    radius: jax.Array,
+    table: jax.Array,
+    lo: jax.Array,
+    n_in: jax.Array,
+    own: jax.Array,
+    width: int,
+    box: np.ndarray,
+    periodic,
+    cutoff_pad: float,
+) -> jax.Array:
+    """Stage 4: test the candidates, (P, M, width) windows gathered as contiguous slices.
+
+    Returns ``hit`` bool (P, M, width): entry ``w`` of strip ``m`` is a neighbour of particle
+    ``i`` (eq. N1 with the minimum image on periodic axes), excluding ``i`` itself.
+    """
+    dim = pos.shape[1]
+    dtype = pos.dtype
+    inv = np.where(np.asarray(periodic), 1.0 / box, 0.0)
+    win = jax.vmap(
+        jax.vmap(lambda s: jax.lax.dynamic_slice(table, (jnp.int32(0), s), (dim + 1, width)))
+    )(lo)  # (P, M, dim + 1, width)
+    w = jnp.arange(width, dtype=jnp.int32)
+    valid = (w[None, None, :] < n_in[:, :, None]) & (
+        lo[:, :, None] + w[None, None, :] != own[:, None, None]
+    )
+    d2 = jnp.zeros(valid.shape, dtype)
+    for a in range(dim):
+        da = win[:, :, a, :] - pos[:, a][:, None, None]
+        if periodic[a]:
+            da = min_image(da, box[a], inv[a])
+        d2 = d2 + da * da
+    pad = jnp.asarray(cutoff_pad, dtype)
+    return valid & _within(d2, radius[:, None, None], win[:, :, dim, :], pad)
+
+
+def select_slots(
+    hit: jax.Array, lo: jax.Array, source: jax.Array, slots: int
+) -> tuple[jax.Array, jax.Array]:
+    """Stage 5: slot ``s`` takes the ``s``-th hit in strip order; rows sorted by id.
+
+    The hits are packed into 32-bit words, the word of hit ``s`` found from the running
+    popcount and its bit by a 5-step binary search on popcounts of the masked word. Returns
+    ``idx`` (P, slots) int32 (partners ascending, sentinel ``P`` in empty slots) and
+    ``count`` (P,) int32, the hits per particle (may exceed ``slots``: overflow).
+    """
+    n_part, n_stencil, width = hit.shape
+    n_src = source.shape[0]
+    wps = -(-width // 32)  # words per strip
+    if wps > 1:
+        hit = jnp.pad(hit, ((0, 0), (0, 0), (0, wps * 32 - width)))
+    n_words = n_stencil * wps
+    hit = hit.reshape(n_part, n_words, hit.shape[-1] // wps)
+    shifts = jnp.arange(hit.shape[-1], dtype=jnp.uint32)
+    words = jnp.sum(hit.astype(jnp.uint32) << shifts, axis=-1, dtype=jnp.uint32)
+    words = materialize(words)
+    pc = jax.lax.population_count(words).astype(jnp.int32)
+    running = [pc[:, 0]]
+    for j in range(1, n_words):
+        running.append(running[-1] + pc[:, j])
+    incl = materialize(jnp.stack(running, axis=1))  # (P, NW) hits up to word j
+    count = incl[:, -1]
+    s = jnp.arange(slots, dtype=jnp.int32)
+    jw = jnp.sum(incl[:, None, :-1] <= s[None, :, None], axis=2, dtype=jnp.int32)
+    jw = materialize(jw)  # (P, S) the word holding hit s
+    has = s[None, :] < count[:, None]
+    word = _take_along_rows(words, jw)
+    excl = _take_along_rows(incl, jw) - jax.lax.population_count(word).astype(jnp.int32)
+    k = s[None, :] - excl  # rank of the hit within its word
+    bit = jnp.zeros(word.shape, jnp.uint32)
+    for step in (16, 8, 4, 2, 1):
+        mid = bit + jnp.uint32(step)
+        below = jax.lax.population_count(word & ((jnp.uint32(1) << mid) - jnp.uint32(1)))
+        bit = jnp.where(below.astype(jnp.int32) <= k, mid, bit)
+    if wps == 1:
+        g = _take_along_rows(lo, jw) + bit.astype(jnp.int32)
+    else:
+        strip = jax.lax.div(jw, jnp.int32(wps))
+        g = _take_along_rows(lo, strip) + (jw - strip * wps) * 32
+        g = g + bit.astype(jnp.int32)
+    partner = jnp.where(has, _take(source, jnp.clip(g, 0, n_src - 1)), jnp.int32(n_part))
+    partner = materialize(partner)
+    return _sort_rows(partner), count
+
+
+def build_cell(
+    pos: jax.Array,
+    radius: jax.Array,
+    nl: NeighborList,
+    box: np.ndarray,
+    periodic,
+    cutoff_pad: float,
+    r_max: float,
+):
+    """The cell build: the five stages. Returns (max_count, max_strip, overflow, idx)."""
+    grid, width, slots = nl.grid, nl.cell_capacity, nl.idx.shape[1]
+    mode = _strip_mode(grid[-1], periodic[-1])
+    co = cell_order(pos, grid, box, periodic)
+    source, table = strip_table(pos, radius, co, mode, width)
+    lo, n_in, own = strip_ranges(co, grid, periodic, mode)
+    max_strip = jnp.max(n_in)
+    hit = candidate_hits(pos, radius, table, lo, n_in, own, width, box, periodic, cutoff_pad)
+    idx, count = select_slots(hit, lo, source, slots)
+    max_count = jnp.max(count)
+    over = (max_count > slots) | (max_strip > width) | (jnp.max(radius) > r_max)
+    return max_count, max_strip, over, idx
+
+
 # ----------------------------------------------------------------------------- factory
 
 
@@ -316,196 +574,12 @@ def neighbor_list(
     capacity_default = capacity
     cell_capacity_default = cell_capacity
     disp = displacement_fn(box_np, periodic)
-    wrap = wrap_fn(box_np, periodic)
-    inv_np = np.where(np.asarray(periodic), 1.0 / box_np, 0.0)
 
     def _dtypes(pos, radius):
         pos = jnp.asarray(pos)
         if not jnp.issubdtype(pos.dtype, jnp.floating):
             pos = pos.astype(jnp.result_type(float))
         return pos, jnp.asarray(radius).astype(pos.dtype)
-
-    def _cell_coords(pos: jax.Array, grid: tuple[int, ...]) -> jax.Array:
-        """Integer cell coordinates (P, dim), folded (periodic) or clamped (free)."""
-        n = np.asarray(grid)
-        scale = jnp.asarray(n / box_np, dtype=pos.dtype)
-        u = jnp.floor(wrap(pos) * scale)
-        u = jnp.where(jnp.isnan(u), 0, u)  # keeps every table index in range even for NaN input
-        u = jnp.clip(u, 0, jnp.asarray(n - 1, dtype=pos.dtype))
-        return u.astype(jnp.int32)
-
-    def _linear(u: jax.Array, grid: tuple[int, ...]) -> jax.Array:
-        strides = np.cumprod((grid[1:] + (1,))[::-1])[::-1]
-        lin = u[..., 0] * int(strides[0])
-        for a in range(1, len(grid)):
-            lin = lin + u[..., a] * int(strides[a])
-        return lin
-
-    # ------------------------------------------------------------------ cell build
-
-    def _sorted_by_cell(lin: jax.Array, n_cells: int):
-        """Permutation grouping particles by cell (ids ascending within a cell) and cell starts.
-
-        Returns ``order`` (P,) int32 and ``start`` (n_cells + 1,) int32, the first sorted index
-        of each cell (``start[-1] == P``).
-        """
-        n_part = lin.shape[0]
-        ids = jnp.arange(n_part, dtype=jnp.int32)
-        if n_cells * n_part < _PACKED_KEY_LIMIT:  # one packed int32 key: ~5x faster than argsort
-            key = jax.lax.sort(lin * n_part + ids, is_stable=False)  # keys are unique
-            order = jax.lax.rem(key, jnp.int32(n_part))
-        elif jax.config.jax_enable_x64 and _PACKED_KEY_LIMIT > 0:
-            key = lin.astype(jnp.int64) * n_part + ids
-            order = jax.lax.rem(jax.lax.sort(key, is_stable=False), jnp.int64(n_part))
-            order = order.astype(jnp.int32)
-        else:
-            order = jax.lax.sort((lin, ids), num_keys=2, is_stable=False)[1]
-        counts = jnp.zeros(n_cells, jnp.int32).at[lin].add(1)
-        start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts, dtype=jnp.int32)])
-        return order, start
-
-    def _build_cell(pos, radius, nl):
-        n_part = pos.shape[0]
-        slots = nl.idx.shape[1]
-        grid = nl.grid
-        width = nl.cell_capacity  # particles read per strip
-        n_last = grid[-1]
-        n_cells = int(np.prod(grid))
-        mode = _strip_mode(n_last, periodic[-1])
-        dtype = pos.dtype
-        ids = jnp.arange(n_part, dtype=jnp.int32)
-        sentinel = jnp.int32(n_part)
-
-        # Cells, sort, and each particle's place in its row of cells along the last axis.
-        u = _cell_coords(pos, grid)
-        row = jnp.zeros((n_part,), jnp.int32)
-        for a in range(dim - 1):
-            row = row * grid[a] + u[:, a]
-        c = u[:, -1]
-        u, row, c = _materialize(u, row, c)
-        order, start = _sorted_by_cell(row * n_last + c, n_cells)
-        rank = jnp.zeros(n_part, jnp.int32).at[order].set(ids)  # sorted position of each id
-        seg = _take(start, row * n_last)  # first sorted index of the particle's row
-        seg_len = _take(start, (row + 1) * n_last) - seg
-
-        # Table the strips read from (sorted order). For a periodic last axis every row is
-        # stored twice in a row ([row][row]), so that a strip that wraps is contiguous.
-        if mode == "double":
-            first = _take(seg, order) + ids  # 2 seg + (p - seg) for the particle at sorted p
-            second = first + _take(seg_len, order)
-            source = jnp.zeros(2 * n_part, jnp.int32)
-            source = source.at[first].set(order, mode="promise_in_bounds")
-            source = source.at[second].set(order, mode="promise_in_bounds")
-        else:
-            source = order
-        n_src = source.shape[0]
-        table = jnp.stack(
-            [jnp.pad(_take(pos[:, a], source), (0, width)) for a in range(dim)]
-            + [jnp.pad(_take(radius, source), (0, width))],
-            axis=0,
-        )  # (dim + 1, n_src + width): rows x, (y, (z,)) r; SoA slices gather ~3x faster
-
-        # Strips: one per offset of the other axes; strip m is table[lo[:, m] : lo + n_in].
-        stencil = _stencil(grid[:-1], periodic[:-1])
-        n_stencil = stencil.shape[0]
-        ok = jnp.ones((n_part, n_stencil), dtype=bool)
-        rn = jnp.zeros((n_part, n_stencil), jnp.int32)
-        for a in range(dim - 1):
-            ca = u[:, a][:, None] + jnp.asarray(stencil[:, a])[None, :]
-            if periodic[a]:
-                ca = jnp.where(ca < 0, ca + grid[a], jnp.where(ca >= grid[a], ca - grid[a], ca))
-            else:
-                ok = ok & (ca >= 0) & (ca < grid[a])
-            rn = rn * grid[a] + ca
-        rn, ok = _materialize(jnp.where(ok, rn, 0) * n_last, ok)  # first cell of each row
-        if mode == "clip":
-            a0 = jnp.maximum(c - _SUBDIV, 0)[:, None]
-            b0 = jnp.minimum(c + _SUBDIV + 1, n_last)[:, None]
-            lo = _take(start, rn + a0)
-            hi = _take(start, rn + b0)
-            own = rank
-        elif mode == "whole":
-            lo = _take(start, rn)
-            hi = _take(start, rn + n_last)
-            own = rank
-        else:
-            wraps = c < _SUBDIV
-            a0 = jnp.where(wraps, c - _SUBDIV + n_last, c - _SUBDIV)[:, None]
-            b0 = a0 + 2 * _SUBDIV + 1  # in [1, 2 n_last)
-            s0 = _take(start, rn)
-            row_len = _take(start, rn + n_last) - s0
-            lo = s0 + _take(start, rn + a0)  # = 2 s0 + (start[a0] - s0)
-            hi = jnp.where(
-                b0 <= n_last,
-                s0 + _take(start, rn + jnp.minimum(b0, n_last)),
-                s0 + row_len + _take(start, rn + jnp.maximum(b0 - n_last, 0)),
-            )
-            own = seg + rank + jnp.where(wraps, seg_len, 0)  # 2 seg + offset (+ row if wrapped)
-        n_in = jnp.where(ok, hi - lo, 0)  # (P, M)
-        lo = jnp.where(ok, lo, 0)
-        lo, n_in, own = _materialize(lo, n_in, own)
-        max_strip = jnp.max(n_in)
-
-        # Test the candidates: (P, M, width) windows gathered as contiguous slices.
-        win = jax.vmap(
-            jax.vmap(lambda s: jax.lax.dynamic_slice(table, (jnp.int32(0), s), (dim + 1, width)))
-        )(lo)  # (P, M, dim + 1, width)
-        w = jnp.arange(width, dtype=jnp.int32)
-        valid = (w[None, None, :] < n_in[:, :, None]) & (
-            lo[:, :, None] + w[None, None, :] != own[:, None, None]
-        )
-        d2 = jnp.zeros(valid.shape, dtype)
-        for a in range(dim):
-            da = win[:, :, a, :] - pos[:, a][:, None, None]
-            if periodic[a]:
-                da = min_image(da, box_np[a], inv_np[a])
-            d2 = d2 + da * da
-        pad = jnp.asarray(cutoff_pad, dtype)
-        hit = valid & _within(d2, radius[:, None, None], win[:, :, dim, :], pad)
-
-        # Pack hits into 32-bit words, (P, NW) with wps words per strip.
-        wps = -(-width // 32)
-        if wps > 1:
-            hit = jnp.pad(hit, ((0, 0), (0, 0), (0, wps * 32 - width)))
-        n_words = n_stencil * wps
-        hit = hit.reshape(n_part, n_words, hit.shape[-1] // wps)
-        shifts = jnp.arange(hit.shape[-1], dtype=jnp.uint32)
-        words = jnp.sum(hit.astype(jnp.uint32) << shifts, axis=-1, dtype=jnp.uint32)
-
-        # Slot s takes the s-th hit (in strip order): find its word from the running popcount,
-        # then its bit by a 5-step binary search on popcounts of the masked word.
-        words = _materialize(words)
-        pc = jax.lax.population_count(words).astype(jnp.int32)
-        running = [pc[:, 0]]
-        for j in range(1, n_words):
-            running.append(running[-1] + pc[:, j])
-        incl = _materialize(jnp.stack(running, axis=1))  # (P, NW) hits up to word j
-        count = incl[:, -1]
-        s = jnp.arange(slots, dtype=jnp.int32)
-        jw = jnp.sum(incl[:, None, :-1] <= s[None, :, None], axis=2, dtype=jnp.int32)
-        jw = _materialize(jw)  # (P, S) the word holding hit s
-        has = s[None, :] < count[:, None]
-        word = _take_along_rows(words, jw)
-        excl = _take_along_rows(incl, jw) - jax.lax.population_count(word).astype(jnp.int32)
-        k = s[None, :] - excl  # rank of the hit within its word
-        bit = jnp.zeros(word.shape, jnp.uint32)
-        for step in (16, 8, 4, 2, 1):
-            mid = bit + jnp.uint32(step)
-            below = jax.lax.population_count(word & ((jnp.uint32(1) << mid) - jnp.uint32(1)))
-            bit = jnp.where(below.astype(jnp.int32) <= k, mid, bit)
-        if wps == 1:
-            g = _take_along_rows(lo, jw) + bit.astype(jnp.int32)
-        else:
-            strip = jax.lax.div(jw, jnp.int32(wps))
-            g = _take_along_rows(lo, strip) + (jw - strip * wps) * 32
-            g = g + bit.astype(jnp.int32)
-        partner = jnp.where(has, _take(source, jnp.clip(g, 0, n_src - 1)), sentinel)
-        partner = _materialize(partner)
-        idx = _sort_rows(partner)
-
-        max_count = jnp.max(count)
-        over = (max_count > slots) | (max_strip > width) | (jnp.max(radius) > r_max)
-        return max_count, max_strip, over, idx
 
     # ------------------------------------------------------------------ all-pairs build
 
@@ -524,6 +598,9 @@ def neighbor_list(
             key = jnp.pad(key, ((0, 0), (0, slots - n_part)), constant_values=n_part)
         max_count = jnp.max(count)
         return max_count, jnp.int32(0), max_count > slots, key[:, :slots]
+
+    def _build_cell(pos, radius, nl):
+        return build_cell(pos, radius, nl, box_np, periodic, cutoff_pad, r_max)
 
     _impl = _build_cell if method == "cell" else _build_all_pairs
 
@@ -619,7 +696,7 @@ def neighbor_list(
             grid = _grid_shape(box_np, cell_min, n_part)
             ccap = cell_capacity if cell_capacity is not None else cell_capacity_default
             if ccap is None:
-                lin = np.asarray(_linear(_cell_coords(pos, grid), grid))
+                lin = np.asarray(linear_cell(cell_coords(pos, grid, box_np, periodic), grid))
                 counts = np.bincount(lin, minlength=int(np.prod(grid))).reshape(grid)
                 most = _max_strip(counts, periodic[-1])
                 ccap = most + _CELL_SLACK + int(math.ceil(_CELL_SLACK_FRACTION * most))
@@ -671,7 +748,7 @@ def match_slots(old_idx: jax.Array, new_idx: jax.Array, sentinel) -> tuple[jax.A
       ``(src, found)``: ``src`` int32 ``(P, S_new)``, the old slot (0 where not found);
       ``found`` bool ``(P, S_new)``, False for empty new slots and for new partners.
     """
-    eq = new_idx[:, :, None] == old_idx[:, None, :]
-    found = jnp.any(eq, axis=2) & (new_idx != sentinel)
-    src = jnp.argmax(eq, axis=2).astype(jnp.int32)
+    eq = (old_idx[:, :, None] == new_idx[:, None, :]) & (new_idx < sentinel)[:, None, :]
+    found = jnp.any(eq, axis=1)  # (P, S_new)
+    src = jnp.argmax(eq, axis=1).astype(jnp.int32)
     return jnp.where(found, src, 0), found

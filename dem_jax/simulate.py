@@ -37,8 +37,8 @@ import numpy as np
 from dem_jax import contacts as ct
 from dem_jax import creep
 from dem_jax import walls as wl
-from dem_jax.neighbors import NeighborList, neighbor_list
-from dem_jax.neighbors import _materialize as materialize
+from dem_jax.fusion import materialize
+from dem_jax.neighbors import NeighborList, match_slots, neighbor_list
 from dem_jax.space import displacement_fn, two_sum, wrap_fn
 
 
@@ -332,11 +332,10 @@ class Simulation(NamedTuple):
 
 def remap_contacts(old_idx, new_idx, cs, sentinel: int):
     """Carry each contact's state from its slot in ``old_idx`` (P, S_old) to the slot of the same
-    partner in ``new_idx`` (P, S_new); new partners start at rest. Widths may differ. State
-    leaves are slot-major, ``lead + (S, P)``."""
-    eq = (old_idx[:, :, None] == new_idx[:, None, :]) & (new_idx < sentinel)[:, None, :]
-    found = jnp.any(eq, axis=1).T  # (S_new, P)
-    src = jnp.argmax(eq, axis=1).T
+    partner in ``new_idx`` (P, S_new) (:func:`dem_jax.neighbors.match_slots`); new partners start
+    at rest. Widths may differ. State leaves are slot-major, ``lead + (S, P)``."""
+    src, found = match_slots(old_idx, new_idx, sentinel)
+    src, found = src.T, found.T  # (S_new, P), slot-major like the state
 
     def take(x):
         idx = jnp.broadcast_to(src, x.shape[:-2] + src.shape)

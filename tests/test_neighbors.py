@@ -362,3 +362,82 @@ def test_bad_input_is_rejected():
     pos[3] = np.nan
     out = fns.build(jnp.asarray(pos), jnp.full(50, 0.1), nl)
     assert np.all((np.asarray(out.idx) >= 0) & (np.asarray(out.idx) <= 50))
+
+
+# ----------------------------------------------------------------------------- the stages
+
+
+@pytest.mark.parametrize("box,periodic,n,seeds", CASES[:4])
+def test_strips_cover_every_neighbour_and_hits_are_the_pairs(box, periodic, n, seeds):
+    """Stages 1-4 alone (no slot selection): every brute-force pair (i, j) lies in one of i's
+    strips, and the candidate hits are exactly the brute-force pairs, each once (no candidate
+    seen twice, so the strips of one particle do not overlap)."""
+    from dem_jax import neighbors as nb
+
+    box = np.asarray(box)
+    pos, rad = scene(seeds[0], box, periodic, n)
+    nl = neighbor_list(box, periodic, 40, PAD, R_MAX).allocate(pos, rad)
+    grid, width = nl.grid, nl.cell_capacity
+    mode = nb._strip_mode(grid[-1], periodic[-1])
+    pos_j, rad_j = jnp.asarray(pos), jnp.asarray(rad)
+    co = nb.cell_order(pos_j, grid, box, periodic)
+    source, table = nb.strip_table(pos_j, rad_j, co, mode, width)
+    lo, n_in, own = nb.strip_ranges(co, grid, periodic, mode)
+    assert int(jnp.max(n_in)) <= width
+    hit = np.asarray(
+        nb.candidate_hits(pos_j, rad_j, table, lo, n_in, own, width, box, periodic, PAD)
+    )
+    src = np.asarray(source)
+    lo, n_in = np.asarray(lo), np.asarray(n_in)
+    found = {}
+    for i, m, w in zip(*np.nonzero(hit), strict=True):
+        j = int(src[lo[i, m] + w])
+        found[(int(i), j)] = found.get((int(i), j), 0) + 1
+    expected = brute_force(pos, rad, box, periodic, PAD)
+    assert set(found) == {(int(i), int(j)) for i, j in zip(*np.nonzero(expected), strict=True)}
+    assert max(found.values()) == 1
+    in_strip = set()
+    for i in range(n):
+        for m in range(lo.shape[1]):
+            in_strip.update((i, int(src[k])) for k in range(lo[i, m], lo[i, m] + n_in[i, m]))
+    assert {p for p in found} <= in_strip
+
+
+def test_select_slots_takes_the_hits_in_strip_order_and_counts_them():
+    """Stage 5 on a synthetic hit array: slot s holds the s-th hit's particle, rows sorted by
+    id, the sentinel P in empty slots, and the count includes hits beyond the capacity;
+    widths over 32 (two words per strip) included."""
+    from dem_jax import neighbors as nb
+
+    rng = np.random.default_rng(0)
+    for width in (7, 40):
+        n_part, n_strip, slots = 9, 3, 6
+        hit = rng.random((n_part, n_strip, width)) < 0.08
+        n_src = n_strip * width + 5
+        source = rng.permutation(n_src).astype(np.int32) % n_part
+        lo = rng.integers(0, 5, (n_part, n_strip)).astype(np.int32)
+        for m in range(n_strip):
+            lo[:, m] += m * width  # strips do not overlap
+        idx, count = nb.select_slots(jnp.asarray(hit), jnp.asarray(lo), jnp.asarray(source), slots)
+        for i in range(n_part):
+            hits = [
+                int(source[lo[i, m] + w])
+                for m in range(n_strip)
+                for w in range(width)
+                if hit[i, m, w]
+            ]
+            assert int(count[i]) == len(hits)
+            kept = sorted(hits[:slots]) + [n_part] * (slots - min(slots, len(hits)))
+            assert list(np.asarray(idx[i])) == kept
+
+
+def test_materialize_keeps_values_and_gradients_and_stores_the_array():
+    from dem_jax.fusion import materialize
+
+    x = jnp.linspace(-1.0, 2.0, 7)
+    y, z = materialize(jnp.sin(x), jnp.float64(3.0))
+    assert np.array_equal(np.asarray(y), np.asarray(jnp.sin(x))) and float(z) == 3.0
+    g = jax.grad(lambda v: jnp.sum(materialize(v * v)))(x)
+    assert np.array_equal(np.asarray(g), np.asarray(2 * x))
+    hlo = jax.jit(lambda v: materialize(jnp.exp(v)) * 2).lower(x).compile().as_text()
+    assert "scatter" in hlo  # the store XLA cannot fuse away is what the helper is for
