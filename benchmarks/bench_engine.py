@@ -1534,7 +1534,7 @@ def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
         "gather `x.T[:, j]`\n(XLA turns that into a particle-major `(P*S, 3)` gather read "
         "transposed by every consumer);\n"
         "materialised geometry: `n, overlap, active, v_rel, arm` stored once "
-        "(`neighbors._materialize`, a no-op scatter)\ninstead of recomputed in every consumer "
+        "(`fusion.materialize`, a no-op scatter)\ninstead of recomputed in every consumer "
         "fusion; slot sums written out: `sum(x[:, k] for k in range(S))` instead\nof "
         "`jnp.sum(x, axis=1)` (a reduction kernel). `agreement` after 20 steps vs the engine's "
         "rollout: relative\ndifference of the mean applied normal force; max |position "
