@@ -1,6 +1,7 @@
 """Creep curves on disk: a small CSV format, its loader (with clear errors) and writer.
 
-Format (UTF-8 text, one header line, comma-separated numbers)::
+Format (UTF-8 text, one header line, comma-separated numbers; a leading byte-order mark, as a
+spreadsheet's "CSV UTF-8" export writes, and CRLF line ends are accepted)::
 
     # Free text comments are allowed anywhere before the header (e.g. a citation).
     # kind: compression          <- "shear" (J(t)) or "compression" (D(t)); required here or
@@ -185,7 +186,8 @@ def load_curve(
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" export starts with a byte-order mark
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise CurveError(f"creep curve file {str(path)!r} does not exist") from None
     except UnicodeDecodeError as e:

@@ -260,3 +260,20 @@ def test_dataclass_checks_in_memory():
         CreepCurve([1, 1], [1e-5, 2e-5], "shear")
     with pytest.raises(CurveError, match="equal length"):
         CreepCurve([0, 1, 2], [1e-5, 2e-5], "shear")
+
+
+@pytest.mark.parametrize(
+    "bom, newline", [(True, "\n"), (False, "\r\n"), (True, "\r\n")], ids=["bom", "crlf", "both"]
+)
+def test_spreadsheet_csv_bom_and_crlf(tmp_path, bom, newline):
+    # a spreadsheet's "CSV UTF-8" export: a byte-order mark before the first line, CRLF ends;
+    # the curve must read exactly as the plain file does (same kind, numbers and metadata)
+    text = "# kind: compression\n# material: PEG\ntime_s,compliance_per_Pa\n0,1e-5\n1,1.5e-5\n"
+    data = (b"\xef\xbb\xbf" if bom else b"") + text.replace("\n", newline).encode()
+    p = tmp_path / "sheet.csv"
+    p.write_bytes(data)
+    c = load_curve(p)
+    plain = load_curve(write(tmp_path, text, "plain.csv"))
+    assert c.kind == "compression" and c.metadata == plain.metadata == {"material": "PEG"}
+    np.testing.assert_array_equal(c.time, plain.time)
+    np.testing.assert_array_equal(c.compliance, plain.compliance)
