@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dem_jax.config import ConfigError, Field, apply_overrides, load_toml, resolve
+from fitting import progress
 
 DEFAULT_CONFIG_TOML = """\
 # dem-jax fit: closed-form ("bulk") fit of a creep compliance curve by N Kelvin units + one
@@ -93,10 +94,12 @@ BULK_SCHEMA = {
 
 
 class Mode(NamedTuple):
-    """A fit mode: its config schema and ``run(cfg, data_path, out_path, progress) -> dict``."""
+    """A fit mode: its config schema, ``run(cfg, data_path, out_path, progress) -> dict`` and
+    the progress printer its optimiser's callback signature takes (:mod:`fitting.progress`)."""
 
     schema: dict
     run: Callable
+    printer: Callable
 
 
 #: Modes known but not implemented yet, with the message given to the user.
@@ -328,31 +331,13 @@ def _dem_schema():
     return DEM_SCHEMA
 
 
-MODES: dict[str, Mode] = {"bulk": Mode(BULK_SCHEMA, run_bulk), "dem": Mode(None, _run_dem)}
+MODES: dict[str, Mode] = {
+    "bulk": Mode(BULK_SCHEMA, run_bulk, progress.bulk_printer),
+    "dem": Mode(None, _run_dem, progress.dem_printer),
+}
 
 
 # --------------------------------------------------------------------------- command line
-
-
-def _tty_progress():
-    """Progress printer for a terminal on stderr (None otherwise), at most every 0.5 s."""
-    if not sys.stderr.isatty():
-        return None
-    last = [-1.0]
-
-    def show(info: dict):
-        if info["elapsed"] - last[0] < 0.5 and info["phase"] != "adam":
-            return
-        last[0] = info["elapsed"]
-        parts = "  ".join(
-            f"N={n} loss {v:.3e} |g| {info['grad_norm'][n]:.1e}" for n, v in info["loss"].items()
-        )
-        print(
-            f"[fit] {info['phase']:5s} iter {info['iter']:5d}  {parts}  {info['elapsed']:6.1f} s",
-            file=sys.stderr,
-        )
-
-    return show
 
 
 def _fit_main(args) -> int:
@@ -379,15 +364,17 @@ def _fit_main(args) -> int:
         data = data_path(cfg["fit"]["data"], base)
         paths = _curve_paths([data] if len(args.data or []) <= 1 else args.data)
         out = Path(args.out) if args.out else Path(cfg["output"]["path"])
+        mode = MODES[cfg["fit"]["mode"]]
+        show = progress.for_terminal(mode.printer)
         if len(paths) == 1 and not data.is_dir():
-            summary = MODES[cfg["fit"]["mode"]].run(cfg, paths[0], out, _tty_progress())
+            summary = mode.run(cfg, paths[0], out, show)
         elif cfg["fit"]["mode"] != "bulk":
             raise ConfigError(
                 f"{len(paths)} curves given (several --data or a folder): only fit.mode = "
                 "'bulk' fits several curves at once; the DEM fit takes one curve"
             )
         else:
-            summary = run_bulk_many(cfg, paths, out, _tty_progress())
+            summary = run_bulk_many(cfg, paths, out, show)
     except (ConfigError, CurveError, FitError) as e:
         print(f"dem-jax fit: error: {e}", file=sys.stderr)
         return 2

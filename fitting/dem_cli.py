@@ -65,20 +65,6 @@ DEM_SCHEMA = {
 }
 
 
-def _progress_printer():
-    if not sys.stderr.isatty():
-        return None
-
-    def show(info):
-        print(
-            f"[fit dem] iter {info['iter']:3d}  loss {info['loss']:.3e}  |g| "
-            f"{info['grad_norm']:.2e}  {info['elapsed']:7.1f} s",
-            file=sys.stderr,
-        )
-
-    return show
-
-
 def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     """Bulk pre-fit, first guess, calibration, refinement, sensitivity; HDF5 + PNG."""
     import jax
@@ -119,7 +105,7 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         f["optimizer"],
         f["max_iter"],
         f["checkpoint"],
-        progress or _progress_printer(),
+        progress,
         starts=f["starts"],
         start_spread=f["start_spread"],
         seed=f["seed"],
