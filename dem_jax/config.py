@@ -167,3 +167,53 @@ def resolve(cfg: dict, schema: dict, prefix: str = "") -> dict:
 def load(path: str | Path, schema: dict, overrides: list[str] | None = None) -> dict:
     """Load a TOML file, apply ``--set`` overrides, resolve against ``schema``."""
     return resolve(apply_overrides(load_toml(path), overrides), schema)
+
+
+def without_none(cfg: dict) -> dict:
+    """A copy of a (resolved) config without its None values, at every depth: what a TOML file
+    (which has no null) holds, and what :func:`resolve` reads back to the same config."""
+    return {
+        k: without_none(v) if isinstance(v, dict) else v for k, v in cfg.items() if v is not None
+    }
+
+
+def _toml_key(k: str) -> str:
+    import json
+
+    return k if k and all(c.isalnum() or c in "_-" for c in k) else json.dumps(k)
+
+
+def _toml_value(v, key: str) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are TOML basic-string escapes
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x, key) for x in v) + "]"
+    raise TypeError(f"{key}: a {type(v).__name__} cannot be written to TOML")
+
+
+def dumps_toml(cfg: dict) -> str:
+    """TOML text of a config (tables; str, bool, int, float and lists of them; None values
+    left out): ``tomllib.loads(dumps_toml(c)) == without_none(c)``."""
+    lines: list[str] = []
+
+    def table(d: dict, prefix: str) -> None:
+        items = [(k, v) for k, v in d.items() if v is not None and not isinstance(v, dict)]
+        subs = [(k, v) for k, v in d.items() if isinstance(v, dict)]
+        if prefix and (items or not subs):
+            lines.append(f"[{prefix}]")
+        lines.extend(f"{_toml_key(k)} = {_toml_value(v, prefix + '.' + k)}" for k, v in items)
+        if items:
+            lines.append("")
+        for k, v in subs:
+            table(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
+
+    table(cfg, "")
+    return "\n".join(lines).rstrip("\n") + "\n"

@@ -47,8 +47,11 @@ import numpy as np
 import optax
 
 from dem_jax import creep, scenes
+from dem_jax.config import ConfigError, apply_overrides, without_none
 from dem_jax.rollout import make_rollout
+from dem_jax.scenes.common import bodies, check_dim, material_from_cfg, scene_from_cfg
 from dem_jax.scenes.setup import Setup
+from dem_jax.simulate import check_dt, stable_dt
 
 NAMES = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
 
@@ -99,6 +102,62 @@ def scene_overrides(p: creep.CreepParams, shear_ratio: float | None, duration: f
     return out
 
 
+def check_free(free) -> list:
+    """``fit.free`` as a list of parameter names; ConfigError naming the valid ones."""
+    if not isinstance(free, list | tuple) or not free:
+        raise ConfigError(f"fit.free must be a non-empty list of names from {list(NAMES)}")
+    bad = [f for f in free if f not in NAMES]
+    if bad:
+        raise ConfigError(f"fit.free: unknown parameter {bad[0]!r}; choose from {list(NAMES)}")
+    return list(free)
+
+
+def _softest_law(d_data, alpha: float, n_kelvin: int, t_max: float) -> creep.CreepParams:
+    """The softest contact law the data allow: all of D_max / alpha in the Maxwell spring, the
+    dashpots and Kelvin springs so stiff that they add nothing within t_max. Any law whose
+    contact compliance stays below D_max / alpha up to one step (the lattice-scaled guess of
+    :func:`contact_from_bulk`) has a step stiffness at least alpha / D_max (psi_0 >= 1/J(dt))."""
+    k = alpha / float(np.max(d_data))
+    stiff = 1e6 * k
+    return creep.CreepParams(k, stiff * t_max, [stiff] * n_kelvin, [stiff * t_max] * n_kelvin)
+
+
+def _scene_cfg(raw: dict, law: creep.CreepParams, shear_ratio, duration: float) -> dict:
+    """The resolved scene config with ``law`` as contact law (shear tied when the scene has a
+    ``[contact.shear]`` table), validated by the scene's own schema."""
+    has_shear = "shear" in raw.get("contact", {})
+    over = scene_overrides(law, shear_ratio if has_shear else None, duration)
+    return scenes.resolve_config(apply_overrides(raw, over))
+
+
+def preflight(scene_raw, t_data, d_data, n_kelvin, shear_ratio, free, overrides) -> dict:
+    """What :func:`fit_dem` will build, checked before any fitting work (no bulk fit, no packing):
+    ``fit.free``, the scene config with ``overrides`` applied (the scene's schema), and the
+    stable explicit step for the softest law the data allow (:func:`_softest_law`) at the mean
+    radius and the configured neighbour slots, an upper bound of the stable step the scene will
+    have with its first guess. Raises ConfigError naming the key; returns the resolved config.
+    """
+    check_free(free)
+    raw = apply_overrides(scene_raw, overrides)
+    t_data = np.asarray(t_data, float)
+    n = n_kelvin if isinstance(n_kelvin, int) else 1
+    radius = float(raw.get("particles", {}).get("radius", 1e-3))
+    law = _softest_law(d_data, 2.0 * radius, n, float(t_data.max()))
+    cfg = _scene_cfg(raw, law, shear_ratio, float(t_data.max()))
+    dim = check_dim(cfg)
+    material = material_from_cfg(cfg, walls=False)
+    b = bodies(np.asarray([cfg["particles"]["radius"]]), cfg)
+    scene = scene_from_cfg(cfg, dim, (1.0,) * dim, (False,) * dim, b, (), material)
+    try:
+        check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
+    except ValueError as e:
+        raise ConfigError(
+            f"the DEM fit's scene: {e} (checked before fitting, for the softest contact law "
+            "the curve allows: the first guess is at least as stiff)"
+        ) from None
+    return cfg
+
+
 @dataclasses.dataclass
 class Problem:
     """A DEM creep fit: the scene, the data and the differentiable loss."""
@@ -126,6 +185,33 @@ class Problem:
         wall_s = shear if mat.wall_shear is not None else None
         return mat._replace(normal=p, shear=shear, wall_normal=wall_n, wall_shear=wall_s)
 
+    @property
+    def dt(self) -> float:
+        return float(self.setup.sim.scene.dt)
+
+    def step_limit(self, theta) -> float:
+        """Stable explicit step (s) of the scene with the law of ``theta``
+        (:func:`dem_jax.simulate.stable_dt`, the bound every scene build enforces); +inf when
+        the scene config sets ``time.allow_unstable_dt``."""
+        if self.setup.cfg["time"]["allow_unstable_dt"]:
+            return math.inf
+        return stable_dt(self.setup.sim.scene, self.material(jnp.asarray(theta)))
+
+    def stable(self, theta) -> bool:
+        return self.dt <= self.step_limit(theta)
+
+    def check_step(self, theta, what: str) -> None:
+        """ConfigError naming ``what`` (an iterate) when the scene's dt exceeds its stable step
+        with the law of ``theta`` (the message of :func:`dem_jax.simulate.check_dt`)."""
+        limit = self.step_limit(theta)
+        if self.dt > limit:
+            raise ConfigError(
+                f"{what}: time.dt = {self.dt:.4g} s is above the stable explicit step "
+                f"{limit:.4g} s of the scene with that contact law (k_maxwell = "
+                f"{float(np.exp(theta[0])):.4g} N/m); lower time.dt in fit.scene_set, raise the "
+                "density / mass scaling, or set time.allow_unstable_dt = true for a study"
+            )
+
 
 def make_problem(
     scene_cfg_raw: dict,
@@ -137,25 +223,24 @@ def make_problem(
     checkpoint: bool = True,
     overrides: list | None = None,
 ) -> Problem:
-    """Build the scene with ``guess`` as contact law and the loss over the data."""
-    from dem_jax.config import apply_overrides
+    """Build the scene with ``guess`` as contact law and the loss over the data.
 
+    The scene's stable-step check (:func:`dem_jax.simulate.check_dt`) is the problem's
+    (:meth:`Problem.check_step`, a ConfigError naming the iterate) unless the scene config sets
+    ``time.allow_unstable_dt``."""
     t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
+    free = check_free(free)
     raw = apply_overrides(scene_cfg_raw, overrides)
     ramp = float(raw.get("load", {}).get("ramp", 0.0))
     duration = float(t_data.max() + 0.5 * ramp)
-    has_shear = "shear" in raw.get("contact", {})
-    cfg = scenes.resolve_config(
-        apply_overrides(raw, scene_overrides(guess, shear_ratio if has_shear else None, duration))
-    )
-    setup = scenes.build(cfg)
+    cfg = _scene_cfg(raw, guess, shear_ratio, duration)
+    unchecked = dict(cfg, time=dict(cfg["time"], allow_unstable_dt=True))
+    setup = scenes.build(unchecked)._replace(cfg=cfg)
     if setup.compliance is None:
         raise ValueError(f"scene kind {cfg['scene']['kind']!r} records no creep compliance")
+    has_shear = "shear" in raw.get("contact", {})
     n = guess.n_kelvin
     names = np.array(["k_maxwell", "c_maxwell"] + ["k_kelvin"] * n + ["c_kelvin"] * n)
-    bad = [f for f in free if f not in NAMES]
-    if bad:
-        raise ValueError(f"fit.free: unknown parameter {bad[0]!r}; choose from {list(NAMES)}")
     free_mask = np.isin(names, list(free))
     theta0 = _theta(guess)
     mask = t_data >= 2.0 * ramp  # past the ramp and its settling
@@ -193,7 +278,21 @@ def make_problem(
         return jnp.sum(r * r)
 
     problem.simulate, problem.loss, problem.residuals = simulate, loss, residuals
+    problem.check_step(theta0, "the starting contact law")
     return problem
+
+
+def fitted_scene_config(problem: Problem, theta) -> dict:
+    """The problem's resolved scene config with the law of ``theta`` (its shear law tied, wall
+    contacts on the particle laws, as :meth:`Problem.material`) and the scene settings the fit
+    ran (dt, mass scaling, duration, ...): ``dem-jax run`` of it simulates the fitted law."""
+    cfg = without_none(problem.setup.cfg)
+    wall = cfg["contact"].get("wall")
+    if wall is not None:  # the fit runs the walls on the particle laws
+        cfg["contact"]["wall"] = {k: v for k, v in wall.items() if k not in ("normal", "shear")}
+    law = problem.material(jnp.asarray(theta)).normal
+    ratio = problem.shear_ratio
+    return _scene_cfg(cfg, law, ratio, cfg["time"]["duration"])
 
 
 def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
@@ -203,6 +302,18 @@ def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
     rho = float(np.sum(d_sim[m] / problem.d_data[m]) / m.sum())  # mean ratio (relative weights)
     # D_sim = alpha_eff J_c: multiplying k and c by rho divides J_c (hence D_sim) by rho
     return np.asarray(theta) + math.log(rho), rho
+
+
+HELD = "held by the stable step"
+
+
+def _held_event(it: int, dt: float, limit: float, what: str) -> dict:
+    """The event of an iterate refused for the stable explicit step (``HELD`` in its text)."""
+    return {
+        "iter": it,
+        "event": f"{HELD}: the law needs dt <= {limit:.4g} s, the scene runs dt = {dt:.4g} s; "
+        f"{what}",
+    }
 
 
 @dataclasses.dataclass
@@ -231,7 +342,9 @@ def refine(
     ``"lbfgs"``: optax.lbfgs with its zoom line search (value and gradient reused);
     ``"adam"``: optax.adam after clipping the gradient to global norm ``clip``. A step whose
     gradient or loss is not finite is refused (the parameters stay), recorded in ``events``,
-    and the learning rate / line search restarts; three in a row stop the refinement.
+    and the learning rate / line search restarts; three in a row stop the refinement. An
+    iterate whose law needs a smaller step than the scene's dt stops the refinement at the best
+    accepted iterate (lbfgs, adam; logged) or is never accepted (lm).
     """
     if optimizer == "lm":
         return levenberg_marquardt(
@@ -270,6 +383,11 @@ def refine(
     bad = 0
     best_z, best = z, np.inf
     for it in range(max_iter):
+        if not problem.stable(full(z)):  # the update left the stable step: keep the best
+            limit = problem.step_limit(full(z))
+            events.append(_held_event(it, problem.dt, limit, "stopped at the best accepted one"))
+            z = best_z
+            break
         val, g = vg(z)
         val_f, gn = float(val), float(jnp.linalg.norm(jnp.where(free, g, 0.0)))
         if not (np.isfinite(val_f) and np.isfinite(gn)):
@@ -291,7 +409,7 @@ def refine(
         if gn < gtol:
             break
         z, state = update(z, state, val, g)
-    val, _ = vg(z)
+    val = vg(z)[0] if problem.stable(full(z)) else np.inf
     if np.isfinite(float(val)) and float(val) < best:
         best, best_z = float(val), z
         losses.append(best)
@@ -312,8 +430,11 @@ def levenberg_marquardt(
 
     Step: (J^T J + lam diag(J^T J)) delta = -J^T r over the free log parameters, each component
     limited to ``max_step`` (a factor e^0.5 = 1.65 per iteration) and the parameters kept within
-    a factor ``bound`` of the start (a unit cannot run off to zero compliance, and a much stiffer
-    contact would break the explicit step). Accepted when the loss falls (lam / 3), else
+    a factor ``bound`` of the start (a unit cannot run off to zero compliance). A trial step
+    whose law needs a smaller step than the scene's dt (:meth:`Problem.step_limit`) is refused
+    before it is simulated (lam * 4, a shorter step; logged once per iteration as
+    ``"held by the stable step"``), so every accepted iterate runs at the scene's dt as
+    ``dem-jax run`` would accept it. Accepted when the loss falls (lam / 3), else
     lam * 4 and retried. Stops when the gradient norm is below ``gtol``, the relative loss
     change below ``ftol``, or after ``max_iter`` Jacobians.
     """
@@ -365,10 +486,18 @@ def levenberg_marquardt(
         if gn < gtol:
             break
         a = jm.T @ jm
+        held = False
         for _ in range(12):
             step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-30), -g)
             step = np.clip(step, -max_step, max_step)
             step = np.clip(np.asarray(z) + step, lo, hi) - np.asarray(z)
+            limit = problem.step_limit(full(z + step))
+            if problem.dt > limit:  # the engine would refuse this law at the scene's dt
+                if not held:
+                    events.append(_held_event(it, problem.dt, limit, "trial step refused"))
+                held = True
+                lam *= 4.0
+                continue
             r_new = np.asarray(res_fn(z + step))
             new = float(r_new @ r_new)
             if np.isfinite(new) and new < cur:
@@ -434,8 +563,8 @@ def sensitivity(problem: Problem, theta) -> dict:
 def start_points(problem: Problem, theta, starts: int, spread: float = 0.3, seed: int = 0):
     """``starts`` log-parameter starts (starts, len(theta)): row 0 is ``theta``, the others move
     each free parameter by a factor exp(N(0, spread^2)) (numpy default_rng(seed)); fixed
-    parameters stay. A stiffer start may exceed the explicit step's stability: its rollout
-    then gives a non-finite loss and it is never chosen."""
+    parameters stay. A stiffer start may exceed the explicit step's stability: :func:`multi_start`
+    then skips it."""
     theta = np.asarray(theta, float)
     rng = np.random.default_rng(seed)
     out = [theta]
@@ -449,10 +578,16 @@ def multi_start(problem: Problem, thetas, max_iter: int = 8, optimizer: str = "l
     sharing the problem's compiled residual / Jacobian) and keep the best.
 
     Returns (best index, [RefineResult per start], [final loss per start]); a start whose final
-    loss is not finite counts as +inf. Raises ValueError if no start ends finite.
+    loss is not finite, or whose law needs a smaller step than the scene's dt (skipped, with an
+    event), counts as +inf. Raises ValueError if no start ends finite.
     """
     results, losses = [], []
     for th in np.asarray(thetas):
+        if not problem.stable(th):  # a jittered start stiffer than the scene's dt allows
+            ev = _held_event(0, problem.dt, problem.step_limit(th), "start skipped")
+            results.append(RefineResult(np.asarray(th), [], [], [ev], 0.0))
+            losses.append(math.inf)
+            continue
         r = refine(problem, th, max_iter, optimizer, **kw)
         final = float(r.loss_history[-1]) if r.loss_history else math.inf
         results.append(r)
@@ -514,7 +649,9 @@ def fit_dem(
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
-    calibration run -> refinement through the rollout.
+    calibration run -> refinement through the rollout. :func:`preflight` checks the inputs
+    first (before the bulk fit); the stable explicit step is checked again at the first guess,
+    the calibrated guess and every iterate (:func:`levenberg_marquardt`, :func:`refine`).
 
     ``starts`` > 1: multi-start refinement (:func:`start_points`, :func:`multi_start`): the
     calibrated guess and ``starts - 1`` jittered copies (log spread ``start_spread``) are each
@@ -524,20 +661,19 @@ def fit_dem(
 
     t0 = time.perf_counter()
     t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
-    from dem_jax.config import apply_overrides
-
-    ramp = float(apply_overrides(scene_raw, overrides).get("load", {}).get("ramp", 0.0))
+    if not (isinstance(starts, int) and starts >= 1):
+        raise ValueError(f"fit.starts must be an integer >= 1, got {starts!r}")
+    cfg = preflight(scene_raw, t_data, d_data, n_kelvin, shear_ratio, free, overrides)
+    ramp = float(cfg.get("load", {}).get("ramp", 0.0))
     keep = t_data >= 2.0 * ramp  # the points the loss uses
     bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
-    radius = float(scene_raw.get("particles", {}).get("radius", 1e-3))
-    guess = contact_from_bulk(bulk, 2.0 * radius)
+    guess = contact_from_bulk(bulk, 2.0 * cfg["particles"]["radius"])
     prob = make_problem(scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides)
     theta, rho = prob.theta_fixed, 1.0
     if calibrate_first:
         theta, rho = calibrate(prob, theta)
         prob.theta_fixed = theta
-    if not (isinstance(starts, int) and starts >= 1):
-        raise ValueError(f"fit.starts must be an integer >= 1, got {starts!r}")
+        prob.check_step(theta, f"the calibrated first guess (contact law x {rho:.3g})")
     thetas = start_points(prob, theta, starts, start_spread, seed)
     kw = dict(progress=progress, **refine_kw)
     best, results, losses = multi_start(prob, thetas, max_iter, optimizer, **kw)

@@ -75,12 +75,14 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
 
     f = cfg["fit"]
     t_start = time.perf_counter()
+    sets = f["scene_set"]
+    if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
+        raise ConfigError(f"fit.scene_set must be a list of 'key=value' strings, got {sets!r}")
+    sets = list(sets)
+    dem.check_free(f["free"])
     curve = load_curve(data, kind=f["kind"] or None, stress_Pa=f["stress_Pa"])
     scene_path = Path(cfg.get("_base_dir", ".")) / f["scene"]
     raw = load_toml(scene_path)
-    sets = list(f["scene_set"])
-    if not all(isinstance(s, str) for s in sets):
-        raise ConfigError(f"fit.scene_set must be a list of 'key=value' strings, got {sets!r}")
     scene_kind = raw.get("scene", {}).get("kind")
     if scene_kind == "creep_test":
         sets.append(f"load.mode={curve.kind}")  # the scene runs the test the data came from
@@ -91,8 +93,6 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         )
     ratio = f["shear_ratio"] or None
     free = f["free"]
-    if not isinstance(free, list):
-        raise ConfigError(f"fit.free must be a list, got {free!r}")
     fit = dem.fit_dem(
         raw,
         curve.time,
@@ -116,6 +116,15 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         ),
     )
     prob, res, d_fit = fit.problem, fit.refine, fit.d_fit
+    held = [e for e in res.events if e["event"].startswith(dem.HELD)]
+    if held:
+        print(
+            f"dem-jax fit: note: the fit was {dem.HELD} (time.dt = {prob.dt:.4g} s) from "
+            f"iteration {held[0]['iter']}: its law may be softer than the best fit; lower "
+            "time.dt in fit.scene_set to let it stiffen",
+            file=sys.stderr,
+        )
+    scene_cfg = dem.fitted_scene_config(prob, res.theta)
     sens = dem.sensitivity(prob, res.theta) if f["sensitivity"] else None
     summary = {
         "normal": dem.law_dict(fit.normal),
@@ -133,6 +142,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "start_losses": [s["loss"] for s in fit.starts],
         "material": curve.label,
         "out": str(out),
+        "scene_toml": str(scene_toml_path(out)),
+        "dt": prob.dt,
     }
     info = {
         "bulk": fit.bulk.summary(),
@@ -143,7 +154,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "starts": fit.starts,
         "best_start": fit.best_start,
     }
-    write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens)
+    write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg)
+    write_scene_toml(scene_toml_path(out), scene_cfg, out)
     summary["plot"] = None
     if cfg["output"]["plot"]:
         png = out.with_suffix(".png")
@@ -152,10 +164,31 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     return summary
 
 
-def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> None:
+def scene_toml_path(out: Path) -> Path:
+    """Where the fitted scene goes: ``fit_dem.h5`` -> ``fit_dem.scene.toml``."""
+    return out.with_suffix(".scene.toml")
+
+
+def write_scene_toml(path: Path, scene_cfg: dict, out: Path) -> None:
+    """The scene the fit simulated, with the fitted contact law, as a config for ``dem-jax run``
+    (written atomically, like the HDF5)."""
+    from dem_jax.config import dumps_toml
+    from dem_jax.output import atomic_path
+
+    head = (
+        f"# The scene of the DEM fit {out.name} with its fitted contact law and the settings the "
+        "fit ran\n# (dt, mass scaling, duration, ...). Re-run the fitted law:\n"
+        f"#   dem-jax run {path.name} --out rerun.h5\n\n"
+    )
+    with atomic_path(path) as tmp:
+        tmp.write_text(head + dumps_toml(scene_cfg), encoding="utf-8")
+
+
+def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg) -> None:
     """HDF5 layout:
 
-    attrs: mode="dem", config (JSON), scene_config (resolved scene, JSON), summary (JSON), info
+    attrs: mode="dem", config (JSON), scene_config (the resolved scene with the fitted contact
+      law and the fit's settings, JSON: the ``.scene.toml`` written beside), summary (JSON), info
     data/: time_s, compliance_per_Pa (attrs kind, metadata)
     fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa,
       used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
@@ -172,7 +205,7 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> Non
     with atomic_h5(path) as fh:
         write_config(fh, cfg)
         fh.attrs["mode"] = "dem"
-        fh.attrs["scene_config"] = json.dumps(prob.setup.cfg, sort_keys=True)
+        fh.attrs["scene_config"] = json.dumps(scene_cfg, sort_keys=True)
         fh.attrs["summary"] = json.dumps(summary, sort_keys=True)
         fh.attrs["info"] = json.dumps(info, sort_keys=True)
         d = fh.create_group("data")

@@ -86,3 +86,33 @@ def test_no_progress_without_a_terminal(tmp_path, capsys):
     out = ["--out", str(tmp_path / "b.h5")]
     assert main(["fit", *out, *(a for s in sets for a in ("--set", s))]) == 0
     assert "[fit" not in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- early errors (item 3)
+
+
+@pytest.mark.parametrize(
+    "sets, named",
+    [
+        (['fit.free=["k_maxwel"]'], "fit.free: unknown parameter 'k_maxwel'; choose from"),
+        (["fit.scene_set=3"], "fit.scene_set must be a list"),
+        # the tiny scene's dt raised to 5 s: far above its stable step for any law the data allow
+        ([f"fit.scene_set={TINY_SETS[:-1] + ['time.dt=5.0']!r}"], "time.dt = 5 s is above the"),
+        ([f"fit.scene_set={TINY_SETS + ['lattice.countz=3']!r}"], "unknown config key 'lattice"),
+    ],
+    ids=["free", "scene_set_type", "dt", "scene_key"],
+)
+def test_dem_fit_config_errors_before_the_bulk_prefit(tmp_path, capsys, monkeypatch, sets, named):
+    """Exit 2 with the key named, no traceback, and no fitting work done: the bulk pre-fit
+    (the first work of a DEM fit) must never be reached."""
+    import fitting.bulk
+
+    def no_prefit(*a, **k):
+        raise AssertionError("the bulk pre-fit ran before the config was validated")
+
+    monkeypatch.setattr(fitting.bulk, "fit_bulk", no_prefit)
+    args = ["fit", tiny_dem_fit(tmp_path)] + [a for s in sets for a in ("--set", s)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dem-jax fit: error: ") and named in err, err
+    assert not (tmp_path / "fit.h5").exists()

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dem_jax import creep
+from dem_jax import creep, scenes
 from dem_jax.cli import main
 from fitting import dem
 from fitting.data import CreepCurve, save_curve
@@ -127,3 +127,39 @@ plot = false
         assert fh["sensitivity"]["k_kelvin"].shape == (36, 1)
         assert fh["fit"]["compliance_per_Pa"].shape == T_DATA.shape
         assert len(fh["fit"]["loss_history"]) >= 1
+        scene_cfg = json.loads(fh.attrs["scene_config"])
+    # the fitted law is re-runnable as the fit ran it: the written scene config carries the
+    # fit's settings and the fitted law, and passes the scene build's checks (the stable step)
+    toml = tmp_path / "fit.scene.toml"
+    assert out["scene_toml"] == str(toml)
+    cfg = scenes.load_config(toml)
+    assert cfg == scene_cfg
+    assert cfg["time"]["dt"] == out["dt"] == 2e-5 and cfg["lattice"]["counts"] == [3, 3, 4]
+    law = dem.law_dict(scenes.build(cfg).material.normal)
+    for key in dem.NAMES:
+        np.testing.assert_allclose(law[key], out["normal"][key], rtol=1e-12)
+
+
+def test_iterates_stay_within_the_stable_step(raw):
+    """Data 1.5x stiffer than a start that runs at 0.93 of its stable step: the least-squares
+    answer (every k and c x 1.5, needing dt <= 2.64e-5 s by the engine's bound) lies beyond
+    dt = 3e-5 s. Every accepted iterate must still pass the bound `dem-jax run` enforces
+    (a0e2cc9 accepted the 1.5x law: the bound is conservative, so its rollout stays finite)."""
+    from dem_jax.simulate import stable_dt
+
+    t = np.geomspace(0.004, 0.012, 8)
+    # a strong background drag (3000 1/s) damps the undamped column's ringing after the 2 ms
+    # ramp, so that the curve is smooth and the fit well posed over this short window
+    ov = ["lattice.counts=[3, 3, 3]", "time.record_every=50", "load.ramp=0.002", "time.dt=3e-5"]
+    ov.append("time.damping=3000")
+    prob = dem.make_problem(raw, t, np.ones_like(t), TRUE, None, overrides=ov)
+    theta0 = prob.theta_fixed
+    limit0 = stable_dt(prob.setup.sim.scene, prob.material(jnp.asarray(theta0)))
+    assert 3e-5 < limit0 < 3e-5 / 0.9  # the start: just under the bound
+    prob.d_data = np.asarray(jax.jit(prob.simulate)(jnp.asarray(theta0))) / 1.5
+    prob2 = dem.make_problem(raw, t, prob.d_data, TRUE, None, overrides=ov)
+    res = dem.refine(prob2, theta0, max_iter=3)
+    limit = stable_dt(prob2.setup.sim.scene, prob2.material(jnp.asarray(res.theta)))
+    assert 3e-5 <= limit < limit0, (limit, np.exp(res.theta))  # stiffer, within the bound
+    assert res.loss_history[-1] < res.loss_history[0]
+    assert any("stable step" in e["event"] for e in res.events), res.events
