@@ -1,6 +1,6 @@
 """Multi-element viscoelastic contact law: N Kelvin units in series with one Maxwell unit.
 
-Physics (Shimizu, Ito & Sadakane; ../shared/docs/creep-model.md). One force f passes through
+Physics (Shimizu, Ito & Sadakane; summary in docs/creep_model.md). One force f passes through
 every unit and the displacements add up (eq. 13):
 
     u = sum_i u_Ki + u_M  (13),   f = k_Ki u_Ki + c_Ki du_Ki/dt  (1),

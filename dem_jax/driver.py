@@ -67,8 +67,9 @@ def wall_records(walls: tuple, rec: dict) -> dict | None:
     return out
 
 
-def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) -> dict:
-    """Build the scene of a resolved config, run it, write ``out`` (HDF5) if given.
+def run_config(cfg: dict, out: str | None = None, progress: bool | None = None, setup=None) -> dict:
+    """Build the scene of a resolved config (or take ``setup``, its build), run it, write ``out``
+    (HDF5) if given.
 
     HDF5 layout (docs/output.md): attributes ``config`` (JSON), ``dem_jax_version``,
     ``wall_seconds``, ``capacity_final``; ``/frames/<name>`` for every recorded quantity
@@ -80,7 +81,7 @@ def run_config(cfg: dict, out: str | None = None, progress: bool | None = None) 
     removed. Returns the scene
     outputs, the records and ``xdmf`` (the XDMF path written, or None).
     """
-    setup = scenes.build(cfg)
+    setup = scenes.build(cfg) if setup is None else setup
     frames = cfg["output"]["frames"]
     walls = setup.sim.scene.walls
     measure = output_measure(setup, frames)
