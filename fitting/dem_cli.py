@@ -15,9 +15,15 @@ Config (TOML, see configs/fit_dem_peg1500.toml):
     max_iter = 8
     sensitivity = true              # per-particle d(loss)/d(parameter) into the HDF5
 
+Checks before any work (:func:`fitting.dem.preflight`): ``fit.free``, ``fit.scene_set``, the
+scene config it gives (the scene's schema) and the stable explicit step; the step is checked
+again at every law the fit simulates (docs/stability.md).
+
 Output: one JSON line with ``normal`` and ``shear`` laws (k_maxwell, c_maxwell, k_kelvin,
-c_kelvin, SI) and ``rms_residual`` (1/Pa) of the bulk curve; HDF5 (layout in
-:func:`write_dem_h5`); a PNG of data vs simulation when matplotlib is installed.
+c_kelvin, SI), ``rms_residual`` (1/Pa) of the bulk curve, ``dt`` (s) and ``scene_toml``; HDF5
+(layout in :func:`write_dem_h5`); ``OUT.scene.toml``, the scene as the fit ran it with the
+fitted law (``dem-jax run OUT.scene.toml`` re-runs it); a PNG of data vs simulation when
+matplotlib is installed.
 """
 
 from __future__ import annotations

@@ -63,11 +63,16 @@ def test_multi_start_keeps_the_best_start():
     assert pts.shape == (3, 4) and np.array_equal(pts[0], truth)
     assert np.all(pts[1:, 2] == truth[2]) and np.all(pts[1:, [0, 1, 3]] != truth[[0, 1, 3]])
     prob.free = np.ones(4, bool)
-    # a far start first (every parameter x2.5), a near one second (x1.1): one LM iteration each
-    far, near = truth + np.log(2.5), truth + np.log(1.1)
-    best, results, losses = dem.multi_start(prob, np.stack([far, near]), max_iter=1)
-    assert len(results) == 2 and losses == [r.loss_history[-1] for r in results]
+    # a far start first (every parameter / 2.5), a near one second (x1.1): one LM iteration
+    # each; a third start 4x stiffer needs a smaller step than the scene's dt (its stable
+    # step 1.6e-5 s < 2e-5 s): skipped, never simulated, never chosen
+    far, near, stiff = truth - np.log(2.5), truth + np.log(1.1), truth + np.log(4.0)
+    assert prob.step_limit(stiff) < prob.dt < prob.step_limit(far)
+    best, results, losses = dem.multi_start(prob, np.stack([far, near, stiff]), max_iter=1)
+    assert len(results) == 3 and losses[:2] == [r.loss_history[-1] for r in results[:2]]
     assert best == 1 and losses[1] < losses[0]
+    assert losses[2] == np.inf and not results[2].loss_history
+    assert results[2].events[0]["event"].startswith(dem.HELD)
     # the winner is the start that ended nearer the truth
-    err = [np.max(np.abs(r.theta - truth)) for r in results]
+    err = [np.max(np.abs(r.theta - truth)) for r in results[:2]]
     assert err[1] < err[0]
