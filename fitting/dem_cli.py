@@ -145,7 +145,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "events": res.events,
         "starts": len(fit.starts),
         "best_start": fit.best_start,
-        "start_losses": [s["loss"] for s in fit.starts],
+        # null for a start that ended non-finite or was skipped (JSON has no Infinity)
+        "start_losses": [s["loss"] if np.isfinite(s["loss"]) else None for s in fit.starts],
         "material": curve.label,
         "out": str(out),
         "scene_toml": str(scene_toml_path(out)),
