@@ -131,6 +131,7 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
             file=sys.stderr,
         )
     scene_cfg = dem.fitted_scene_config(prob, res.theta)
+    scene_cfg["scene"]["description"] = f"DEM fit of {curve.label}: the fitted contact law"
     sens = dem.sensitivity(prob, res.theta) if f["sensitivity"] else None
     summary = {
         "normal": dem.law_dict(fit.normal),
