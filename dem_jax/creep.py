@@ -452,3 +452,89 @@ def compliance(params: CreepParams | LinearParams, t) -> jax.Array:
     kk, ck = jnp.asarray(params.k_kelvin), jnp.asarray(params.c_kelvin)
     kelvin = -jnp.expm1(-t[..., None] * kk / ck) / kk
     return 1.0 / params.k_maxwell + t / params.c_maxwell + jnp.sum(kelvin, axis=-1)
+
+
+# --------------------------------------------------------------------------- load histories
+
+#: Gauss-Legendre points per smoothstep segment of :func:`history_response`.
+SMOOTH_POINTS = 64
+
+
+def compliance_form(params: CreepParams | LinearParams):
+    """(J0, fluidity, J_i, tau_i) of J(t) = J0 + t fluidity + sum_i J_i (1 - exp(-t/tau_i)):
+    1/k_M (m/N), 1/c_M (m/(N s)), 1/k_i (m/N, shape ``(..., N)``), c_i/k_i (s)."""
+    if isinstance(params, LinearParams):
+        k, c = jnp.asarray(params.k), jnp.asarray(params.c)
+        return jnp.zeros_like(k), jnp.zeros_like(k), (1.0 / k)[..., None], (c / k)[..., None]
+    kk, ck = jnp.asarray(params.k_kelvin), jnp.asarray(params.c_kelvin)
+    return (
+        1.0 / jnp.asarray(params.k_maxwell),
+        1.0 / jnp.asarray(params.c_maxwell),
+        1.0 / kk,
+        ck / kk,
+    )
+
+
+def _j_of(j0, phi, jk, tau, t):
+    """J(t) in compliance form (t >= 0, any shape; parameters unbatched)."""
+    return j0 + phi * t - jnp.sum(jk * jnp.expm1(-t[..., None] / tau), axis=-1)
+
+
+def _j_integral(j0, phi, jk, tau, a, b):
+    """int_b^a J(s) ds for 0 <= b <= a, written without the cancellation of I(a) - I(b):
+    (a - b) J0 + (a^2 - b^2) fluidity / 2 + sum_i J_i (a - b + tau_i e^{-b/tau_i}
+    (e^{-(a-b)/tau_i} - 1))."""
+    d = a - b
+    e = jnp.exp(-b[..., None] / tau) * jnp.expm1(-d[..., None] / tau)
+    return j0 * d + 0.5 * phi * d * (a + b) + jnp.sum(jk * (d[..., None] + tau * e), axis=-1)
+
+
+def history_response_form(j0, phi, jk, tau, times, stresses, t, smooth: bool = False):
+    """:func:`history_response` with the law in compliance form (:func:`compliance_form`);
+    ``jk``, ``tau`` shape ``(N,)`` (units may be masked off with jk = 0)."""
+    t = jnp.asarray(t)
+    times, stresses = jnp.asarray(times, t.dtype), jnp.asarray(stresses, t.dtype)
+    out = stresses[0] * _j_of(j0, phi, jk, tau, t)  # s_0 held from t = 0
+    ta, tb = times[:-1], times[1:]  # (K,)
+    ds = stresses[1:] - stresses[:-1]
+    tt = t[..., None]  # (..., 1) against the segments (K,)
+    if not smooth:
+        # linear segment: rate r = ds / L, response r int_{t - min(t, tb)}^{t - ta} J
+        a = jnp.maximum(tt - ta, 0.0)
+        b = jnp.maximum(tt - tb, 0.0)
+        rate = ds / (tb - ta)
+        return out + jnp.sum(rate * _j_integral(j0, phi, jk, tau, a, b), axis=-1)
+    # smoothstep segment: ds int_ta^min(t, tb) J(t - s) w'(s) ds by Gauss-Legendre
+    x, w = np.polynomial.legendre.leggauss(SMOOTH_POINTS)
+    upper = jnp.clip(tt, ta, tb)  # (..., K)
+    half = 0.5 * (upper - ta)
+    s = ta[..., None] + half[..., None] * (x + 1.0)  # (..., K, Q)
+    xi = (s - ta[..., None]) / (tb - ta)[..., None]
+    dr = 6.0 * xi * (1.0 - xi) / (tb - ta)[..., None]
+    jv = _j_of(j0, phi, jk, tau, jnp.maximum(tt[..., None] - s, 0.0))
+    seg = jnp.sum(half[..., None] * w * dr * jv, axis=-1)  # (..., K)
+    return out + jnp.sum(ds * seg, axis=-1)
+
+
+def history_response(params: CreepParams | LinearParams, times, stresses, t, smooth=False):
+    """Response to a load history by Boltzmann superposition (exact for the linear law).
+
+    The load is s_0 from t = 0, then piecewise linear through the knots (times[k], stresses[k])
+    (``smooth``: each segment a smoothstep 3x^2 - 2x^3 instead), held after the last knot:
+
+        u(t) = s_0 J(t) + sum_k int_{t_k}^{min(t, t_{k+1})} J(t - s) ds'(s) ds.
+
+    A linear segment of rate r_k contributes r_k int_{t - min(t, t_{k+1})}^{t - t_k} J(s) ds, the
+    integral of J in closed form (:func:`_j_integral`): exact. A smoothstep segment is
+    integrated by :data:`SMOOTH_POINTS`-point Gauss-Legendre (J times a polynomial: converged to
+    round-off while the segment is short against the fastest tau, as in the scenes' ramps).
+
+    Args:
+      params: one law (unbatched), :class:`CreepParams` or :class:`LinearParams`.
+      times: (K+1,) s, strictly increasing, >= 0. stresses: (K+1,) loads (N for a contact:
+        u in m; Pa for a bulk element: u is the strain).
+      t: times, s (>= 0, any shape).
+    Returns:
+      u(t), shape of ``t``.
+    """
+    return history_response_form(*compliance_form(params), times, stresses, t, smooth)

@@ -72,6 +72,8 @@ class Scene:
     friction: a Coulomb cap on particle contacts (mu in :class:`Material`).
     wall_friction: likewise for wall contacts.
     gravity: (dim,) m/s^2 or None. walls: plane walls. load_ramp: s, the loads ramp over it.
+    load_history: None, or a normalized :class:`dem_jax.load.LoadHistory` that replaces the
+    ramp: the controlled walls' loads times ``load.stress_at(load_history, t)``.
     capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
     parameters. neighbor_method: "cell" | "all_pairs".
     damping: background viscous damping rate gamma, 1/s (0: none, compiled away): a drag
@@ -106,6 +108,7 @@ class Scene:
     gravity: tuple | None = None
     walls: tuple = ()
     load_ramp: float = 0.0
+    load_history: object = None
     capacity: int = 8
     skin: float = 0.0
     heterogeneous: bool = False
@@ -508,7 +511,14 @@ def make_simulation(scene: Scene) -> Simulation:
         wcs, wst, wf = None, None, None
         if walls:
             wst = wl.advance(
-                walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp, scene.damping
+                walls,
+                sys.walls,
+                sys.wall_force,
+                t_new,
+                dt,
+                scene.load_ramp,
+                scene.damping,
+                scene.load_history,
             )
             ov, nw, vw = wl.geometry(walls, wst, pos_t, rad, lo_t if comp else None)
             v_rel_w = vw - vel_t[:, None, :]

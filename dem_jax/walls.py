@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.load import stress_at
 from dem_jax.space import two_sum
 
 
@@ -406,8 +407,11 @@ def ramp_factor(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping=0.0):
+def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping=0.0, history=None):
     """One step of the walls: positions by their velocity, controlled components by the load.
+
+    The load is ``load * factor(t)``: the smoothstep ``ramp_factor(t / ramp)`` (ramp 0: 1), or,
+    with ``history`` (a normalized :class:`dem_jax.load.LoadHistory`), ``stress_at(history, t)``.
 
     force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
     velocity is updated first, then the position), consistent with the particles' leapfrog;
@@ -419,7 +423,10 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
     if bool(np.any([w.controlled for w in walls])):
         load = jnp.asarray([w.load for w in walls], state.velocity.dtype)
         mass = jnp.asarray([w.mass for w in walls], state.velocity.dtype)[:, None]
-        factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
+        if history is not None:
+            factor = stress_at(history, t)
+        else:
+            factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
         acc = (load * factor + force_on_walls) / mass
         v = state.velocity + dt * acc
         if damping:  # the scene's background drag, implicit

@@ -9,6 +9,7 @@ import numpy as np
 
 from dem_jax import creep
 from dem_jax.config import ConfigError, Field, Optional
+from dem_jax.load import normalized
 from dem_jax.simulate import Material, Scene
 
 CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
@@ -244,11 +245,15 @@ def n_steps(cfg: dict) -> int:
 
 
 def scene_from_cfg(
-    cfg, dim, box, periodic, b, walls, material, heterogeneous=False, dtype=None
+    cfg, dim, box, periodic, b, walls, material, heterogeneous=False, dtype=None, history=None
 ) -> Scene:
     """The static :class:`Scene` of a resolved config: features from the material (shear,
     friction), neighbour settings, time step, damping, gravity, the load ramp, and the
-    compensated positions for a run computing in ``dtype`` (:func:`compensated_for`)."""
+    compensated positions for a run computing in ``dtype`` (:func:`compensated_for`).
+
+    ``history``: the scene's :class:`dem_jax.load.LoadHistory` (Pa), its platens' loads set at
+    its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
+    the step as it was; any other history is handed to the walls normalized."""
     nb = cfg["neighbors"]
     shear = material.shear is not None
     return Scene(
@@ -266,6 +271,7 @@ def scene_from_cfg(
         wall_friction=shear and bool(walls) and material.wall_mu is not None,
         walls=walls,
         load_ramp=cfg.get("load", {}).get("ramp", 0.0),
+        load_history=None if history is None or history.shorthand else normalized(history),
         capacity=nb["capacity"],
         skin=nb["skin"] * float(np.mean(b.radius)),
         neighbor_method=nb["method"],

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax import load as ld
 from dem_jax import packing as pk
 from dem_jax.config import ConfigError, Field
 from dem_jax.rollout import make_rollout
@@ -83,7 +84,7 @@ from dem_jax.simulate import (
     make_simulation,
     prepare,
 )
-from dem_jax.walls import PlaneWall, ramp_factor
+from dem_jax.walls import PlaneWall
 
 MODES = ("compression", "shear")
 # default packing pressures (relative overlaps): the 2D packing, nearer isostatic, needs a
@@ -119,8 +120,7 @@ def schema() -> dict:
     }
     s["load"] = {
         "mode": Field(str, "shear", choices=MODES),
-        "stress": Field(float, positive=True, doc="applied stress, Pa (shear or compressive)"),
-        "ramp": Field(float, 0.05, nonneg=True, doc="s, smoothstep ramp of the load"),
+        **ld.schema("applied stress, Pa (shear or compressive)", 0.05),
         "platen_mass": Field(float, 0.0, nonneg=True, doc="kg (0: the mass of one layer)"),
     }
     return s
@@ -214,7 +214,9 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     elsewhere or edited."""
     dim = check_dim(cfg)
     load = cfg["load"]
-    mode, sigma, ramp = load["mode"], load["stress"], load["ramp"]
+    mode = load["mode"]
+    history = ld.from_cfg(load, can_pull=mode == "shear")  # a platen cannot pull on spheres
+    sigma = history.reference
     if cfg["contact"]["shear"] is None and mode == "shear":
         raise ConfigError("load.mode = 'shear' needs a [contact.shear] law (the plates grip)")
     if mode == "shear" and cfg["packing"]["overlaps"] == "remove":
@@ -242,7 +244,7 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     material = material_from_cfg(cfg, walls=True)
     box = tuple(float(x) for x in lateral) + (float(h0),)
     per = (True,) * (dim - 1) + (False,)
-    scene = scene_from_cfg(cfg, dim, box, per, b, walls, material, dtype=dtype)
+    scene = scene_from_cfg(cfg, dim, box, per, b, walls, material, dtype=dtype, history=history)
     scene = scene.replace(capacity=max(scene.capacity, _capacity_needed(pack, scene.skin) + 2))
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
@@ -255,12 +257,12 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     def post(rec):
         if not scene.compensated:  # compensated positions resolve sub-spacing creep
             warn_unresolved_creep(rec["plate_displacement"], every, h0, "creep_test")
-        return {"creep": creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)}
+        return {"creep": creep_group(rec, mode, history, area, h0, pack, ref_overlap)}
 
     measure = make_measure(scene, mode, h0)
     every = cfg["time"]["record_every"]
 
-    def compliance(rec):  # traceable: what fitting.dem differentiates
+    def compliance(rec):  # traceable: what fitting.dem differentiates (strain / reference stress)
         return rec["plate_displacement"] / h0 / sigma
 
     return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg, compliance)
@@ -299,18 +301,19 @@ def make_measure(scene: Scene, mode: str, h0: float):
     return measure
 
 
-def creep_group(rec, mode, sigma, ramp, area, height, pack, ref_overlap) -> dict:
-    """The ``/creep`` group from the records (NumPy)."""
+def creep_group(rec, mode, history, area, height, pack, ref_overlap) -> dict:
+    """The ``/creep`` group from the records (NumPy); ``history``: the applied
+    :class:`dem_jax.load.LoadHistory` (Pa)."""
     t = np.asarray(rec["time"])
     strain = np.asarray(rec["plate_displacement"]) / height
-    stress = sigma * np.asarray(ramp_factor(t / ramp)) if ramp > 0 else np.full_like(t, sigma)
+    stress = np.asarray(ld.stress_at(history, t))
     ke, pe = np.asarray(rec["kinetic_energy"]), np.asarray(rec["elastic_energy"])
     ratio = np.divide(ke, pe, out=np.full_like(ke, np.inf), where=pe > 0)
     return {
         "time": t,
         "strain": strain,
         "stress": stress,
-        "compliance": strain / sigma,
+        "compliance": ld.compliance(history, t, strain),
         "measured_stress": np.asarray(rec["plate_force"]) / area,
         "normal_stress": np.asarray(rec["plate_normal_force"]) / area,
         "kinetic_to_elastic": ratio,

@@ -18,6 +18,13 @@ which tends to A_c [ (n_z - 1) J_c(t - t_r/2) + 2 J_w(t - t_r/2) ] / H0 once t >
 stored as ``/creep/analytic_compliance``. The particles' inertia makes the simulated curve
 oscillate about it during and shortly after the ramp (the "initial transient").
 
+Any other load history sigma(t) (``load.history``, ``load.unload_at``: :mod:`dem_jax.load`)
+superposes the same way: the strain is A_c [ (n_z - 1) u_c(t) + 2 u_w(t) ] / H0 with u the
+contact response to the force history A_c sigma(t) per unit area
+(:func:`dem_jax.creep.history_response`), stored as ``/creep/analytic_strain`` (always) and,
+divided by the stress where it is held and non-zero (NaN elsewhere), as
+``/creep/analytic_compliance``.
+
 ``lattice_bench``: the benchmark scene (n^3 spheres, spacing 0.99 * 2R, periodic, random
 initial velocities, normal and shear creep, Coulomb friction).
 """
@@ -28,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import creep
+from dem_jax import load as ld
 from dem_jax.config import ConfigError, Field
 from dem_jax.scenes.common import (
     apply_field,
@@ -51,8 +59,7 @@ def creep_schema() -> dict:
         "gap": Field(float, 0.01, positive=True, doc="lateral gap, fraction of the diameter"),
     }
     s["load"] = {
-        "stress": Field(float, positive=True, doc="applied compressive stress, Pa"),
-        "ramp": Field(float, 0.02, nonneg=True, doc="s, smoothstep ramp of the load"),
+        **ld.schema("applied compressive stress, Pa", 0.02),
         "platen_mass": Field(float, 0.0, nonneg=True, doc="kg (0: the mass of one layer)"),
     }
     return s
@@ -68,29 +75,20 @@ def bench_schema() -> dict:
     return s
 
 
-def _load_integral(params, t, ramp):
-    """U(t) = int_0^t J(t - s) r'(s) ds for the smoothstep ramp r (Gauss-Legendre, 64 points).
-
-    t: (T,) s. Returns (T,) m/N.
-    """
-    t = np.asarray(t, float)
-    if ramp <= 0:
-        return np.asarray(creep.compliance(params, t))
-    x, w = np.polynomial.legendre.leggauss(64)
-    upper = np.minimum(t, ramp)  # (T,)
-    s = 0.5 * upper[:, None] * (x[None] + 1.0)  # (T, 64)
-    ws = 0.5 * upper[:, None] * w[None]
-    xi = s / ramp
-    dr = 6.0 * xi * (1.0 - xi) / ramp
-    jv = np.asarray(creep.compliance(params, np.maximum(t[:, None] - s, 0.0)))
-    return np.sum(ws * dr * jv, axis=1)
+def analytic_strain(material, n_z, area, height, t, history: ld.LoadHistory):
+    """Closed-form strain of the lattice column under ``history`` (Pa), by superposition
+    (module docstring; :func:`dem_jax.creep.history_response`). t: (T,) s."""
+    args = (history.times, history.stresses, np.asarray(t, float), history.smooth)
+    uc = np.asarray(creep.history_response(material.normal, *args))
+    uw = np.asarray(creep.history_response(material.wall_normal, *args))
+    return area * ((n_z - 1) * uc + 2.0 * uw) / height
 
 
 def analytic_compliance(material, n_z, area, height, t, ramp):
-    """D(t) of the lattice column, 1/Pa (see module docstring)."""
-    uc = _load_integral(material.normal, t, ramp)
-    uw = _load_integral(material.wall_normal, t, ramp)
-    return area * ((n_z - 1) * uc + 2.0 * uw) / height
+    """D(t) of the lattice column under the ``load.stress`` smoothstep of ``ramp`` s, 1/Pa:
+    the strain per unit of the target stress (module docstring)."""
+    unit = ld.from_cfg({"history": None, "stress": 1.0, "ramp": ramp, "unload_at": None}, False)
+    return analytic_strain(material, n_z, area, height, t, unit)
 
 
 def build_creep(cfg: dict) -> Setup:
@@ -110,7 +108,8 @@ def build_creep(cfg: dict) -> Setup:
     box = tuple(lateral) + (height * 1.5 + 4 * r,)
     area_col = a ** (dim - 1) if dim == 3 else a * b.thickness
     area = area_col * int(np.prod(counts[:-1]))
-    sigma = cfg["load"]["stress"]
+    history = ld.from_cfg(cfg["load"], can_pull=False)  # a platen cannot pull on spheres
+    sigma = history.reference
     ez = np.eye(dim)[-1]
     platen_mass = cfg["load"]["platen_mass"] or float(np.sum(b.mass) / n_z)
     walls = (
@@ -124,12 +123,12 @@ def build_creep(cfg: dict) -> Setup:
         ),
     )
     material, het = apply_field(material_from_cfg(cfg, walls=True), cfg, len(pos))
-    scene = scene_from_cfg(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material, het)
+    per = (True,) * (dim - 1) + (False,)
+    scene = scene_from_cfg(cfg, dim, box, per, b, walls, material, het, history=history)
     check_material(scene, material)
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
     sim = make_simulation(scene)
     system = sim.init(pos, np.zeros_like(pos), material)
-    ramp = cfg["load"]["ramp"]
 
     def measure(mat, s):
         e = energies(scene, mat, s)
@@ -150,18 +149,17 @@ def build_creep(cfg: dict) -> Setup:
             warn_unresolved_creep(rec["height"], every, height, "lattice_creep")
         t = rec["time"]
         strain = (height - rec["height"]) / height
-        from dem_jax.walls import ramp_factor
-
-        stress = sigma * np.asarray(ramp_factor(t / ramp)) if ramp > 0 else np.full_like(t, sigma)
+        # per unit reference stress: D(t) for the load.stress shorthand, as before histories
+        unit = analytic_strain(material, n_z, area_col, height, t, ld.normalized(history))
+        analytic = ld.compliance(history, t, unit * sigma)
         return {
             "creep": {
                 "time": t,
                 "strain": strain,
-                "stress": stress,
-                "compliance": strain / sigma,
-                "analytic_compliance": analytic_compliance(
-                    material, n_z, area_col, height, t, ramp
-                ),
+                "stress": np.asarray(ld.stress_at(history, t)),
+                "compliance": ld.compliance(history, t, strain),
+                "analytic_strain": unit * sigma,
+                "analytic_compliance": unit if history.shorthand else analytic,
                 "measured_stress": rec["platen_force"] / area,
             }
         }
