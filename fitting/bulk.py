@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dem_jax.creep import CreepParams
+from dem_jax.creep import CreepParams, history_response, history_response_form
 
 CRITERIA = ("aicc", "bic", "aic")
 WEIGHTINGS = ("relative", "absolute")
@@ -101,24 +101,28 @@ def bulk_element(J0: float, J, tau, eta_N: float) -> CreepParams:
     )
 
 
-def _model(theta, t, mask):
+def _model(theta, t, mask, ht=None, hs=None):
     """J(t) for log-parameters theta = log(J0, eta_N, J_1..J_K, tau_1..tau_K), K = len(mask).
 
     ``mask`` (shape ``(K,)``, 0 or 1) switches Kelvin units off, so that fits with different N
     share one compiled function (padded to K = N_MAX); a masked unit has zero gradient.
+    With a stress history (knots ``ht`` s, ``hs`` Pa, piecewise linear): the strain under it,
+    by Boltzmann superposition (:func:`dem_jax.creep.history_response_form`).
     """
     k = mask.shape[-1]
     p = jnp.exp(theta)
     j0, eta, ji, taui = p[0], p[1], p[2 : 2 + k] * mask, p[2 + k :]
+    if ht is not None:
+        return history_response_form(j0, 1.0 / eta, ji, taui, ht, hs, t)
     return j0 + t / eta - jnp.sum(ji * jnp.expm1(-t[:, None] / taui), axis=-1)
 
 
-def _residual(theta, t, y, w, mask):
-    return (_model(theta, t, mask) - y) * w
+def _residual(theta, t, y, w, mask, ht=None, hs=None):
+    return (_model(theta, t, mask, ht, hs) - y) * w
 
 
-def _loss(theta, t, y, w, mask):
-    r = _residual(theta, t, y, w, mask)
+def _loss(theta, t, y, w, mask, ht=None, hs=None):
+    r = _residual(theta, t, y, w, mask, ht, hs)
     return jnp.mean(r * r)
 
 
@@ -131,17 +135,18 @@ def _runners(chunk: int, adam_steps: int, learning_rate: float):
 
     A member is one (curve, N, start) triple; its mask carries N. Arguments: theta
     ``(M, 2 + 2K)``, mask ``(M, K)``, then t, y, w ``(M, n)`` per member (curves padded to one
-    length n with zero-weight points, see :func:`fit_bulk_many`).
+    length n with zero-weight points, see :func:`fit_bulk_many`), then ``h``: ``()`` for creep
+    curves, or the stress-history knots ``(ht, hs)``, each ``(M, H)``.
     """
     lbfgs = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(_loss)
 
-    def adam_run(theta, mask, t, y, w):
+    def adam_run(theta, mask, t, y, w, h):
         opt = optax.adam(learning_rate)
 
         def body(carry, _):
             th, st = carry
-            v, g = jax.value_and_grad(_loss)(th, t, y, w, mask)
+            v, g = jax.value_and_grad(_loss)(th, t, y, w, mask, *h)
             u, st = opt.update(g, st, th)
             return (optax.apply_updates(th, u), st), (v, jnp.linalg.norm(g))
 
@@ -153,16 +158,18 @@ def _runners(chunk: int, adam_steps: int, learning_rate: float):
         # would compile the chunk twice. Adding a strong zero makes them strong from the start.
         return jax.tree.map(lambda x: x + jnp.zeros((), x.dtype), lbfgs.init(theta))
 
-    def lbfgs_chunk(theta, state, best, best_loss, mask, t, y, w):
+    def lbfgs_chunk(theta, state, best, best_loss, mask, t, y, w, h):
         # ``best`` is the lowest-loss iterate seen: a line search that fails at the noise floor
         # can throw the last iterate off, the best one stays.
+        hk = dict(zip(("ht", "hs"), h, strict=False))
+
         def body(carry, _):
             th, st, b, bl = carry
-            v, g = value_and_grad(th, t, y, w, mask, state=st)
+            v, g = value_and_grad(th, t, y, w, mask, *h, state=st)
             better = v < bl
             b, bl = jnp.where(better, th, b), jnp.where(better, v, bl)
             u, st = lbfgs.update(
-                g, st, th, value=v, grad=g, value_fn=_loss, t=t, y=y, w=w, mask=mask
+                g, st, th, value=v, grad=g, value_fn=_loss, t=t, y=y, w=w, mask=mask, **hk
             )
             return (optax.apply_updates(th, u), st, b, bl), (v, jnp.linalg.norm(g))
 
@@ -170,12 +177,15 @@ def _runners(chunk: int, adam_steps: int, learning_rate: float):
         (theta, state, best, best_loss), (vs, gs) = jax.lax.scan(body, carry, None, chunk)
         return theta, state, best, best_loss, vs, gs
 
+    def loss(theta, t, y, w, mask, h):
+        return _loss(theta, t, y, w, mask, *h)
+
     shared = (0, 0, 0)
     return (
-        jax.jit(jax.vmap(adam_run, in_axes=(0, 0, *shared))),
+        jax.jit(jax.vmap(adam_run, in_axes=(0, 0, *shared, 0))),
         jax.jit(jax.vmap(lbfgs_init)),
-        jax.jit(jax.vmap(lbfgs_chunk, in_axes=(0, 0, 0, 0, 0, *shared))),
-        jax.jit(jax.vmap(_loss, in_axes=(0, *shared, 0))),
+        jax.jit(jax.vmap(lbfgs_chunk, in_axes=(0, 0, 0, 0, 0, *shared, 0))),
+        jax.jit(jax.vmap(loss, in_axes=(0, *shared, 0, 0))),
     )
 
 
@@ -240,12 +250,12 @@ class _Run:
     converged: np.ndarray  # (M,) bool: the loss stopped decreasing (by ftol) at some chunk
 
 
-def _optimise(theta, mask, t, y, w, max_iter, adam_steps, learning_rate, ftol, chunk, report):
+def _optimise(theta, mask, t, y, w, h, max_iter, adam_steps, learning_rate, ftol, chunk, report):
     adam, init, run, loss = _runners(chunk, adam_steps, float(learning_rate))
     theta, mask = jnp.asarray(theta), jnp.asarray(mask)
     hist = []
     if adam_steps > 0:
-        theta, vs, gs = adam(theta, mask, t, y, w)
+        theta, vs, gs = adam(theta, mask, t, y, w, h)
         hist.append(np.asarray(vs))
         report("adam", adam_steps, np.asarray(vs)[:, -1], np.asarray(gs)[:, -1])
     state = init(theta)
@@ -253,7 +263,7 @@ def _optimise(theta, mask, t, y, w, max_iter, adam_steps, learning_rate, ftol, c
     it, prev = 0, None
     converged = np.zeros(theta.shape[0], bool)
     while it < max_iter:
-        theta, state, best, best_loss, vs, gs = run(theta, state, best, best_loss, mask, t, y, w)
+        theta, state, best, best_loss, vs, gs = run(theta, state, best, best_loss, mask, t, y, w, h)
         vs, gs = np.asarray(vs), np.asarray(gs)[:, -1]
         hist.append(vs)
         it += chunk
@@ -266,7 +276,7 @@ def _optimise(theta, mask, t, y, w, max_iter, adam_steps, learning_rate, ftol, c
             if np.all(done | ~np.isfinite(last)):
                 break
         prev = last
-    final = np.asarray(loss(theta, t, y, w, mask))
+    final = np.asarray(loss(theta, t, y, w, mask, h))
     final = np.where(np.isfinite(final), final, np.inf)
     best_loss = np.where(np.isfinite(best_loss), np.asarray(best_loss), np.inf)
     use_last = final <= best_loss
@@ -299,6 +309,9 @@ class BulkFit:
       criterion: ``"aicc"``, ``"bic"``, ``"aic"`` or ``"fixed"`` (N was given).
       kind, weighting, n_iter, converged, start_losses (final loss of every start of the
       chosen N), cond (condition number of Jr^T Jr).
+      stress: ``None`` for a creep curve; for a curve under a stress history the stress at the
+        data times (Pa), and then ``data`` / ``fitted`` are strains (the model by Boltzmann
+        superposition) and ``rms_relative`` uses the weights of :func:`_weights`.
     """
 
     n_kelvin: int
@@ -326,6 +339,7 @@ class BulkFit:
     converged: bool
     start_losses: tuple[float, ...]
     cond: float
+    stress: np.ndarray | None = None
 
     @property
     def residual(self) -> np.ndarray:
@@ -334,6 +348,10 @@ class BulkFit:
 
     @property
     def residual_relative(self) -> np.ndarray:
+        """(fit - data) / data; under a stress history (fit - data) / max(|data|, 1 % of max
+        |data|) (:func:`residual_weights`)."""
+        if self.stress is not None:
+            return (self.fitted - self.data) * residual_weights(self.data, self.stress, "relative")
         return (self.fitted - self.data) / self.data
 
     @property
@@ -348,6 +366,17 @@ class BulkFit:
     def compliance(self, t) -> np.ndarray:
         """The fitted J(t), 1/Pa."""
         return compliance(self.J0, self.J, self.tau, self.eta_N, t)
+
+    def strain(self, t) -> np.ndarray:
+        """The fitted strain under the data's stress history (piecewise linear through
+        (time, stress), held after the last point) at times ``t``, s; needs :attr:`stress`."""
+        if self.stress is None:
+            raise FitError("strain(t) needs a fit of a curve under a stress history")
+        law = self.to_creep_params()
+        with jax.enable_x64(True):
+            return np.asarray(
+                history_response(law, self.time, self.stress, jnp.asarray(t, jnp.float64))
+            )
 
     def to_creep_params(self) -> CreepParams:
         """The bulk element of this fit (see :func:`bulk_element`)."""
@@ -385,6 +414,7 @@ class BulkFit:
             },
             "kind": self.kind,
             "converged": self.converged,
+            "stress_history": self.stress is not None,
         }
 
 
@@ -403,11 +433,11 @@ def _sorted_theta(theta: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([theta[:2], theta[2 : 2 + n][order], theta[2 + n :][order]])
 
 
-def _uncertainty(theta, t, y, w, n):
+def _uncertainty(theta, t, y, w, n, h=()):
     """(se of natural params, correlation, cond) from the Gauss--Newton approximation."""
     mask = jnp.ones(n)
-    jr = np.asarray(jax.jacfwd(_residual)(jnp.asarray(theta), t, y, w, mask))
-    r = np.asarray(_residual(jnp.asarray(theta), t, y, w, mask))
+    jr = np.asarray(jax.jacfwd(_residual)(jnp.asarray(theta), t, y, w, mask, *h))
+    r = np.asarray(_residual(jnp.asarray(theta), t, y, w, mask, *h))
     p = theta.shape[0]
     dof = max(r.shape[0] - p, 1)
     s2 = float(r @ r) / dof
@@ -427,10 +457,23 @@ def _uncertainty(theta, t, y, w, n):
 # --------------------------------------------------------------------------- entry point
 
 
-def _curve_arrays(curve) -> tuple[np.ndarray, np.ndarray, str | None]:
+def _curve_arrays(curve):
+    """(time, y, kind, stress): y the compliance (stress None) or, for a curve under a stress
+    history (:class:`fitting.data.HistoryCurve` or a triple ``(time_s, strain, stress_Pa)``),
+    the strain, with the stress at the same times."""
+    stress = None
     if isinstance(curve, tuple | list):
-        t_np, y_np = (np.asarray(a, dtype=float) for a in curve)
+        arrays = [np.asarray(a, dtype=float) for a in curve]
+        if len(arrays) not in (2, 3):
+            raise FitError("a curve tuple is (time_s, compliance) or (time_s, strain, stress_Pa)")
+        t_np, y_np = arrays[:2]
+        stress = arrays[2] if len(arrays) == 3 else None
         kind = None
+    elif hasattr(curve, "stress"):
+        t_np, y_np, stress = (
+            np.asarray(a, float) for a in (curve.time, curve.strain, curve.stress)
+        )
+        kind = curve.kind
     else:
         t_np, y_np, kind = (
             np.asarray(curve.time, float),
@@ -439,9 +482,45 @@ def _curve_arrays(curve) -> tuple[np.ndarray, np.ndarray, str | None]:
         )
     if t_np.ndim != 1 or t_np.shape != y_np.shape or t_np.size < 2:
         raise FitError(f"time and compliance must be 1-D of equal length >= 2, got {t_np.shape}")
+    if stress is not None:
+        if stress.shape != t_np.shape or not np.all(np.isfinite(stress)) or not stress.any():
+            raise FitError("stress_Pa must be finite, one value per time, not all zero")
+        if not (np.all(np.isfinite(y_np)) and np.all(np.diff(t_np) > 0)):
+            raise FitError("strain must be finite and time strictly increasing")
+        return t_np, y_np, kind, stress
     if not (np.all(np.isfinite(y_np)) and np.all(y_np > 0) and np.all(np.diff(t_np) > 0)):
         raise FitError("compliance must be finite and > 0 and time strictly increasing")
-    return t_np, y_np, kind
+    return t_np, y_np, kind, None
+
+
+def residual_weights(y, stress, weighting):
+    """Residual weights: 1/y (relative) or 1/max y; for a strain under a history, relative to
+    max(|y|, 1 % of max |y|), so that a recovery towards zero strain keeps a finite weight."""
+    if weighting != "relative":
+        return np.full_like(y, 1.0 / np.max(np.abs(y)))
+    if stress is None:
+        return 1.0 / y
+    return 1.0 / np.maximum(np.abs(y), 0.01 * np.max(np.abs(y)))
+
+
+def _creep_part(t, y, stress):
+    """A compliance-like curve for the starts: strain / stress on the first stretch of times at
+    which the stress is within 50 % of its peak (the first creep), else strain / peak stress."""
+    ref = stress[np.argmax(np.abs(stress))]
+    on = np.abs(stress) >= 0.5 * abs(ref)
+    first = np.flatnonzero(on)
+    stop = first[0] + np.argmin(on[first[0] :]) if not on[first[0] :].all() else t.size
+    sel = slice(first[0], stop)
+    if stop - first[0] >= 4:
+        return t[sel], np.abs(y[sel] / stress[sel])
+    return t, np.maximum(np.abs(y / ref), 1e-300)
+
+
+def _knots(stresses, times, length):
+    """History knots padded to ``length`` with held points 1 s apart (zero stress change)."""
+    pad = length - times.size
+    tp = np.concatenate([times, times[-1] + np.arange(1, pad + 1)])
+    return tp, np.concatenate([stresses, np.full(pad, stresses[-1])])
 
 
 def fit_bulk(curve, n_kelvin: int | str = "auto", **options) -> BulkFit:
@@ -520,7 +599,7 @@ def fit_bulk_many(
     if not learning_rate > 0:
         raise FitError(f"learning_rate must be > 0, got {learning_rate!r}")
     ns_c = []
-    for c, (t_np, _, _) in enumerate(data):
+    for c, (t_np, *_) in enumerate(data):
         ns = [n for n in ns_all if t_np.size > 2 * n + 2]
         if not ns:
             which = f"curve {c}: " if len(data) > 1 else ""
@@ -532,19 +611,27 @@ def fit_bulk_many(
 
     t_start = _time.perf_counter()
     k = N_MAX  # every N padded to the same shape: one compilation per number of members
-    length = max(t.size for t, _, _ in data)
-    weights = [
-        1.0 / y if weighting == "relative" else np.full_like(y, 1.0 / y.max()) for _, y, _ in data
-    ]
-    thetas, masks, mt, my, mw, member_n, member_c = [], [], [], [], [], [], []
-    for c, ((t_np, y_np, _), w_np, ns) in enumerate(zip(data, weights, ns_c, strict=True)):
+    length = max(d[0].size for d in data)
+    weights = [residual_weights(y, s, weighting) for _, y, _, s in data]
+    # stress histories (knots at the data times, piecewise linear); a creep curve in a batch
+    # with histories is a unit step at t = 0 (its y is then J(t) = the strain per unit stress)
+    with_h = any(d[3] is not None for d in data)
+    knots = (
+        [(d[0], d[3]) if d[3] is not None else (np.zeros(1), np.ones(1)) for d in data]
+        if with_h
+        else []
+    )
+    h_len = max((kt.size for kt, _ in knots), default=0)
+    thetas, masks, mt, my, mw, mht, mhs, member_n, member_c = [], [], [], [], [], [], [], [], []
+    for c, ((t_np, y_np, _, s_np), w_np, ns) in enumerate(zip(data, weights, ns_c, strict=True)):
         pad = length - t_np.size
         scale = math.sqrt(length / t_np.size)
         tp = np.concatenate([t_np, np.full(pad, t_np[-1])])
         yp = np.concatenate([y_np, np.full(pad, y_np[-1])])
         wp = np.concatenate([w_np * scale if pad else w_np, np.zeros(pad)])
+        t_g, y_g = (t_np, y_np) if s_np is None else _creep_part(t_np, y_np, s_np)
         for n in ns:
-            thetas.append(_pad(initial_guesses(t_np, y_np, n, starts, seed), n, k))
+            thetas.append(_pad(initial_guesses(t_g, y_g, n, starts, seed), n, k))
             masks.append(np.tile((np.arange(k) < n).astype(float), (starts, 1)))
             member_n += [n] * starts
             member_c += [c] * starts
@@ -552,6 +639,10 @@ def fit_bulk_many(
         mt.append(np.tile(tp, (m_c, 1)))
         my.append(np.tile(yp, (m_c, 1)))
         mw.append(np.tile(wp, (m_c, 1)))
+        if with_h:
+            kt, ks = _knots(knots[c][1], knots[c][0], h_len)
+            mht.append(np.tile(kt, (m_c, 1)))
+            mhs.append(np.tile(ks, (m_c, 1)))
     member_n, member_c = np.asarray(member_n), np.asarray(member_c)
 
     def report(phase, it, losses, gnorms):
@@ -585,6 +676,7 @@ def fit_bulk_many(
             jnp.asarray(np.concatenate(mt), dtype=jnp.float64),
             jnp.asarray(np.concatenate(my), dtype=jnp.float64),
             jnp.asarray(np.concatenate(mw), dtype=jnp.float64),
+            tuple(jnp.asarray(np.concatenate(a), dtype=jnp.float64) for a in (mht, mhs) if a),
             max_iter,
             adam_steps,
             learning_rate,
@@ -593,18 +685,23 @@ def fit_bulk_many(
             report,
         )
         results = []
-        for c, ((t_np, y_np, kind), w_np, ns) in enumerate(zip(data, weights, ns_c, strict=True)):
+        for c, ((t_np, y_np, kind, s_np), w_np, ns) in enumerate(
+            zip(data, weights, ns_c, strict=True)
+        ):
             t = jnp.asarray(t_np, dtype=jnp.float64)
             y = jnp.asarray(y_np, dtype=jnp.float64)
             w = jnp.asarray(w_np, dtype=jnp.float64)
+            h = () if s_np is None else (jnp.asarray(t_np), jnp.asarray(s_np))
             results.append(
-                _finish(run, member_n, member_c == c, ns, k, t_np, y_np, w_np, t, y, w, kind,
-                        criterion, weighting)
+                _finish(run, member_n, member_c == c, ns, k, t_np, y_np, w_np, t, y, w, h, kind,
+                        criterion, weighting, s_np)
             )  # fmt: skip
     return results
 
 
-def _finish(run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, kind, criterion, weighting):
+def _finish(
+    run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, h, kind, criterion, weighting, stress
+):
     """One curve's :class:`BulkFit` from the batch's optimiser run (its members ``of_curve``)."""
     n_pts = t_np.size
     best, selection = {}, {}
@@ -614,9 +711,9 @@ def _finish(run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, kind, cri
             raise FitError(f"every start of the N = {n} fit ended in a non-finite loss")
         b = int(sel[np.argmin(run.loss[sel])])
         theta = _sorted_theta(_trim(run.theta[b], n, k), n)
-        fitted = np.asarray(_model(jnp.asarray(theta), t, jnp.ones(n)))
+        fitted = np.asarray(_model(jnp.asarray(theta), t, jnp.ones(n), *h))
         rss = float(np.sum(((fitted - y_np) * w_np) ** 2))
-        rel = float(np.sqrt(np.mean(((fitted - y_np) / y_np) ** 2)))
+        rel = float(np.sqrt(np.mean(((fitted - y_np) * (w_np if h else 1.0 / y_np)) ** 2)))
         selection[n] = {**_criteria(rss, n_pts, n), "rss": rss, "rms_relative": rel}
         selection[n]["loss"] = float(run.loss[b])
         best[n] = (b, theta, fitted, run.loss[sel])
@@ -626,7 +723,7 @@ def _finish(run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, kind, cri
         chosen = min(ns, key=lambda n: (selection[n][criterion], n))
         crit_name = criterion
     b, theta, fitted, start_losses = best[chosen]
-    se, corr, cond = _uncertainty(theta, t, y, w, chosen)
+    se, corr, cond = _uncertainty(theta, t, y, w, chosen, h)
 
     n = chosen
     p = np.exp(theta)
@@ -657,4 +754,5 @@ def _finish(run, member_n, of_curve, ns, k, t_np, y_np, w_np, t, y, w, kind, cri
         converged=bool(run.converged[b]),
         start_losses=tuple(float(x) for x in start_losses),
         cond=cond,
+        stress=None if stress is None else np.asarray(stress, float),
     )

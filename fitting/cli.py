@@ -215,9 +215,12 @@ def write_bulk_h5(path: Path, res, curve, cfg: dict) -> None:
 
     attrs: mode, n_kelvin, criterion, rms_residual, rms_relative, converged, kind, data_path,
       config (resolved, JSON)
-    data/: time_s, compliance_per_Pa (attrs: kind, metadata and notes as JSON, path)
+    data/: time_s, compliance_per_Pa (attrs: kind, metadata and notes as JSON, path); a curve
+      under a stress history: strain, stress_Pa instead of compliance_per_Pa
     fit/: compliance_per_Pa, residual_per_Pa, residual_relative (at the data times),
-      curve_time_s, curve_compliance_per_Pa (dense), loss_history
+      curve_time_s, curve_compliance_per_Pa (dense: the fitted J(t)), loss_history; under a
+      stress history strain, residual_strain and curve_strain (on 400 times, linear over the
+      data) instead of compliance_per_Pa and residual_per_Pa
     parameters/: J0, J, tau, eta_N, se_J0, se_J, se_tau, se_eta_N, correlation
       (attr names: its row order), cond
     selection/: n_kelvin, aicc, bic, aic, rss, rms_relative (one entry per tried N)
@@ -242,13 +245,21 @@ def _write_bulk(fh, res, curve) -> None:
     fh.attrs["data_path"] = str(curve.path) if curve.path else ""
     d = fh.create_group("data")
     d["time_s"] = curve.time
-    d["compliance_per_Pa"] = curve.compliance
+    history = res.stress is not None  # a strain curve under a stress history
+    if history:
+        d["strain"], d["stress_Pa"] = curve.strain, curve.stress
+    else:
+        d["compliance_per_Pa"] = curve.compliance
     d.attrs["kind"] = curve.kind
     d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
     d.attrs["notes"] = json.dumps(list(curve.notes))
     g = fh.create_group("fit")
-    g["compliance_per_Pa"] = res.fitted
-    g["residual_per_Pa"] = res.residual
+    if history:
+        g["strain"], g["residual_strain"] = res.fitted, res.residual
+        g["curve_strain"] = res.strain(_history_grid(curve.time))
+    else:
+        g["compliance_per_Pa"] = res.fitted
+        g["residual_per_Pa"] = res.residual
     g["residual_relative"] = res.residual_relative
     ct, cj = res.curve()
     g["curve_time_s"] = ct
@@ -278,8 +289,14 @@ def _write_bulk(fh, res, curve) -> None:
         e[name] = np.asarray(getattr(el, name))
 
 
+def _history_grid(t, points: int = 400):
+    """Dense linear time grid over a stress-history curve (its fitted strain, the plot)."""
+    return np.linspace(t[0], t[-1], points)
+
+
 def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
-    """Data vs fit and the relative residual; False (with a note on stderr) without matplotlib."""
+    """Data vs fit and the relative residual; False (with a note on stderr) without matplotlib.
+    A curve under a stress history: strain vs time (linear), the stress on a second axis."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -298,12 +315,24 @@ def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
     if log_time:
         keep, ckeep = t > 0, ct > 0
     sym = "D(t)" if curve.kind == "compression" else "J(t)"
-    ax.plot(t[keep], curve.compliance[keep], "o", ms=4, mfc="none", label="data")
-    ax.plot(ct[ckeep], cj[ckeep], "-", label=f"fit, N = {res.n_kelvin} Kelvin + Maxwell")
-    ax.set_ylabel(f"{sym}, 1/Pa")
+    label = f"fit, N = {res.n_kelvin} Kelvin + Maxwell"
+    if res.stress is not None:  # creep and recovery: strain vs time, linear
+        log_time, keep = False, np.ones(len(curve), bool)
+        grid = _history_grid(t)
+        ax.plot(t, curve.strain, "o", ms=4, mfc="none", label="data")
+        ax.plot(grid, res.strain(grid), "-", label=label + " (superposition)")
+        ax.set_ylabel("strain")
+        axs = ax.twinx()
+        axs.plot(t, curve.stress, "--", color="0.5", lw=1.0)
+        axs.set_ylabel("stress, Pa (dashed)")
+    else:
+        ax.plot(t[keep], curve.compliance[keep], "o", ms=4, mfc="none", label="data")
+        ax.plot(ct[ckeep], cj[ckeep], "-", label=label)
+        ax.set_ylabel(f"{sym}, 1/Pa")
+    rel = 100 * res.residual_relative
     ax.set_title(f"{curve.label}: rms relative residual {res.rms_relative:.2g}", fontsize=10)
     ax.legend(loc="upper left")
-    axr.plot(t[keep], 100 * res.residual_relative[keep], ".-")
+    axr.plot(t[keep], rel[keep], ".-")
     axr.axhline(0.0, color="0.5", lw=0.8)
     axr.set_ylabel("residual, %")
     axr.set_xlabel("time, s")

@@ -19,6 +19,10 @@ free text note. Two data forms are accepted:
 * ``time_s,compliance_per_Pa``: the creep compliance J(t) or D(t) in 1/Pa;
 * ``time_s,strain`` with the applied stress, either a ``stress_Pa`` column (one value per row)
   or a ``# stress_Pa:`` metadata line; the compliance is strain / stress.
+* ``time_s,strain,stress_Pa`` with a stress that changes in time (creep then recovery, stepped
+  loads): a :class:`HistoryCurve` (strain, stress; the stress piecewise linear between the
+  rows, zero and either sign allowed, not all zero; the strain may fall). The fits superpose
+  the law over that history (:func:`fitting.bulk.fit_bulk`, :mod:`fitting.dem`).
 
 Rules, each with an error (:class:`CurveError`, a ``ValueError``) that names the line and column:
 time finite, >= 0 and strictly increasing; compliance (or strain) finite and > 0; stress finite
@@ -102,6 +106,59 @@ class CreepCurve:
         return f"{name}, {self.kind}"
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class HistoryCurve:
+    """A strain curve under a stress that changes in time (creep then recovery, stepped loads).
+
+    Attributes:
+      time: s, ``(n,)``, strictly increasing, >= 0. strain: ``(n,)``, finite (it may fall:
+        recovery). stress: Pa, ``(n,)``, finite, not all zero: the applied stress at the same
+        times, read as piecewise linear between them (the history the fits superpose).
+      kind, metadata, path, notes: as :class:`CreepCurve`.
+    """
+
+    time: np.ndarray
+    strain: np.ndarray
+    stress: np.ndarray
+    kind: str
+    metadata: dict = dataclasses.field(default_factory=dict)
+    path: Path | None = None
+    notes: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        t, e, s = (np.array(a, dtype=float) for a in (self.time, self.strain, self.stress))
+        if t.ndim != 1 or t.shape != e.shape or t.shape != s.shape:
+            raise CurveError(f"time, strain and stress must be 1-D of equal length, got {t.shape}")
+        if self.kind not in KINDS:
+            raise CurveError(f"kind must be one of {list(KINDS)}, got {self.kind!r}")
+        _check_history(t, e, s, where=lambda i: f"point {i}")
+        for name, a in (("time", t), ("strain", e), ("stress", s)):
+            a.flags.writeable = False
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "metadata", {str(k): str(v) for k, v in self.metadata.items()})
+        object.__setattr__(self, "notes", tuple(self.notes))
+        if self.path is not None:
+            object.__setattr__(self, "path", Path(self.path))
+
+    def __len__(self) -> int:
+        return int(self.time.shape[0])
+
+    @property
+    def label(self) -> str:
+        name = self.metadata.get("material") or (self.path.name if self.path else "curve")
+        return f"{name}, {self.kind}, stress history"
+
+
+def _check_history(t, strain, stress, where):
+    _check_finite_times(t, strain, where, _STRAIN)
+    bad = np.flatnonzero(~np.isfinite(stress))
+    if bad.size:
+        i = int(bad[0])
+        raise CurveError(f"{where(i)}, column {_STRESS!r}: {float(stress[i])!r} is not finite")
+    if not np.any(stress):
+        raise CurveError(f"column {_STRESS!r} is zero everywhere: no load was applied")
+
+
 def builtin_path(name: str = "peg1500") -> Path:
     """Path of a shipped curve (see :data:`BUILTIN`), via ``importlib.resources``."""
     if name not in BUILTIN:
@@ -113,8 +170,8 @@ def builtin_path(name: str = "peg1500") -> Path:
 # --------------------------------------------------------------------------- checks
 
 
-def _check_values(t, j, where, jname):
-    """Physical checks shared by the loader and the dataclass; ``where(i)`` names point i."""
+def _check_finite_times(t, j, where, jname):
+    """At least 2 points; time and ``j`` finite; time >= 0 and strictly increasing."""
     if t.shape[0] < 2:
         raise CurveError(f"a creep curve needs at least 2 points, got {t.shape[0]}")
 
@@ -137,6 +194,15 @@ def _check_values(t, j, where, jname):
             f"{at(i, _TIME)}: {float(t[i])!r} is not greater than the previous "
             f"{float(t[i - 1])!r}; times must be strictly increasing (sort, drop duplicates)"
         )
+
+
+def _check_values(t, j, where, jname):
+    """Physical checks shared by the loader and the dataclass; ``where(i)`` names point i."""
+    _check_finite_times(t, j, where, jname)
+
+    def at(i, name):
+        return f"{where(i)}, column {name!r}"
+
     bad = np.flatnonzero(j <= 0)
     if bad.size:
         i = int(bad[0])
@@ -169,7 +235,7 @@ def _parse_stress(text: str, where: str) -> float:
 
 def load_curve(
     path: str | Path, kind: str | None = None, stress_Pa: float | None = None
-) -> CreepCurve:
+) -> CreepCurve | HistoryCurve:
     """Read a creep curve CSV (format in the module docstring).
 
     Args:
@@ -179,7 +245,8 @@ def load_curve(
       stress_Pa: applied stress for a ``time_s,strain`` file that gives it neither as a column
         nor as metadata; must agree with the file's ``# stress_Pa:`` when both are given.
     Returns:
-      :class:`CreepCurve` in compliance form (1/Pa).
+      :class:`CreepCurve` in compliance form (1/Pa); a :class:`HistoryCurve` (strain and
+      stress) when a ``stress_Pa`` column changes in time (creep-recovery, stepped loads).
     Raises:
       CurveError: malformed or non-physical content; the message names the line and column.
     """
@@ -288,6 +355,9 @@ def load_curve(
                     "stress_Pa metadata (or argument); keep one"
                 )
             stress = data[_STRESS]
+            if np.any(stress != stress[0]):  # a stress history: strain and stress as given
+                _check_history(t, strain, stress, where)
+                return HistoryCurve(t, strain, stress, kind, metadata, path, tuple(notes))
             bad = np.flatnonzero(~(np.isfinite(stress) & (stress > 0)))
             if bad.size:
                 i = int(bad[0])

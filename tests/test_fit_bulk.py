@@ -286,3 +286,39 @@ def test_plot_skipped_without_matplotlib(tmp_path, capsys, monkeypatch, peg_fit)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "matplotlib is not installed" in err[0]
     assert not (tmp_path / "p.png").exists()
+
+
+# --------------------------------------------------------------------------- creep-recovery
+
+
+def creep_recovery_curve(p, sigma=100.0, t1=1500.0, ramp=1.0):
+    """Strain of the PEG-like law under creep to t1 then recovery (linear ramps of ``ramp`` s),
+    by superposition; the data times include the knots, so the stress interpolated linearly
+    between the samples is the applied history."""
+    knots_t = np.array([0.0, ramp, t1, t1 + ramp])
+    knots_s = np.array([0.0, sigma, sigma, 0.0])
+    creep_t = np.concatenate([[0.0, 0.5 * ramp], np.geomspace(ramp, t1, 40)])
+    t = np.concatenate([creep_t, t1 + np.concatenate([[0.5 * ramp], np.geomspace(ramp, t1, 30)])])
+    law = bulk.bulk_element(p["J0"], p["J"], p["tau"], p["eta_N"])
+    strain = np.asarray(creep.history_response(law, knots_t, knots_s, t))
+    return t, strain, np.interp(t, knots_t, knots_s)
+
+
+def test_creep_recovery_fit_recovers_the_law_and_decorrelates_eta_n():
+    """A synthetic creep (1500 s) + recovery (1500 s) curve: the bulk fit by superposition
+    recovers every parameter within 1 %, and the correlation of eta_N with the slowest Kelvin
+    unit (J_1, tau_1: tau 442 s) is smaller than that of the creep-only fit of the same creep."""
+    t, strain, stress = creep_recovery_curve(PEG)
+    both = bulk.fit_bulk((t, strain, stress), n_kelvin=2, starts=8)
+    np.testing.assert_allclose(both.params, natural(PEG), rtol=0.01)
+    assert both.stress is not None and both.rms_relative < 1e-6
+    # the creep part alone, as a compliance curve (held stress: strain / sigma after the ramp)
+    held = (t >= 1.0) & (t <= 1500.0)
+    creep_only = bulk.fit_bulk((t[held] - 0.5, strain[held] / 100.0), n_kelvin=2, starts=8)
+    names = both.param_names
+    i_eta = names.index("eta_N")
+    corr = {}
+    for label, f in (("creep only", creep_only), ("creep-recovery", both)):
+        corr[label] = max(abs(f.correlation[i_eta, names.index(n)]) for n in ("J_1", "tau_1"))
+    print("eta_N / slow-Kelvin |correlation|:", corr)
+    assert corr["creep-recovery"] < corr["creep only"]

@@ -82,9 +82,14 @@ def test_strain_with_stress_metadata(tmp_path):
 
 
 def test_strain_with_stress_column(tmp_path):
+    # a stress that changes between rows is a stress history (issue 16), not strain / stress
+    # row by row: the fits superpose the law over it
     p = write(tmp_path, "time_s,strain,stress_Pa\n0,1e-3,100\n5,4e-3,200\n")
     c = load_curve(p, kind="shear")
-    np.testing.assert_allclose(c.compliance, [1e-5, 2e-5])
+    np.testing.assert_allclose(c.strain, [1e-3, 4e-3])
+    np.testing.assert_allclose(c.stress, [100, 200])
+    p = write(tmp_path, "time_s,strain,stress_Pa\n0,1e-3,100\n5,4e-3,100\n")
+    np.testing.assert_allclose(load_curve(p, kind="shear").compliance, [1e-5, 4e-5])
 
 
 def test_strain_with_stress_argument(tmp_path):
@@ -211,9 +216,9 @@ def test_round_trip_shipped_and_in_memory(tmp_path):
             r"line 2: stress_Pa = 'lots' is not a number",
         ),
         (
-            "# kind: shear\ntime_s,strain,stress_Pa\n0,1e-3,10\n1,2e-3,0\n",
+            "# kind: shear\ntime_s,strain,stress_Pa\n0,1e-3,0\n1,2e-3,0\n",
             {},
-            r"line 4, column 'stress_Pa': 0.0 must be finite and > 0",
+            r"line 3, column 'stress_Pa': 0.0 must be finite and > 0",
         ),
         (
             "# kind: shear\n# stress_Pa: 10\ntime_s,strain,stress_Pa\n0,1e-3,10\n1,2e-3,10\n",
@@ -260,3 +265,27 @@ def test_dataclass_checks_in_memory():
         CreepCurve([1, 1], [1e-5, 2e-5], "shear")
     with pytest.raises(CurveError, match="equal length"):
         CreepCurve([0, 1, 2], [1e-5, 2e-5], "shear")
+
+
+# --------------------------------------------------------------------------- stress histories
+
+
+def test_a_stress_that_changes_in_time_gives_a_history_curve(tmp_path):
+    """creep then recovery: the strain falls after unloading; zero stress is allowed there."""
+    rows = "0,0,0\n1,2e-3,100\n5,2.4e-3,100\n6,0.8e-3,0\n10,0.5e-3,0\n"
+    c = load_curve(write(tmp_path, "# kind: compression\ntime_s,strain,stress_Pa\n" + rows))
+    assert type(c).__name__ == "HistoryCurve"
+    np.testing.assert_array_equal(c.stress, [0, 100, 100, 0, 0])
+    np.testing.assert_array_equal(c.strain, [0, 2e-3, 2.4e-3, 0.8e-3, 0.5e-3])
+    # a constant stress column stays a compliance curve, as before
+    held = load_curve(write(tmp_path, "# kind: shear\ntime_s,strain,stress_Pa\n0,1,2\n1,2,2\n"))
+    assert isinstance(held, CreepCurve) and held.compliance[1] == 1.0
+
+
+def test_bad_stress_history_names_the_line(tmp_path):
+    text = "# kind: shear\ntime_s,strain,stress_Pa\n0,0,0\n1,1e-3,nan\n2,1e-3,5\n"
+    with pytest.raises(CurveError, match=r"line 4, column 'stress_Pa': nan is not finite"):
+        load_curve(write(tmp_path, text))
+    text = "# kind: shear\ntime_s,strain,stress_Pa\n0,0,0\n1,1e-3,5\n1,1e-3,0\n"
+    with pytest.raises(CurveError, match=r"line 5, column 'time_s'.*strictly increasing"):
+        load_curve(write(tmp_path, text))
