@@ -226,3 +226,23 @@ def _from_cfg(load: dict, can_pull: bool, prefix: str) -> LoadHistory:
             "reaches its target before it is removed)"
         )
     return LoadHistory((0.0, ramp, t1, t1 + ramp), (0.0, sigma, sigma, 0.0), smooth=True)
+
+
+def simplify(history: LoadHistory, rtol: float = 1e-12) -> LoadHistory:
+    """The same piecewise-linear history without the knots that lie on the straight line
+    through their neighbours (within ``rtol`` of the largest stress): a sampled hold or ramp
+    becomes its two end points, so the compiled step evaluates few segments."""
+    if history.smooth or len(history.times) < 3:
+        return history
+    t, s = history.times, history.stresses
+    tol = rtol * history.reference
+    keep = [0]
+    for k in range(1, len(t) - 1):
+        a = keep[-1]
+        line = s[a] + (s[k + 1] - s[a]) * (t[k] - t[a]) / (t[k + 1] - t[a])
+        if abs(s[k] - line) > tol:
+            keep.append(k)
+    keep.append(len(t) - 1)
+    return dataclasses.replace(
+        history, times=tuple(t[k] for k in keep), stresses=tuple(s[k] for k in keep)
+    )

@@ -3,7 +3,10 @@
 The sample is a packing made by :func:`dem_jax.packing.make_packing` (seeded, deterministic),
 periodic along the lateral axes, between a fixed bottom plate (z = 0) and a top plate (z = H0).
 A constant stress is applied to the top plate from t = 0, reaching its target over a smoothstep
-ramp of ``load.ramp`` s (:func:`dem_jax.walls.ramp_factor`), and the creep curve is recorded.
+ramp of ``load.ramp`` s (:func:`dem_jax.walls.ramp_factor`), and the creep curve is recorded;
+or the stress follows a load history (``load.history``, ``load.unload_at`` for creep then
+recovery: :mod:`dem_jax.load`; in compression the platen cannot pull, a negative stress is a
+config error).
 Two modes (``load.mode``):
 
 * ``"shear"`` (simple shear between parallel plates, the Shama–Sherman viscoelastometer): the
@@ -41,7 +44,8 @@ lateral side times the disc thickness (2D, ``particles.thickness``, 0 meaning th
 diameter; see :func:`dem_jax.scenes.common.bodies`).
 
 Records (``/frames``) and derived outputs (``/creep``): ``time`` s; ``strain``; ``stress`` (the
-applied stress, Pa, ramp included); ``compliance`` (strain / target stress, 1/Pa);
+applied stress, Pa, ramp included: the load history); ``compliance`` (strain / target stress,
+1/Pa; under a history strain / stress where the stress is held and non-zero, NaN elsewhere);
 ``measured_stress`` (the particles' force on the top plate along the load / area, Pa; equals
 ``stress`` once the inertial transient has passed); ``normal_stress`` (Pa, the particles' normal
 push on the top plate; in shear it measures the dilatancy at a held gap);
