@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from fitting.cli import add_parser as add_fit_parser
@@ -34,9 +35,15 @@ def _run(args) -> int:
         summary["xdmf"] = str(res["xdmf"])
     creep = res["groups"].get("creep")
     if creep is not None:
-        summary["compliance_final_per_Pa"] = float(creep["compliance"][-1])
+        # a compliance is undefined off the holds of a load history (NaN): null in the JSON
+        def final(name):
+            v = float(creep[name][-1])
+            return v if math.isfinite(v) else None
+
+        summary["compliance_final_per_Pa"] = final("compliance")
+        summary["strain_final"] = final("strain")
         if "analytic_compliance" in creep:
-            summary["analytic_compliance_final_per_Pa"] = float(creep["analytic_compliance"][-1])
+            summary["analytic_compliance_final_per_Pa"] = final("analytic_compliance")
     print(json.dumps(summary))
     return 0
 

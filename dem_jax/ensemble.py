@@ -409,8 +409,10 @@ def member_materials(cfgs: list[dict], sim: Simulation, index: Sequence[int] | N
     return stack(mats)
 
 
-def _lattice_analytic(cfg: dict, material: Material, t):
-    """/creep/analytic_compliance of a lattice_creep member (its own contact parameters)."""
+def _lattice_analytic(cfg: dict, material: Material, t) -> dict:
+    """/creep/analytic_strain and analytic_compliance of a lattice_creep member (its own
+    contact parameters and load history)."""
+    from dem_jax import load as ld
     from dem_jax.scenes import lattice
 
     dim, r = cfg["scene"]["dim"], cfg["particles"]["radius"]
@@ -418,9 +420,8 @@ def _lattice_analytic(cfg: dict, material: Material, t):
     n_z = cfg["lattice"]["counts"][-1]
     thick = cfg["particles"]["thickness"] or 2.0 * r
     area_col = a ** (dim - 1) if dim == 3 else a * thick
-    return lattice.analytic_compliance(
-        material, n_z, area_col, 2.0 * r * n_z, t, cfg["load"]["ramp"]
-    )
+    history = ld.from_cfg(cfg["load"], can_pull=False)
+    return lattice.closed_form(material, n_z, area_col, 2.0 * r * n_z, t, history)
 
 
 # --------------------------------------------------------------------------- CSV ensembles
@@ -691,7 +692,7 @@ def run_ensemble(
     for i, (r_i, m_i, st) in enumerate(rec_m):
         g = st.post(r_i)
         if cfgs[i]["scene"]["kind"] == "lattice_creep" and "creep" in g:
-            g["creep"]["analytic_compliance"] = _lattice_analytic(cfgs[i], m_i, g["creep"]["time"])
+            g["creep"].update(_lattice_analytic(cfgs[i], m_i, g["creep"]["time"]))
         per_member.append(g)
 
     def stack_np(arrays, what):

@@ -61,10 +61,15 @@ class LoadHistory:
         return list(zip(t[:-1], t[1:], s[:-1], s[1:], strict=True))
 
 
-def _shape(x, smooth: bool):
-    """0 -> 1 over x in [0, 1]: straight or the smoothstep (clipped outside)."""
+def ramp_factor(x):
+    """Smoothstep: 0 for x <= 0, 3x^2 - 2x^3 on [0, 1], 1 beyond (works on NumPy and JAX)."""
     x = jnp.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x) if smooth else x
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _shape(x, smooth: bool):
+    """0 -> 1 over x in [0, 1]: the smoothstep or straight (clipped outside)."""
+    return ramp_factor(x) if smooth else jnp.clip(x, 0.0, 1.0)
 
 
 def stress_at(history: LoadHistory, t):
@@ -73,6 +78,8 @@ def stress_at(history: LoadHistory, t):
     s(t) = s_0 + sum_k (s_{k+1} - s_k) shape((t - t_k) / (t_{k+1} - t_k)), shape the straight
     line or the smoothstep, clipped to [0, 1]: held before the first and after the last knot.
     """
+    if history.shorthand and history.smooth:  # load.stress + load.ramp: the old expression
+        return history.stresses[1] * ramp_factor(t / history.times[1])
     t = jnp.asarray(t)
     out = jnp.full(t.shape, history.stresses[0], t.dtype if t.dtype.kind == "f" else None)
     for ta, tb, sa, sb in history.segments():

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.load import stress_at
+from dem_jax.load import ramp_factor, stress_at
 from dem_jax.space import two_sum
 
 
@@ -399,12 +399,6 @@ def drive_power(walls: tuple, state: WallState):
     if state.omega is not None:
         return -state.torque * state.omega
     return -state.torque * jnp.asarray(_omegas(walls), state.torque.dtype)
-
-
-def ramp_factor(x):
-    """Smoothstep: 0 for x <= 0, 3x^2 - 2x^3 on [0, 1], 1 beyond (works on NumPy and JAX)."""
-    x = jnp.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
 
 
 def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping=0.0, history=None):

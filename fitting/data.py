@@ -87,14 +87,7 @@ class CreepCurve:
         if self.kind not in KINDS:
             raise CurveError(f"kind must be one of {list(KINDS)}, got {self.kind!r}")
         _check_values(t, j, where=lambda i: f"point {i}", jname="compliance")
-        t.flags.writeable = False
-        j.flags.writeable = False
-        object.__setattr__(self, "time", t)
-        object.__setattr__(self, "compliance", j)
-        object.__setattr__(self, "metadata", {str(k): str(v) for k, v in self.metadata.items()})
-        object.__setattr__(self, "notes", tuple(self.notes))
-        if self.path is not None:
-            object.__setattr__(self, "path", Path(self.path))
+        _freeze(self, time=t, compliance=j)
 
     def __len__(self) -> int:
         return int(self.time.shape[0])
@@ -102,8 +95,22 @@ class CreepCurve:
     @property
     def label(self) -> str:
         """Short human name: the material (or file name) and the kind."""
-        name = self.metadata.get("material") or (self.path.name if self.path else "curve")
-        return f"{name}, {self.kind}"
+        return f"{_name(self)}, {self.kind}"
+
+
+def _freeze(curve, **arrays) -> None:
+    """Store the arrays read-only and normalise metadata, notes and path (a frozen curve)."""
+    for name, a in arrays.items():
+        a.flags.writeable = False
+        object.__setattr__(curve, name, a)
+    object.__setattr__(curve, "metadata", {str(k): str(v) for k, v in curve.metadata.items()})
+    object.__setattr__(curve, "notes", tuple(curve.notes))
+    if curve.path is not None:
+        object.__setattr__(curve, "path", Path(curve.path))
+
+
+def _name(curve) -> str:
+    return curve.metadata.get("material") or (curve.path.name if curve.path else "curve")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -132,21 +139,14 @@ class HistoryCurve:
         if self.kind not in KINDS:
             raise CurveError(f"kind must be one of {list(KINDS)}, got {self.kind!r}")
         _check_history(t, e, s, where=lambda i: f"point {i}")
-        for name, a in (("time", t), ("strain", e), ("stress", s)):
-            a.flags.writeable = False
-            object.__setattr__(self, name, a)
-        object.__setattr__(self, "metadata", {str(k): str(v) for k, v in self.metadata.items()})
-        object.__setattr__(self, "notes", tuple(self.notes))
-        if self.path is not None:
-            object.__setattr__(self, "path", Path(self.path))
+        _freeze(self, time=t, strain=e, stress=s)
 
     def __len__(self) -> int:
         return int(self.time.shape[0])
 
     @property
     def label(self) -> str:
-        name = self.metadata.get("material") or (self.path.name if self.path else "curve")
-        return f"{name}, {self.kind}, stress history"
+        return f"{_name(self)}, {self.kind}, stress history"
 
 
 def _check_history(t, strain, stress, where):

@@ -27,7 +27,19 @@ The loss is the mean squared relative residual D_sim(t_k + t_r/2) / D_data(t_k) 
 data points with t_k >= 2 t_r (t_r: the scene's load ramp; the smoothstep ramp delays the
 response by t_r/2 to first order, and the packing settles within about one more t_r). Data
 before 2 t_r are not fitted: choose the ramp (and the mass scaling that sets it) from the
-earliest time that matters.
+earliest time that matters. For step data this first-order shift is how the scene's ramp is
+accounted for; exactly, by superposition, the ramped response is the convolution of J with the
+ramp (:func:`dem_jax.creep.history_response`), which differs from J(t - t_r/2) by O(t_r^2 J'').
+Measured over t >= 2 t_r (max relative): 4.2e-4 for the PEG 1500 law with the 10 s ramp of
+configs/fit_dem_peg1500.toml, 4.8e-4 for configs/creep_test.toml's law with its 0.05 s ramp,
+1.8e-3 for configs/lattice_creep.toml (0.02 s ramp against its 0.01 s Kelvin unit).
+
+Data with a stress history (a ``stress_Pa`` column that changes: creep then recovery, stepped
+loads): the scene runs the data's own history (``load.history``, :func:`history_load`) in place
+of its ``load.stress``/``load.ramp``, the loss compares the simulated strain with the data's at
+the data times (no shift) from twice the end of the first loading ramp on (:func:`first_hold`,
+the analogue of 2 t_r: the inertial ringing of the first loading), weighted relative to
+max(|strain|, 1 % of its peak), and the bulk pre-fit superposes the same history.
 
 Reduced parameter set (documented choice): the free parameters are the normal law's
 k_maxwell, c_maxwell, k_kelvin[i], c_kelvin[i] (any subset, ``free``); the shear law is tied
@@ -47,6 +59,7 @@ import numpy as np
 import optax
 
 from dem_jax import creep, scenes
+from dem_jax import load as ld
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.setup import Setup
 
@@ -111,10 +124,21 @@ class Problem:
     shear_ratio: float | None
     free: np.ndarray  # bool mask over theta
     theta_fixed: np.ndarray
-    simulate: Callable  # theta -> D_sim at the (shifted) data times
+    simulate: Callable  # theta -> D_sim at the (shifted) data times (history: the strain)
     loss: Callable  # theta -> scalar, mean squared relative residual
     residuals: Callable | None = None  # theta -> weighted residual vector (sum of squares = loss)
     jitted: dict = dataclasses.field(default_factory=dict)  # compiled functions, kept per problem
+    stress: np.ndarray | None = None  # the data's stress history (Pa): d_data is then a strain
+
+    def relative(self, d_sim) -> np.ndarray:
+        """Relative residual of a simulated curve at the data times: d_sim / d - 1, or, under a
+        stress history, (d_sim - d) * :func:`fitting.bulk.residual_weights`."""
+        if self.stress is None:
+            return np.asarray(d_sim) / self.d_data - 1.0
+        from fitting.bulk import residual_weights
+
+        w = residual_weights(self.d_data, self.stress, "relative")
+        return (np.asarray(d_sim) - self.d_data) * w
 
     def material(self, theta):
         p = _params(theta, self.n_kelvin)
@@ -127,6 +151,35 @@ class Problem:
         return mat._replace(normal=p, shear=shear, wall_normal=wall_n, wall_shear=wall_s)
 
 
+def first_hold(t_data, stress) -> float:
+    """End of the first loading ramp of a sampled history, s: the first time after the stress
+    left zero at which it stops changing (the data's t_r; 0 for a step at the first point)."""
+    s = np.asarray(stress, float)
+    moving = np.flatnonzero(np.diff(s) != 0)
+    if moving.size == 0 or s[0] != 0 and moving[0] > 0:
+        return float(t_data[0])
+    k = moving[0]
+    while k + 1 < s.size - 1 and s[k + 2] != s[k + 1]:
+        k += 1
+    return float(t_data[k + 1])
+
+
+def history_load(raw: dict, t_data, stress) -> dict:
+    """``raw`` with its ``[load]`` stress replaced by the data's history (piecewise linear
+    through the data's (time, stress), points inside a straight stretch dropped); the scene's
+    other load keys (mode, platen mass) stay."""
+    pts = ld.simplify(
+        ld.from_knots([[float(t), float(s)] for t, s in zip(t_data, stress, strict=True)])
+    )
+    load = {
+        k: v
+        for k, v in raw.get("load", {}).items()
+        if k not in ("stress", "ramp", "unload_at", "smooth")
+    }
+    load["history"] = [list(p) for p in zip(pts.times, pts.stresses, strict=True)]
+    return {**raw, "load": load}
+
+
 def make_problem(
     scene_cfg_raw: dict,
     t_data,
@@ -136,13 +189,21 @@ def make_problem(
     free=NAMES,
     checkpoint: bool = True,
     overrides: list | None = None,
+    stress=None,
 ) -> Problem:
-    """Build the scene with ``guess`` as contact law and the loss over the data."""
+    """Build the scene with ``guess`` as contact law and the loss over the data.
+
+    ``stress`` (Pa, at the data times): the data are a strain under that history; the scene
+    then runs it (:func:`history_load`) and the loss compares strains at the data times (no
+    ramp shift), every point used, weighted as :func:`fitting.bulk.residual_weights`."""
     from dem_jax.config import apply_overrides
 
     t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
     raw = apply_overrides(scene_cfg_raw, overrides)
-    ramp = float(raw.get("load", {}).get("ramp", 0.0))
+    if stress is not None:
+        stress = np.asarray(stress, float)
+        raw = history_load(raw, t_data, stress)
+    ramp = 0.0 if stress is not None else float(raw.get("load", {}).get("ramp", 0.0))
     duration = float(t_data.max() + 0.5 * ramp)
     has_shear = "shear" in raw.get("contact", {})
     cfg = scenes.resolve_config(
@@ -158,12 +219,15 @@ def make_problem(
         raise ValueError(f"fit.free: unknown parameter {bad[0]!r}; choose from {list(NAMES)}")
     free_mask = np.isin(names, list(free))
     theta0 = _theta(guess)
-    mask = t_data >= 2.0 * ramp  # past the ramp and its settling
+    # past the ramp and its settling; a history: past twice the end of its first ramp
+    mask = t_data >= (2.0 * ramp if stress is None else 2.0 * first_hold(t_data, stress))
     n_rec = setup.steps // setup.record_every
     roll = make_rollout(setup.sim, setup.measure, setup.record_every, n_rec, checkpoint)
     t_query = jnp.asarray(t_data + 0.5 * ramp)
     w = jnp.asarray(mask / max(mask.sum(), 1))
     dd = jnp.asarray(d_data)
+    # under a history: strain = compliance (strain / reference stress) x reference stress
+    scale = 1.0 if stress is None else float(np.max(np.abs(stress)))
     problem = Problem(
         setup,
         t_data,
@@ -175,17 +239,25 @@ def make_problem(
         theta0,
         None,
         None,
+        stress=stress,
     )
 
     def simulate(theta):
         _, rec = roll(problem.material(theta), setup.system)
         t_rec = jnp.concatenate([jnp.zeros((1,), rec["time"].dtype), rec["time"]])
         d_rec = jnp.concatenate([jnp.zeros((1,), rec["time"].dtype), setup.compliance(rec)])
-        return jnp.interp(t_query, t_rec, d_rec)
+        d = jnp.interp(t_query, t_rec, d_rec)
+        return d if stress is None else d * scale
 
     sw = jnp.sqrt(w)
+    if stress is not None:
+        from fitting.bulk import residual_weights
+
+        sw = sw * jnp.asarray(residual_weights(d_data, stress, "relative"))
 
     def residuals(theta):
+        if stress is not None:
+            return sw * (simulate(theta) - dd)
         return sw * (simulate(theta) / dd - 1.0)
 
     def loss(theta):
@@ -200,7 +272,13 @@ def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
     """Rescale every k and c by the least-squares ratio of simulated to data compliance."""
     d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
     m = problem.mask
-    rho = float(np.sum(d_sim[m] / problem.d_data[m]) / m.sum())  # mean ratio (relative weights)
+    if problem.stress is None:
+        rho = float(np.sum(d_sim[m] / problem.d_data[m]) / m.sum())  # mean ratio (relative)
+    else:  # least-squares ratio of the weighted strains (recovery points near zero included)
+        from fitting.bulk import residual_weights
+
+        w2 = residual_weights(problem.d_data, problem.stress, "relative")[m] ** 2
+        rho = float(np.sum(w2 * d_sim[m] * problem.d_data[m]) / np.sum(w2 * problem.d_data[m] ** 2))
     # D_sim = alpha_eff J_c: multiplying k and c by rho divides J_c (hence D_sim) by rho
     return np.asarray(theta) + math.log(rho), rho
 
@@ -403,12 +481,19 @@ def sensitivity(problem: Problem, theta) -> dict:
     n_rec = setup.steps // setup.record_every
     roll = make_rollout(sim, setup.measure, setup.record_every, n_rec, True)
     mat0 = problem.material(jnp.asarray(theta))
+    wr = None
+    if problem.stress is not None:
+        from fitting.bulk import residual_weights
+
+        wr = residual_weights(problem.d_data, problem.stress, "relative")
     p_count = scene.n
     field = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (p_count,) + jnp.shape(a)), mat0.normal
     )
-    t_query = jnp.asarray(problem.t_data + 0.5 * float(setup.cfg.get("load", {}).get("ramp", 0.0)))
+    shift = 0.0 if problem.stress is not None else float(setup.cfg["load"].get("ramp", 0.0))
+    t_query = jnp.asarray(problem.t_data + 0.5 * shift)
     w = jnp.asarray(problem.mask / max(problem.mask.sum(), 1))
+    scale = 1.0 if problem.stress is None else float(np.max(np.abs(problem.stress)))
 
     def loss(normal):
         shear = None
@@ -419,7 +504,11 @@ def sensitivity(problem: Problem, theta) -> dict:
         z = jnp.zeros((1,), rec["time"].dtype)
         t_rec = jnp.concatenate([z, rec["time"]])
         d_rec = jnp.concatenate([z, setup.compliance(rec)])
-        r = jnp.interp(t_query, t_rec, d_rec) / jnp.asarray(problem.d_data) - 1.0
+        d_sim = jnp.interp(t_query, t_rec, d_rec)
+        if problem.stress is None:
+            r = d_sim / jnp.asarray(problem.d_data) - 1.0
+        else:
+            r = (d_sim * scale - jnp.asarray(problem.d_data)) * jnp.asarray(wr)
         return jnp.sum(w * r * r)
 
     g = jax.jit(jax.grad(loss))(field)
@@ -492,7 +581,7 @@ class DemFit:
     @property
     def rms_relative(self) -> float:
         m = self.problem.mask
-        return float(np.sqrt(np.mean((self.d_fit[m] / self.problem.d_data[m] - 1.0) ** 2)))
+        return float(np.sqrt(np.mean(self.problem.relative(self.d_fit)[m] ** 2)))
 
 
 def fit_dem(
@@ -511,6 +600,7 @@ def fit_dem(
     starts: int = 1,
     start_spread: float = 0.3,
     seed: int = 0,
+    stress=None,
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
@@ -519,19 +609,28 @@ def fit_dem(
     ``starts`` > 1: multi-start refinement (:func:`start_points`, :func:`multi_start`): the
     calibrated guess and ``starts - 1`` jittered copies (log spread ``start_spread``) are each
     refined; the lowest final loss wins, every start is reported in ``DemFit.starts``. Cost:
-    ``starts`` refinements (the compiled Jacobian is shared)."""
+    ``starts`` refinements (the compiled Jacobian is shared).
+
+    ``stress`` (Pa, at the data times): ``d_data`` is a strain under that stress history
+    (creep-recovery, stepped loads); the bulk pre-fit superposes it and the scene runs it
+    (:func:`make_problem`)."""
     from fitting.bulk import fit_bulk
 
     t0 = time.perf_counter()
     t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
     from dem_jax.config import apply_overrides
 
-    ramp = float(apply_overrides(scene_raw, overrides).get("load", {}).get("ramp", 0.0))
-    keep = t_data >= 2.0 * ramp  # the points the loss uses
-    bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
+    if stress is not None:  # the data's own history: every point, no ramp shift
+        bulk = fit_bulk((t_data, d_data, np.asarray(stress, float)), n_kelvin, starts=16)
+    else:
+        ramp = float(apply_overrides(scene_raw, overrides).get("load", {}).get("ramp", 0.0))
+        keep = t_data >= 2.0 * ramp  # the points the loss uses
+        bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
     radius = float(scene_raw.get("particles", {}).get("radius", 1e-3))
     guess = contact_from_bulk(bulk, 2.0 * radius)
-    prob = make_problem(scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides)
+    prob = make_problem(
+        scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides, stress
+    )
     theta, rho = prob.theta_fixed, 1.0
     if calibrate_first:
         theta, rho = calibrate(prob, theta)

@@ -107,10 +107,11 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     free = f["free"]
     if not isinstance(free, list):
         raise ConfigError(f"fit.free must be a list, got {free!r}")
+    history = getattr(curve, "stress", None)  # a HistoryCurve: strain under a stress history
     fit = dem.fit_dem(
         raw,
         curve.time,
-        curve.compliance,
+        curve.compliance if history is None else curve.strain,
         f["n_kelvin"],
         ratio,
         free,
@@ -123,6 +124,7 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         starts=f["starts"],
         start_spread=f["start_spread"],
         seed=f["seed"],
+        stress=history,
         **(
             {"bound": f["bound"]}
             if f["optimizer"] == "lm"
@@ -170,8 +172,10 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> Non
     """HDF5 layout:
 
     attrs: mode="dem", config (JSON), scene_config (resolved scene, JSON), summary (JSON), info
-    data/: time_s, compliance_per_Pa (attrs kind, metadata)
-    fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa,
+    data/: time_s, compliance_per_Pa (attrs kind, metadata); data under a stress history:
+      strain, stress_Pa instead of compliance_per_Pa
+    fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa
+      (a stress history: strain, residual_strain, simulated at the data times unshifted),
       used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
       events (JSON attr)
     starts/ (only with fit.starts > 1): theta0, theta (starts, p) log parameters before and
@@ -191,12 +195,19 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens) -> Non
         fh.attrs["info"] = json.dumps(info, sort_keys=True)
         d = fh.create_group("data")
         d["time_s"] = curve.time
-        d["compliance_per_Pa"] = curve.compliance
+        history = prob.stress is not None
+        if history:
+            d["strain"], d["stress_Pa"] = curve.strain, curve.stress
+        else:
+            d["compliance_per_Pa"] = curve.compliance
         d.attrs["kind"] = curve.kind
         d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
         g = fh.create_group("fit")
-        g["compliance_per_Pa"] = d_fit
-        g["residual_per_Pa"] = d_fit - curve.compliance
+        if history:
+            g["strain"], g["residual_strain"] = d_fit, d_fit - curve.strain
+        else:
+            g["compliance_per_Pa"] = d_fit
+            g["residual_per_Pa"] = d_fit - curve.compliance
         g["used"] = prob.mask
         g["loss_history"] = np.asarray(res.loss_history)
         g["grad_norm_history"] = np.asarray(res.grad_norm_history)
@@ -234,13 +245,21 @@ def plot_dem(png: Path, curve, d_fit, used, log_time: bool) -> bool:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(111)
     t = curve.time
+    history = getattr(curve, "stress", None)
+    if history is not None:  # creep and recovery: strain vs time, linear, with the stress
+        log_time = False
     keep = t > 0 if log_time else np.ones_like(t, bool)
-    ax.plot(t[keep], curve.compliance[keep], "o", ms=3, label=f"data ({curve.label})")
+    y = curve.compliance if history is None else curve.strain
+    ax.plot(t[keep], y[keep], "o", ms=3, label=f"data ({curve.label})")
     ax.plot(t[keep & used], d_fit[keep & used], "-", label="DEM, fitted contacts")
     if log_time:
         ax.set_xscale("log")
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("compliance (1/Pa)")
+    ax.set_ylabel("compliance (1/Pa)" if history is None else "strain")
+    if history is not None:
+        axs = ax.twinx()
+        axs.plot(t, history, "--", color="0.5", lw=1.0)
+        axs.set_ylabel("stress, Pa (dashed)")
     ax.legend()
     fig.tight_layout()
     tmp = png.with_name(png.name + ".tmp.png")

@@ -127,3 +127,25 @@ plot = false
         assert fh["sensitivity"]["k_kelvin"].shape == (36, 1)
         assert fh["fit"]["compliance_per_Pa"].shape == T_DATA.shape
         assert len(fh["fit"]["loss_history"]) >= 1
+
+
+# creep to 0.1 s, then a 30 ms unloading to a 2 % holding stress (a compression platen cannot
+# pull; with a 10 ms unloading to 1 % the ringing nearly opened the platen contacts and the
+# forward-mode Jacobian overflowed at LM's first trial point)
+H_KNOTS = ([0.0, 0.01, 0.1, 0.13, 0.2], [0.0, 500.0, 500.0, 10.0, 10.0])
+H_T = np.union1d(np.linspace(0.0, 0.2, 41), H_KNOTS[0])
+H_S = np.interp(H_T, *H_KNOTS)
+
+
+def test_dem_fit_of_a_creep_recovery_curve_runs_the_data_history(raw):
+    """The DEM fit of strain data under a stress history: the scene runs the data's history
+    (its load.stress replaced), and LM from a start 30 % off recovers the law within 2 %."""
+    prob = dem.make_problem(raw, H_T, np.ones_like(H_T), TRUE, None, overrides=OV, stress=H_S)
+    assert prob.setup.cfg["load"]["history"] == [list(p) for p in zip(*H_KNOTS, strict=True)]
+    strain = np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
+    assert strain[-1] < 0.3 * strain.max()  # it recovers
+    start = creep.CreepParams(k_maxwell=1.3e3, c_maxwell=140.0, k_kelvin=[1.4e3], c_kelvin=[104.0])
+    fit_p = dem.make_problem(raw, H_T, strain, start, None, overrides=OV, stress=H_S)
+    res = dem.refine(fit_p, fit_p.theta_fixed, max_iter=14)
+    err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err

@@ -56,6 +56,19 @@ def test_bad_history_names_the_key(load, needle):
         scenes.build(scenes.resolve_config(_lattice_raw(**load)))
 
 
+def test_creep_test_compression_cannot_pull_but_shear_can():
+    """The scene decides (before its packing is made): compression refuses a tension, a shear
+    history may change sign."""
+    with open("configs/creep_test.toml", "rb") as fh:
+        raw = tomllib.load(fh)
+    raw["load"] = {"mode": "compression", "history": [[0.0, 0.0], [0.01, 5.0], [0.02, -1.0]]}
+    with pytest.raises(ConfigError, match=r"load\.history\[2\].*cannot pull"):
+        scenes.build(scenes.resolve_config(raw))
+    load = scenes.resolve_config({**raw, "load": {**raw["load"], "mode": "shear"}})["load"]
+    h = ld.from_cfg(load, can_pull=True)
+    assert h.stresses == (0.0, 5.0, -1.0) and h.reference == 5.0
+
+
 def test_bad_history_is_a_config_error_in_the_cli(tmp_path, capsys):
     text = open(LATTICE).read().replace("stress = 500.0", "history = [[0, 0], [0.01, -500]]")
     assert "history" in text

@@ -84,6 +84,19 @@ def analytic_strain(material, n_z, area, height, t, history: ld.LoadHistory):
     return area * ((n_z - 1) * uc + 2.0 * uw) / height
 
 
+def closed_form(material, n_z, area, height, t, history: ld.LoadHistory) -> dict:
+    """``/creep/analytic_strain`` and ``/creep/analytic_compliance`` under ``history`` (Pa):
+    the compliance is D(t) per target stress for the ``load.stress`` shorthand, otherwise the
+    strain / stress where the stress is held and non-zero (NaN elsewhere)."""
+    sigma = history.reference
+    unit = analytic_strain(material, n_z, area, height, t, ld.normalized(history))
+    strain = unit * sigma
+    return {
+        "analytic_strain": strain,
+        "analytic_compliance": unit if history.shorthand else ld.compliance(history, t, strain),
+    }
+
+
 def analytic_compliance(material, n_z, area, height, t, ramp):
     """D(t) of the lattice column under the ``load.stress`` smoothstep of ``ramp`` s, 1/Pa:
     the strain per unit of the target stress (module docstring)."""
@@ -149,17 +162,13 @@ def build_creep(cfg: dict) -> Setup:
             warn_unresolved_creep(rec["height"], every, height, "lattice_creep")
         t = rec["time"]
         strain = (height - rec["height"]) / height
-        # per unit reference stress: D(t) for the load.stress shorthand, as before histories
-        unit = analytic_strain(material, n_z, area_col, height, t, ld.normalized(history))
-        analytic = ld.compliance(history, t, unit * sigma)
         return {
             "creep": {
                 "time": t,
                 "strain": strain,
                 "stress": np.asarray(ld.stress_at(history, t)),
                 "compliance": ld.compliance(history, t, strain),
-                "analytic_strain": unit * sigma,
-                "analytic_compliance": unit if history.shorthand else analytic,
+                **closed_form(material, n_z, area_col, height, t, history),
                 "measured_stress": rec["platen_force"] / area,
             }
         }
