@@ -3,7 +3,7 @@
 A :class:`LoadHistory` is a list of knots (t_k, s_k) (s, Pa), t_k strictly increasing, the
 stress held at s_0 before the first knot and at the last value after the last knot. Between
 knots the stress is linear (``load.history``, the general form) or follows the smoothstep
-3x^2 - 2x^3 of :func:`dem_jax.walls.ramp_factor` (``smooth``: the shorthands below):
+3x^2 - 2x^3 of :func:`ramp_factor` (``smooth``: the shorthands below; ``load.smooth``):
 
 * ``load.history = [[t0, s0], [t1, s1], ...]``: piecewise linear;
 * ``load.stress`` + ``load.ramp``: a smoothstep from 0 at t = 0 to ``stress`` at ``ramp``
@@ -41,7 +41,7 @@ class LoadHistory:
     times: s, strictly increasing, >= 0. stresses: Pa (or, normalized, a factor), finite.
     smooth: segments follow the smoothstep instead of a straight line.
     shorthand: made from ``load.stress`` (+ ``load.ramp``) without unloading: the scenes then
-      keep the smoothstep of :func:`dem_jax.walls.ramp_factor` in the compiled step and divide
+      keep the smoothstep of :func:`ramp_factor` in the compiled step and divide
       the strain by the target stress at every time (the layout before histories existed).
     """
 

@@ -3,7 +3,7 @@
 The sample is a packing made by :func:`dem_jax.packing.make_packing` (seeded, deterministic),
 periodic along the lateral axes, between a fixed bottom plate (z = 0) and a top plate (z = H0).
 A constant stress is applied to the top plate from t = 0, reaching its target over a smoothstep
-ramp of ``load.ramp`` s (:func:`dem_jax.walls.ramp_factor`), and the creep curve is recorded;
+ramp of ``load.ramp`` s (:func:`dem_jax.load.ramp_factor`), and the creep curve is recorded;
 or the stress follows a load history (``load.history``, ``load.unload_at`` for creep then
 recovery: :mod:`dem_jax.load`; in compression the platen cannot pull, a negative stress is a
 config error).
