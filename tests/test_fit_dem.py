@@ -163,3 +163,31 @@ def test_iterates_stay_within_the_stable_step(raw):
     assert 3e-5 <= limit < limit0, (limit, np.exp(res.theta))  # stiffer, within the bound
     assert res.loss_history[-1] < res.loss_history[0]
     assert any("stable step" in e["event"] for e in res.events), res.events
+
+
+# creep to 0.1 s, then a 30 ms unloading to a 2 % holding stress (a compression platen cannot
+# pull; with a 10 ms unloading to 1 % the ringing nearly opened the platen contacts and the
+# forward-mode Jacobian overflowed at LM's first trial point)
+H_KNOTS = ([0.0, 0.01, 0.1, 0.13, 0.2], [0.0, 500.0, 500.0, 10.0, 10.0])
+H_T = np.union1d(np.linspace(0.0, 0.2, 41), H_KNOTS[0])
+H_S = np.interp(H_T, *H_KNOTS)
+
+
+def test_dem_fit_of_a_creep_recovery_curve_runs_the_data_history(raw):
+    """The DEM fit of strain data under a stress history: the scene runs the data's history
+    (its load.stress replaced), and the pipeline (bulk pre-fit by superposition -> guess ->
+    calibration -> LM) recovers the law within 2 % (measured 3e-8: the data are the scene's
+    own output). LM alone from the 30 %-off start of the creep test stops in a local minimum
+    here (loss 1.2e-4, c_kelvin 37 % off): the bulk pre-fit is what makes it converge."""
+    prob = dem.make_problem(raw, H_T, np.ones_like(H_T), TRUE, None, overrides=OV, stress=H_S)
+    assert prob.setup.cfg["load"]["history"] == [list(p) for p in zip(*H_KNOTS, strict=True)]
+    assert prob.setup.cfg["load"]["stress"] is None
+    strain = np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
+    assert strain[-1] < 0.4 * strain.max()  # it recovers (to 0.33 of the peak by 0.2 s)
+    fit = dem.fit_dem(
+        raw, H_T, strain, n_kelvin=1, shear_ratio=None, overrides=OV, max_iter=6, stress=H_S
+    )
+    assert fit.bulk.stress is not None  # the pre-fit superposed the history
+    err = np.exp(fit.refine.theta) / np.exp(dem._theta(TRUE)) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err
+    assert fit.rms_relative < 1e-3
