@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import signal
 import sys
+import threading
+import time
+import warnings
 
 from fitting.cli import add_parser as add_fit_parser
 
@@ -16,18 +22,22 @@ def _set_dtype(dtype: str) -> None:
 
 
 def _run(args) -> int:
+    from pathlib import Path
+
+    from dem_jax.output import check_output_path
+
+    args.out = args.out or Path(args.config).with_suffix(".h5").name
+    check_output_path(args.out)
     _set_dtype(args.dtype)
     if args.sweep or args.ensemble:
         from dem_jax.ensemble import run_from_args
 
         return run_from_args(args)
-    from pathlib import Path
-
     from dem_jax import scenes
     from dem_jax.driver import run_config
 
     cfg = scenes.load_config(args.config, args.set)
-    out = args.out or Path(args.config).with_suffix(".h5").name
+    out = args.out
     res = run_config(cfg, out=out)
     summary = {"config": args.config, "out": str(out), "seconds": res["seconds"]}
     if res.get("xdmf"):
@@ -42,6 +52,13 @@ def _run(args) -> int:
 
 
 def _render(args) -> int:
+    from pathlib import Path
+
+    from dem_jax.output import check_output_path
+    from dem_jax.render import is_png
+
+    out = args.out or str(Path(args.file).parent)
+    check_output_path(out, "--out", folder=not is_png(out))
     from dem_jax.render import render
 
     try:
@@ -103,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scene config and write HDF5")
     r.add_argument("config", help="scene TOML (see configs/)")
-    r.add_argument("--out", default=None, help="output HDF5 file (default: CONFIG name .h5)")
+    r.add_argument("-o", "--out", default=None, help="output HDF5 file (default: CONFIG name .h5)")
     r.add_argument(
         "--set",
         action="append",
@@ -139,7 +156,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="POS",
         help="3D: the slab's mid-plane along --slab-axis, m (default: the middle of the packing)",
     )
-    p.add_argument("-o", "--out", default=None, help="folder for the PNGs (default: the file's)")
+    p.add_argument(
+        "-o",
+        "--out",
+        default=None,
+        help="a folder for the PNGs (default: the file's; STEM_COLOR_RRRRR.png, RRRRR the "
+        "record) or a path ending in .png: that file for one --frames record, PIC_RRRRR.png "
+        "beside it for several",
+    )
     p.set_defaults(func=_render)
 
     b = sub.add_parser("bench", help="benchmark scene throughput (one JSON line)")
@@ -161,17 +185,112 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# After SIGINT / SIGTERM the main thread gets GRACE_S seconds to unwind (removing its temporary
+# file, atomic_path) before the watcher thread does the same cleanup and exits: a signal that
+# arrives during an XLA compile (C++) reaches the Python handler only once the compile returns.
+GRACE_S = 1.0
+_EXIT_LOCK = threading.Lock()
+
+
+def _finish(command: str, signum: int) -> None:
+    """The interrupt exit: remove open temporary files, one line on stderr, ``os._exit(128 +
+    signum)`` (130 SIGINT, 143 SIGTERM). ``os._exit``: no interpreter shutdown, which can crash
+    in XLA after an interrupted compile. The first caller (main or watcher thread) wins."""
+    from dem_jax.output import STATE
+
+    _EXIT_LOCK.acquire()  # never released: whoever gets here second waits for the exit
+    for tmp in list(STATE["temps"]):
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    out = STATE["out"]
+    if out is None:
+        what = "no output written"
+    elif out in STATE["written"]:
+        what = f"{out} was written before the interrupt"
+    else:
+        what = f"no output written to {out}"
+    name = signal.Signals(signum).name
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+    os.write(2, f"dem-jax {command}: interrupted ({name}), {what}\n".encode())
+    os._exit(128 + signum)
+
+
+@contextlib.contextmanager
+def _interrupts(command: str):
+    """SIGINT / SIGTERM raise :class:`dem_jax.output.Interrupted` in the main thread and wake a
+    watcher thread (``signal.set_wakeup_fd``: written by the C-level handler at once) that calls
+    :func:`_finish` if the main thread has not within :data:`GRACE_S`. Previous handlers are
+    restored on exit (``main`` also runs inside the test process). No-op off the main thread."""
+    from dem_jax.output import STATE, Interrupted
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if STATE["signal"] is not None:
+            return  # a second Ctrl-C while unwinding: already leaving
+        STATE["signal"] = signum
+        raise Interrupted(signum)
+
+    rfd, wfd = os.pipe()
+    os.set_blocking(wfd, False)
+
+    def watch():
+        try:
+            data = os.read(rfd, 1)
+        except OSError:
+            return
+        if not data:  # main() returned and closed the pipe
+            return
+        time.sleep(GRACE_S)
+        _finish(command, data[0])
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    old_fd = signal.set_wakeup_fd(wfd, warn_on_full_buffer=False)
+    threading.Thread(target=watch, name="dem-jax-interrupt", daemon=True).start()
+    try:
+        yield
+    finally:
+        signal.set_wakeup_fd(old_fd)
+        for s, h in old.items():
+            signal.signal(s, h)
+        os.close(wfd)  # the watcher reads EOF and ends
+        os.close(rfd)
+
+
+def _note_warning(command: str):
+    """``warnings.showwarning`` for the CLI: ``dem-jax CMD: warning: MESSAGE``, one line, like
+    the CLI's other notes (no category, no source line)."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"dem-jax {command}: warning: {message}", file=file or sys.stderr)
+
+    return show
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, TypeError) as e:  # config / input errors: a clear message, no traceback
-        from dem_jax.config import ConfigError
+    from dem_jax.output import STATE, Interrupted
 
-        if isinstance(e, ConfigError) or args.command in ("run", "bench", "render"):
-            print(f"dem-jax {args.command}: error: {e}", file=sys.stderr)
-            return 2
-        raise
+    STATE.update(signal=None, out=None, written=[])
+    with _interrupts(args.command), warnings.catch_warnings():
+        warnings.showwarning = _note_warning(args.command)
+        try:
+            rc = args.func(args)
+            if STATE["signal"] is not None:  # its exception was swallowed (a finalizer)
+                raise Interrupted(STATE["signal"])
+            return rc
+        except Interrupted as e:
+            _finish(args.command, e.signum)
+        except (ValueError, TypeError) as e:  # config / input errors: a message, no traceback
+            from dem_jax.config import ConfigError
+
+            if isinstance(e, ConfigError) or args.command in ("run", "bench", "render"):
+                print(f"dem-jax {args.command}: error: {e}", file=sys.stderr)
+                return 2
+            raise
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Run output written atomically (a temporary file in the same folder, renamed at the end), and
-the static parts of a run's HDF5 layout: particles and walls (full layout: docs/output.md)."""
+"""Run output written atomically (a temporary file in the same folder, renamed at the end), the
+check of an output path before any work (:func:`check_output_path`), and the static parts of a
+run's HDF5 layout: particles and walls (full layout: docs/output.md)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
+import sys
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -15,22 +19,127 @@ import numpy as np
 from dem_jax import __version__
 
 
+class Interrupted(BaseException):
+    """SIGINT / SIGTERM arrived (raised by the handlers of :func:`dem_jax.cli.main`). A
+    BaseException, like KeyboardInterrupt, so that ``except Exception`` does not catch it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+# Process-wide state the CLI's signal handling reads (dem_jax.cli): the signal received (a
+# handler's exception can be swallowed when it fires inside a finalizer, e.g. h5py's
+# WeakValueDictionary callbacks, so atomic_path checks this flag before it renames), the
+# temporary files open now (removed by the CLI's exit path when the main thread is stuck in C++),
+# the output path the command checked and the paths renamed into place.
+STATE: dict = {"signal": None, "temps": set(), "out": None, "written": []}
+
+
+def raise_if_interrupted() -> None:
+    """Raise :class:`Interrupted` if a signal arrived (its exception may have been swallowed)."""
+    if STATE["signal"] is not None:
+        raise Interrupted(STATE["signal"])
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str = ""):
     """Yield a temporary path ``PATH.tmp-PID[suffix]`` beside ``path``; ``os.replace`` it onto
-    ``path`` when the block ends without an exception, remove it otherwise.
+    ``path`` when the block ends without an exception (and no signal arrived), remove it
+    otherwise.
 
     ``suffix`` lets writers that pick a format by extension (matplotlib: ``".png"``) see one.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}{suffix}")
+    STATE["temps"].add(tmp)
     try:
         yield tmp
+        raise_if_interrupted()
         os.replace(tmp, path)
+        STATE["written"].append(path)
     finally:
+        STATE["temps"].discard(tmp)
         if tmp.exists():
             tmp.unlink()
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, another user's
+        return True
+    return True
+
+
+def remove_stale_temps(path: str | Path) -> list[Path]:
+    """Remove ``PATH.tmp-PID[.ext]`` files beside ``path`` whose process ``PID`` is no longer
+    running on this machine (left by a SIGKILL or a crash during a write); one line on stderr
+    per file removed. Returns the removed paths."""
+    path = Path(path)
+    pattern = re.compile(re.escape(path.name) + r"\.tmp-(\d+)(\.[^.]+)?")
+    removed = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for f in entries:
+        m = pattern.fullmatch(f.name)
+        if m is None or _pid_alive(int(m.group(1))) or not f.is_file():
+            continue
+        try:
+            f.unlink()
+        except OSError:
+            continue
+        removed.append(f)
+        print(
+            f"dem-jax: note: removed {f}, a temporary file left by process {m.group(1)} "
+            "(no longer running)",
+            file=sys.stderr,
+        )
+    return removed
+
+
+def check_output_path(path: str | Path, key: str = "--out", folder: bool = False) -> Path:
+    """Check, before any work, that ``path`` (a file; ``folder=True``: a folder) can be written:
+    not an existing folder (file) itself, its nearest existing ancestor a folder in which a file
+    can be created (missing folders below it are created at the write). Raises ConfigError
+    naming ``key`` and the path. Then removes stale temporary files of ``path``
+    (:func:`remove_stale_temps`) and records it for the CLI's interrupt message."""
+    from dem_jax.config import ConfigError
+
+    p = Path(path).expanduser()
+    where = f"{key} {str(path)!r}"
+    if folder and p.exists() and not p.is_dir():
+        raise ConfigError(f"{where} is an existing file, not a folder; give a folder path")
+    if not folder and p.is_dir():
+        raise ConfigError(
+            f"{where} is an existing folder; give a file path (e.g. {str(p / 'run.h5')!r})"
+        )
+    anc = p if folder else p.parent
+    anc = anc.absolute()
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ConfigError(f"{where}: {str(anc)!r} is a file, not a folder; choose another path")
+    try:  # a real file: permission bits do not bind root, and /proc refuses regular files
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.probe-", dir=anc)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ConfigError(
+            f"{where}: cannot create a file in {str(anc)!r} ({e.strerror}); choose a writable "
+            "folder"
+        ) from None
+    if not folder:
+        remove_stale_temps(p)
+    STATE["out"] = p
+    return p
 
 
 @contextlib.contextmanager

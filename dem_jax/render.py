@@ -192,6 +192,24 @@ def _draw_walls(ax, walls, r, dim, view, axis, mid, half, span):
     return skipped
 
 
+def is_png(out) -> bool:
+    """``--out`` names a PNG file (ends in ``.png``, any case), not a folder."""
+    return out is not None and str(out).lower().endswith(".png")
+
+
+def png_paths(out_dir, h5_path: Path, color: str, recs: list[int]) -> list[Path]:
+    """Where the PNGs of records ``recs`` go. ``out_dir`` a folder (default: the run file's):
+    ``STEM_COLOR_RRRRR.png``; a path ending in ``.png``: that file for one record, else
+    ``PIC_RRRRR.png`` beside it (RRRRR: the record index)."""
+    if is_png(out_dir):
+        pic = Path(out_dir)
+        if len(recs) == 1:
+            return [pic]
+        return [pic.with_name(f"{pic.stem}_{r:05d}{pic.suffix}") for r in recs]
+    folder = h5_path.parent if out_dir is None else Path(out_dir)
+    return [folder / f"{h5_path.stem}_{color}_{r:05d}.png" for r in recs]
+
+
 def render(
     h5_path,
     color: str = "speed",
@@ -211,9 +229,10 @@ def render(
     frames: see :func:`record_indices`. slab: 3D only, the slab width, m (default: 2 x the mean
       radius). axis: 3D only, the slab's normal axis (0, 1, 2). slab_at: 3D only, the slab's
       mid-plane coordinate along ``axis``, m (default: the middle of the particles' extent at
-      each record; a pin row's z to see its pins). out_dir: default the run file's
-      folder. Files ``STEM_COLOR_RRRRR.png`` (RRRRR: the record index), figsize x dpi pixels,
-      written atomically.
+      each record; a pin row's z to see its pins). out_dir: a folder (default the run file's;
+      files ``STEM_COLOR_RRRRR.png``, RRRRR the record index) or a path ending in ``.png``
+      (that file for one record; several: ``PIC_RRRRR.png`` beside it) (:func:`png_paths`).
+      figsize x dpi pixels, written atomically.
     """
     try:
         from matplotlib.collections import EllipseCollection
@@ -222,7 +241,6 @@ def render(
     except ImportError:
         raise ImportError("dem-jax render needs matplotlib: pip install 'dem-jax[plot]'") from None
     h5_path = Path(h5_path)
-    out_dir = h5_path.parent if out_dir is None else Path(out_dir)
     written = []
     with h5py.File(h5_path, "r") as fh:
         g, (n_rec, n_p, dim) = _frames(fh)
@@ -245,6 +263,7 @@ def render(
         width = 2.0 * float(np.mean(radius)) if slab is None else float(slab)
         view = (0, 1) if dim == 2 else tuple(c for c in range(3) if c != axis)
         recs = record_indices(frames, n_rec)
+        pngs = dict(zip(recs, png_paths(out_dir, h5_path, color, recs), strict=True))
         times = g["time"][()]
         walls = _walls(fh)
         sel, vals, mids = {}, {}, {}
@@ -324,7 +343,7 @@ def render(
                 )
             ax.set_title(title, fontsize=9)
             fig.colorbar(coll, ax=ax, label=label, shrink=0.9)
-            png = out_dir / f"{h5_path.stem}_{color}_{r:05d}.png"
+            png = pngs[r]
             with atomic_path(png, suffix=".png") as tmp:
                 fig.savefig(tmp, dpi=dpi)
             written.append(png)

@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dem_jax.config import ConfigError, Field, apply_overrides, load_toml, resolve
+from dem_jax.output import check_output_path
 
 DEFAULT_CONFIG_TOML = """\
 # dem-jax fit: closed-form ("bulk") fit of a creep compliance curve by N Kelvin units + one
@@ -379,6 +380,7 @@ def _fit_main(args) -> int:
         data = data_path(cfg["fit"]["data"], base)
         paths = _curve_paths([data] if len(args.data or []) <= 1 else args.data)
         out = Path(args.out) if args.out else Path(cfg["output"]["path"])
+        check_output_path(out, "--out" if args.out else "output.path")  # before any work
         if len(paths) == 1 and not data.is_dir():
             summary = MODES[cfg["fit"]["mode"]].run(cfg, paths[0], out, _tty_progress())
         elif cfg["fit"]["mode"] != "bulk":
@@ -430,7 +432,7 @@ def add_parser(subparsers) -> None:
         help="creep curve CSV (overrides fit.data; relative to the cwd), or a folder of CSVs; "
         "repeatable: several curves are fitted as one batch (mode bulk)",
     )
-    p.add_argument("--out", help="HDF5 output file (overrides output.path)")
+    p.add_argument("-o", "--out", help="HDF5 output file (overrides output.path)")
     p.add_argument(
         "--set",
         action="append",
