@@ -212,7 +212,8 @@ def _finish(command: str, signum: int) -> None:
     name = signal.Signals(signum).name
     with contextlib.suppress(Exception):
         sys.stdout.flush()
-    os.write(2, f"dem-jax {command}: interrupted ({name}), {what}\n".encode())
+    lead = "\n" if sys.stderr.isatty() else ""  # past a progress bar's line
+    os.write(2, f"{lead}dem-jax {command}: interrupted ({name}), {what}\n".encode())
     os._exit(128 + signum)
 
 

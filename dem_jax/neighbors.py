@@ -641,14 +641,26 @@ def neighbor_list(
         )
         nl = build(pos, radius, empty)
         if bool(nl.overflow):
-            raise ValueError(
-                f"neighbour list overflows at allocation: largest partner count "
-                f"{int(nl.max_count)} vs capacity {cap}, largest strip occupancy "
-                f"{int(nl.max_cell_count)} vs cell_capacity {ccap} (method {method!r})"
-            )
+            raise AllocationOverflow(int(nl.max_count), cap, int(nl.max_cell_count), ccap, method)
         return nl
 
     return NeighborFns(allocate=allocate, update=update, build=build)
+
+
+class AllocationOverflow(ValueError):
+    """The neighbour list does not fit its buffers at allocation. ``count``: the largest partner
+    count found (a lower bound when a cell strip overflowed too), ``capacity``; ``cell_count``,
+    ``cell_capacity``: the largest strip occupancy and its slots (0 for all_pairs)."""
+
+    def __init__(self, count: int, capacity: int, cell_count: int, cell_capacity: int, method):
+        self.count, self.capacity = count, capacity
+        self.cell_count, self.cell_capacity = cell_count, cell_capacity
+        self.cells = method == "cell" and cell_count > cell_capacity
+        super().__init__(
+            f"neighbour list overflows at allocation: largest partner count {count} vs capacity "
+            f"{capacity}, largest strip occupancy {cell_count} vs cell_capacity {cell_capacity} "
+            f"(method {method!r})"
+        )
 
 
 # ----------------------------------------------------------------------------- history transfer

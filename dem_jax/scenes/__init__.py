@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dem_jax.config import ConfigError, apply_overrides, load_toml, resolve
 from dem_jax.scenes import creep_test, lattice, pin_machine
+from dem_jax.scenes.common import check_duration
 
 SCENES = {
     "lattice_creep": (lattice.creep_schema, lattice.build_creep),
@@ -22,7 +23,9 @@ def resolve_config(raw: dict) -> dict:
     kind = raw.get("scene", {}).get("kind") if isinstance(raw.get("scene"), dict) else None
     if kind not in SCENES:
         raise ConfigError(f"scene.kind must be one of {sorted(SCENES)}, got {kind!r}")
-    return resolve(raw, SCENES[kind][0]())
+    cfg = resolve(raw, SCENES[kind][0]())
+    check_duration(cfg)  # at load, not after a pin machine's fill
+    return cfg
 
 
 def load_config(path, overrides=None) -> dict:

@@ -9,7 +9,7 @@ import numpy as np
 
 from dem_jax import creep
 from dem_jax.config import ConfigError, Field, Optional
-from dem_jax.simulate import Material, Scene
+from dem_jax.simulate import Material, Scene, Simulation, System, make_simulation
 
 CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
 LINEAR_KEYS = ("k", "c")
@@ -233,10 +233,27 @@ def gravity(cfg: dict) -> tuple | None:
     return None if g is None else tuple(float(x) for x in g)
 
 
+def check_duration(cfg: dict) -> None:
+    """Refuse a ``time.duration`` (used when time.steps = 0) shorter than one record interval
+    (time.record_every x time.dt): the run would silently be that interval long."""
+    t = cfg["time"]
+    if t["steps"] or not t["duration"]:
+        return
+    interval = t["record_every"] * t["dt"]
+    if t["duration"] < interval * (1.0 - 1e-9):  # a duration of exactly one record is fine
+        raise ConfigError(
+            f"time.duration = {t['duration']:g} s is shorter than one record interval, "
+            f"time.record_every = {t['record_every']} steps x time.dt = {t['dt']:g} s = "
+            f"{interval:g} s (the run would last {interval:g} s); lower time.record_every "
+            f"(at most {max(1, math.floor(t['duration'] / t['dt']))}) or raise time.duration"
+        )
+
+
 def n_steps(cfg: dict) -> int:
     """time.steps, or time.duration / time.dt rounded up to a multiple of time.record_every."""
     t = cfg["time"]
     k = t["record_every"]
+    check_duration(cfg)
     steps = t["steps"] or math.ceil(t["duration"] / t["dt"])
     if steps <= 0:
         raise ConfigError("set time.duration (s) or time.steps")
@@ -275,6 +292,45 @@ def scene_from_cfg(
         heterogeneous=heterogeneous,
         compensated=compensated_for(cfg["numerics"]["compensated"], dtype),
     )
+
+
+def init_system(
+    scene: Scene, material: Material, pos, vel, on_overflow: str, max_grow: int = 4
+) -> tuple[Simulation, System]:
+    """``make_simulation(scene)`` and its initial System at ``pos``, ``vel`` (m, m/s), with
+    ``neighbors.on_overflow`` applied at allocation as the rollout applies it during a run:
+    ``"grow"`` raises neighbors.capacity to the largest partner count + 2 (and
+    neighbors.cell_capacity when a cell strip is full) and allocates again; ``"error"`` raises a
+    ConfigError saying what to set. A capacity that suffices is kept as given. Every scene
+    builds its system here; run :func:`dem_jax.simulate.check_dt` on the returned
+    ``sim.scene`` (the stable-step bound counts the capacity's slots)."""
+    from dem_jax.neighbors import AllocationOverflow
+
+    for _ in range(max_grow + 1):
+        sim = make_simulation(scene)
+        try:
+            return sim, sim.init(pos, vel, material)
+        except AllocationOverflow as e:
+            over = e
+        if on_overflow != "grow":
+            break
+        kw = {"capacity": max(scene.capacity, over.count + 2)}
+        if over.cells:
+            kw["cell_capacity"] = max(2 * over.cell_capacity, over.cell_count + 2)
+        scene = scene.replace(**kw)
+    if over.cells:
+        need = (
+            f"neighbors.cell_capacity = {over.cell_capacity} is below the {over.cell_count} "
+            f"particles of a cell strip at t = 0; raise neighbors.cell_capacity to at least "
+            f"{over.cell_count} (0: sized from the data)"
+        )
+    else:
+        need = (
+            f"neighbors.capacity = {over.capacity} is below the {over.count} neighbour "
+            f"candidates of a particle at t = 0; raise neighbors.capacity to at least "
+            f"{over.count}"
+        )
+    raise ConfigError(f"{need}, or set neighbors.on_overflow = 'grow' (the default)")
 
 
 # --------------------------------------------------------------------------- fit files, zones

@@ -68,6 +68,7 @@ from dem_jax.scenes.common import (
     base_schema,
     bodies,
     check_dim,
+    init_system,
     material_from_cfg,
     n_steps,
     scene_from_cfg,
@@ -80,7 +81,6 @@ from dem_jax.simulate import (
     check_dt,
     check_material,
     energies,
-    make_simulation,
     prepare,
 )
 from dem_jax.walls import PlaneWall, ramp_factor
@@ -150,15 +150,6 @@ def packing_from_cfg(cfg: dict) -> pk.Packing:
             )
     except ValueError as e:
         raise ConfigError(f"packing: {e}") from None
-
-
-def _capacity_needed(pack: pk.Packing, skin: float) -> int:
-    """Largest number of neighbours (gap < skin) of any particle of the packing."""
-    ov = pk.pair_overlaps(pack.pos, pack.radius, pack.box[:-1])
-    i, j = np.triu_indices(pack.n, 1)
-    near = ov > -skin
-    count = np.bincount(i[near], minlength=pack.n) + np.bincount(j[near], minlength=pack.n)
-    return int(count.max())
 
 
 def contacts_at_rest(sim, material, system: System) -> System:
@@ -243,11 +234,13 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     box = tuple(float(x) for x in lateral) + (float(h0),)
     per = (True,) * (dim - 1) + (False,)
     scene = scene_from_cfg(cfg, dim, box, per, b, walls, material, dtype=dtype)
-    scene = scene.replace(capacity=max(scene.capacity, _capacity_needed(pack, scene.skin) + 2))
     check_material(scene, material)
+    pos0 = jnp.asarray(pack.pos, dtype)
+    sim, system = init_system(
+        scene, material, pos0, jnp.zeros_like(pos0), cfg["neighbors"]["on_overflow"]
+    )
+    scene = sim.scene  # the capacity the allocation needed
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
-    sim = make_simulation(scene)
-    system = sim.init(jnp.asarray(pack.pos, dtype), jnp.zeros(pack.pos.shape, dtype), material)
     if pack.overlaps == "keep":
         system = contacts_at_rest(sim, material, system)
     ref_overlap = float(jnp.max(system.contacts.delta)) / r_mean

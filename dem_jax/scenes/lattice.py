@@ -34,13 +34,14 @@ from dem_jax.scenes.common import (
     base_schema,
     bodies,
     check_dim,
+    init_system,
     material_from_cfg,
     n_steps,
     scene_from_cfg,
     warn_unresolved_creep,
 )
 from dem_jax.scenes.setup import Setup
-from dem_jax.simulate import check_dt, check_material, energies, make_simulation
+from dem_jax.simulate import check_dt, check_material, energies
 from dem_jax.walls import PlaneWall
 
 
@@ -126,9 +127,11 @@ def build_creep(cfg: dict) -> Setup:
     material, het = apply_field(material_from_cfg(cfg, walls=True), cfg, len(pos))
     scene = scene_from_cfg(cfg, dim, box, (True,) * (dim - 1) + (False,), b, walls, material, het)
     check_material(scene, material)
+    sim, system = init_system(
+        scene, material, pos, np.zeros_like(pos), cfg["neighbors"]["on_overflow"]
+    )
+    scene = sim.scene  # the capacity the allocation needed
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
-    sim = make_simulation(scene)
-    system = sim.init(pos, np.zeros_like(pos), material)
     ramp = cfg["load"]["ramp"]
 
     def measure(mat, s):
@@ -196,9 +199,9 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     material, het = apply_field(material_from_cfg(cfg, walls=False), cfg, len(pos))
     scene = scene_from_cfg(cfg, 3, (n * s,) * 3, (True,) * 3, b, (), material, het, dtype)
     check_material(scene, material)
-    check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
-    sim = make_simulation(scene)
-    system = sim.init(pos.astype(dtype), vel.astype(dtype), material)
+    on_overflow = cfg["neighbors"]["on_overflow"]
+    sim, system = init_system(scene, material, pos.astype(dtype), vel.astype(dtype), on_overflow)
+    check_dt(sim.scene, material, cfg["time"]["allow_unstable_dt"])
 
     def measure(mat, st):
         act = st.contacts.delta > 0

@@ -54,20 +54,21 @@ import numpy as np
 from dem_jax import kneading as kn
 from dem_jax import walls as wl
 from dem_jax.config import ConfigError, Field, Optional
-from dem_jax.filling import Annulus, close_pairs, fill_annulus
+from dem_jax.filling import Annulus, fill_annulus
 from dem_jax.scenes.common import (
     apply_field,
     apply_zones,
     base_schema,
     bodies,
     check_dim,
+    init_system,
     laws_from_fit,
     material_from_cfg,
     n_steps,
     scene_from_cfg,
 )
 from dem_jax.scenes.setup import Setup
-from dem_jax.simulate import Scene, check_dt, check_material, energies, make_simulation
+from dem_jax.simulate import Scene, check_dt, check_material, energies
 
 SPLITS = ("x", "y", "radial", "z")
 MAX_FILL = 0.9
@@ -348,17 +349,13 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         cfg_laws, dim, machine.box, machine.periodic, b, machine.walls, material, hetero, dtype
     )
     r_mean = float(np.mean(fill.radius))
-    i, j = close_pairs(pos, 2.0 * float(np.max(fill.radius)) + scene.skin, machine.region.length)
-    d = pos[j] - pos[i]
-    if dim == 3:
-        d[:, 2] -= machine.region.length * np.round(d[:, 2] / machine.region.length)
-    near = np.sqrt(np.sum(d * d, -1)) < fill.radius[i] + fill.radius[j] + scene.skin
-    count = np.bincount(i[near], minlength=len(pos)) + np.bincount(j[near], minlength=len(pos))
-    scene = scene.replace(capacity=max(scene.capacity, int(count.max(initial=0)) + 2))
     check_material(scene, material)
+    pos0 = jnp.asarray(pos, dtype)
+    sim, system = init_system(
+        scene, material, pos0, jnp.zeros_like(pos0), cfg["neighbors"]["on_overflow"]
+    )
+    scene = sim.scene  # the capacity the allocation needed
     check_dt(scene, material, cfg["time"]["allow_unstable_dt"])
-    sim = make_simulation(scene)
-    system = sim.init(jnp.asarray(pos, dtype), jnp.zeros(pos.shape, dtype), material)
     tags = _tags(cfg["mixing"]["split"], pos, machine)
     every = cfg["time"]["record_every"]
     # Love-Weber volume of a particle: its own volume over the fill fraction
