@@ -530,25 +530,18 @@ def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
     capacity) and any other non-material key (particle count, dt, load) make separate batches.
     """
     other = [k for k in keys if not is_material_key(k)]
-
-    def value(cfg, key):
-        v = cfg
-        for part in key.split("."):
-            v = v[part]
-        return v
-
     import json
 
     built: dict = {}
     setups = []
     for cfg in cfgs:
-        sig = json.dumps([value(cfg, k) for k in other])
+        sig = json.dumps([_value(cfg, k) for k in other])
         if sig not in built:
             built[sig] = scenes.build(cfg)
         setups.append(built[sig])
     batches: list[tuple[str, Batch]] = []
     for i, (cfg, st) in enumerate(zip(cfgs, setups, strict=True)):
-        fixed = json.dumps([value(cfg, k) for k in other if not is_seed_key(k)])
+        fixed = json.dumps([_value(cfg, k) for k in other if not is_seed_key(k)])
         for sig, bt in batches:
             if sig == fixed and (
                 st is bt.setups[0] or same_scene(st.sim.scene, bt.setups[0].sim.scene)
@@ -559,6 +552,48 @@ def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
         else:
             batches.append((fixed, Batch([i], [st])))
     return [bt for _, bt in batches]
+
+
+def check_same_records(plan: list[Batch], cfgs: list[dict], keys: Sequence[str], frames: bool):
+    """Refuse, before any run, members whose records cannot share the file's member axis: a
+    different number of records (time.dt, time.steps, time.duration or time.record_every
+    differ) or, with output.frames, a different particle count. The ConfigError names the
+    members and the varied keys that cause it."""
+    shapes = {}
+    for bt in plan:
+        for i, st in zip(bt.members, bt.setups, strict=True):
+            shapes[i] = (st.steps // st.record_every, st.sim.scene.n if frames else None)
+    first = shapes[min(shapes)]
+    odd = sorted(i for i, v in shapes.items() if v != first)
+    if not odd:
+        return
+    j = odd[0]
+    rec0, rec_j = first[0], shapes[j][0]
+    if rec0 != rec_j:
+        varied = [k for k in keys if k.startswith("time.")] or ["time.dt"]
+        what = f"{rec0} vs {rec_j} records"
+        fix = (
+            "give every member the same number of records (time.steps / time.record_every "
+            "equal for all), or run them as separate configs"
+        )
+    else:
+        varied = [k for k in keys if not is_material_key(k)]
+        what = f"{first[1]} vs {shapes[j][1]} particles in /frames"
+        fix = "set output.frames = false, or run them as separate configs"
+    vals = ", ".join(
+        f"{k} = {_toml(_value(cfgs[0], k))} / {_toml(_value(cfgs[j], k))}" for k in varied
+    )
+    raise ConfigError(
+        f"ensemble members 0 and {j} cannot share the ensemble file's member axis: {what} "
+        f"({vals}; members {odd} differ from member 0); {fix}"
+    )
+
+
+def _value(cfg: dict, key: str):
+    v = cfg
+    for part in key.split("."):
+        v = v[part]
+    return v
 
 
 # --------------------------------------------------------------------------- CLI entry point
@@ -607,6 +642,15 @@ def _dataset(values: list) -> np.ndarray:
     return np.asarray([json.dumps(v) for v in values], dtype="S")
 
 
+def write_member_particles(fh, radii: Sequence) -> None:
+    """``/particles`` of an ensemble file with frames: ``radius`` (B, P) m, each member's radii
+    (a seed can change them), and ``index`` (P,) int64 = 0..P-1 (the XDMF connectivity)."""
+    g = fh.create_group("particles")
+    g.create_dataset("radius", data=np.stack([np.asarray(r, float) for r in radii]))
+    g["radius"].attrs["units"] = "m"
+    g.create_dataset("index", data=np.arange(len(radii[0]), dtype=np.int64))
+
+
 def run_ensemble(
     raw: dict,
     sweep: Sequence[str] = (),
@@ -624,15 +668,20 @@ def run_ensemble(
     ``capacity_final`` (largest over the batches), ``overflows`` (JSON, member indices of the
     ensemble); ``/sweep/<key>`` the value of each varied key per member (B, ...; lists of
     unequal length and strings as JSON strings) and ``/sweep/member``; ``/frames/<name>``
-    (B, records, ...); scene groups such as ``/creep/<name>`` (B, ...). Members must record
-    the same shapes (else ConfigError). With several processes (``jax.distributed``) every
-    process runs the same command and only process 0 writes (records are gathered first).
+    (B, records, ...); scene groups such as ``/creep/<name>`` (B, ...); with frames
+    ``/particles/radius`` (B, P) and ``/particles/index`` (P,), and one XDMF file per member
+    beside the HDF5 (``RUN.member-M.xdmf``, :func:`dem_jax.xdmf.write_members`; paths in
+    ``info["xdmf"]``). Members must record the same number of records (and, with frames,
+    particles): else a ConfigError before any run (:func:`check_same_records`). With several
+    processes (``jax.distributed``) every process runs the same command and only process 0
+    writes (records are gathered first).
     Returns {"records", "groups", "sim", "systems", "configs", "points", "seconds", "info"}
     (``sim``/``systems``: of the first batch).
     """
     import json
     import time
 
+    from dem_jax import xdmf
     from dem_jax.driver import output_measure
     from dem_jax.output import atomic_h5, write_config
 
@@ -648,6 +697,7 @@ def run_ensemble(
         cfgs = configs_from_rows(raw, keys, points, f"--ensemble {ensemble_csv}")
     b = len(cfgs)
     plan = plan_batches(cfgs, keys)
+    check_same_records(plan, cfgs, keys, frames=cfgs[0]["output"]["frames"])
     if len(plan) > 1:
         warnings.warn(
             f"the {b} ensemble members run as {len(plan)} batches "
@@ -694,18 +744,12 @@ def run_ensemble(
             g["creep"]["analytic_compliance"] = _lattice_analytic(cfgs[i], m_i, g["creep"]["time"])
         per_member.append(g)
 
-    def stack_np(arrays, what):
-        shapes = {np.shape(a) for a in arrays}
-        if len(shapes) > 1:
-            raise ConfigError(
-                f"ensemble members record {what} with different shapes {sorted(shapes)} (e.g. a "
-                "different particle count with output.frames); run them as separate ensembles"
-            )
+    def stack_np(arrays):  # equal shapes: check_same_records ran before the work
         return np.stack([np.asarray(a) for a in arrays])
 
-    rec = {k: stack_np([r[0][k] for r in rec_m], f"/frames/{k}") for k in rec_m[0][0]}
+    rec = {k: stack_np([r[0][k] for r in rec_m]) for k in rec_m[0][0]}
     groups = {
-        name: {k: stack_np([pm[name][k] for pm in per_member], f"/{name}/{k}") for k in data}
+        name: {k: stack_np([pm[name][k] for pm in per_member]) for k in data}
         for name, data in per_member[0].items()
     }
     if out and jax.process_index() == 0:
@@ -728,6 +772,11 @@ def run_ensemble(
                 gg = fh.create_group(name)
                 for k, v in data.items():
                     gg.create_dataset(k, data=v)
+            if frames:  # what the XDMF files need: the radii (B, P) of each member's scene
+                write_member_particles(fh, [r[2].sim.scene.radius for r in rec_m])
+        xdmf.remove_stale_members(out, keep=b if frames else 0)
+        if frames:
+            info["xdmf"] = [str(x) for x in xdmf.write_members(out, b)]
     return {
         "records": rec,
         "groups": groups,
@@ -776,6 +825,8 @@ def run_from_args(args) -> int:
         "seconds": res["seconds"],
         "overflows": res["info"]["overflows"],
     }
+    if res["info"].get("xdmf"):
+        summary["xdmf"] = res["info"]["xdmf"]
     creep = res["groups"].get("creep")
     if creep is not None:
         summary["compliance_final_per_Pa"] = [float(x) for x in creep["compliance"][:, -1]]

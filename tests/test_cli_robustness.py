@@ -261,3 +261,100 @@ def test_duration_shorter_than_one_record_interval_is_refused(duration, ok):
         return
     with pytest.raises(ConfigError, match=r"time.duration = .* time.record_every = 100"):
         scenes.load_config(LATTICE, sets)
+
+
+# --------------------------------------------------------------------------- render --out PIC.png
+
+
+def test_render_out_png_is_a_file_or_numbered_files(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    import json
+
+    from test_render import R, synthetic
+
+    h5 = tmp_path / "run.h5"
+    synthetic(h5, 2)
+    pic = tmp_path / "pic.png"
+    assert main(["render", str(h5), "--frames", "-1", "-o", str(pic)]) == 0
+    assert pic.is_file() and pic.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads(capsys.readouterr().out)["png"] == [str(pic)]
+    pic.unlink()
+    assert main(["render", str(h5), "--out", str(pic)]) == 0  # default frames 0,-1: two
+    names = sorted(p.name for p in tmp_path.glob("pic*"))
+    assert names == ["pic_00000.png", f"pic_{R - 1:05d}.png"]
+    assert len(json.loads(capsys.readouterr().out)["png"]) == 2
+
+
+# --------------------------------------------------------------------------- ensembles
+
+
+def _runner_stops(monkeypatch):
+    from dem_jax import ensemble
+
+    def stop(*a, **k):
+        raise ConfigError("stopped before running (test)")
+
+    monkeypatch.setattr(ensemble, "run_batch", stop)
+
+
+def test_ensemble_of_different_record_counts_refused_before_running(tmp_path, capsys, monkeypatch):
+    _runner_stops(monkeypatch)  # reaching the run would print the test's own message
+    csv = tmp_path / "m.csv"
+    csv.write_text("time.dt\n2e-5\n1e-5\n")  # 0.004 s: 2 records at 2e-5 s, 4 at 1e-5 s
+    sets = _sets(["lattice.counts=[3, 3, 2]", "time.duration=0.004"])
+    assert main(["run", LATTICE, "--ensemble", str(csv), "-o", str(tmp_path / "e.h5")] + sets) == 2
+    err = capsys.readouterr().err
+    assert "2 vs 4 records" in err and "time.dt = 2e-05 / 1e-05" in err and "members [1]" in err
+    assert "stopped before running" not in err and "different shapes" not in err
+
+
+def test_ensemble_notes_are_one_line_warnings(tmp_path, capsys, monkeypatch):
+    _runner_stops(monkeypatch)
+    csv = tmp_path / "m.csv"
+    csv.write_text("time.dt\n2e-5\n1e-5\n")  # same time.steps: two batches, same records
+    sets = _sets(["lattice.counts=[3, 3, 2]", "time.steps=400"])
+    assert main(["run", LATTICE, "--ensemble", str(csv), "-o", str(tmp_path / "e.h5")] + sets) == 2
+    err = capsys.readouterr().err.splitlines()
+    notes = [ln for ln in err if "batches" in ln]
+    assert notes == [
+        "dem-jax run: warning: the 2 ensemble members run as 2 batches ([[0], [1]]): their "
+        "scenes differ (a non-material key, or a seed that changes the packing geometry)"
+    ]
+    assert not [ln for ln in err if "UserWarning" in ln or "warnings.warn" in ln]
+
+
+def _hyperslab(item, base: Path) -> np.ndarray:
+    """The array an XDMF HyperSlab DataItem selects (start, stride, count over its HDF item)."""
+    sel, src = list(item)
+    rows = np.array(sel.text.split(), int).reshape(3, -1)
+    name, path = src.text.split(":")
+    with h5py.File(base / name) as fh:
+        data = fh[path][()]
+    idx = tuple(slice(a, a + s * c, s) for a, s, c in rows.T)
+    return data[idx].reshape([int(n) for n in item.get("Dimensions").split()])
+
+
+def test_sweep_with_frames_writes_one_xdmf_per_member(tmp_path, capsys):
+    import json
+    import xml.etree.ElementTree as ET
+
+    out = tmp_path / "sw.h5"
+    sets = _sets(TINY + ["output.frames=true"])
+    sweep = ["--sweep", "contact.normal.k_maxwell=1e3,2e3"]
+    assert main(["run", LATTICE, "-o", str(out)] + sweep + sets) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["xdmf"] == [str(tmp_path / f"sw.member-{m}.xdmf") for m in (0, 1)]
+    with h5py.File(out) as fh:
+        pos, t = fh["frames/positions"][()], fh["frames/time"][()]
+        radius = fh["particles/radius"][()]
+    assert pos.shape[:2] == (2, 2) and radius.shape == (2, pos.shape[2])
+    assert not np.allclose(pos[0, -1], pos[1, -1])  # the members differ: a wrong slab shows
+    for m in (0, 1):
+        grids = ET.parse(tmp_path / f"sw.member-{m}.xdmf").getroot().find("Domain/Grid")
+        assert len(grids) == 2
+        for r, g in enumerate(grids):
+            assert float(g.find("Time").get("Value")) == t[m, r]
+            geo = _hyperslab(g.find("Geometry/DataItem"), tmp_path)
+            np.testing.assert_array_equal(geo, pos[m, r])
+            rad = g.find("Attribute[@Name='radius']/DataItem")
+            np.testing.assert_array_equal(_hyperslab(rad, tmp_path), radius[m])
