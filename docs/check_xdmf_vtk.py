@@ -3,6 +3,7 @@ check that every time step gives what the HDF5 file holds for that record.
 
     pip install vtk h5py numpy        # vtk is not a dependency of dem-jax
     python docs/check_xdmf_vtk.py RUN.xdmf
+    python docs/check_xdmf_vtk.py RUN.member-1.xdmf   # member 1 of an ensemble file RUN.h5
 
 Per step: points = /frames/positions[r] (2D: z = 0), one vertex cell per particle, every
 point array equal to its /frames dataset at r (2D vectors: a zero third component) or to
@@ -27,10 +28,13 @@ def main(path: str) -> int:
     reader.UpdateInformation()
     info = reader.GetOutputInformation(0)
     steps = info.Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
-    fh = h5py.File(Path(path).with_suffix(".h5"), "r")
-    frames = fh["frames"]
+    stem, _, member = Path(path).stem.partition(".member-")
+    fh = h5py.File(Path(path).with_name(stem + ".h5"), "r")
+    pick = (lambda ds: ds[int(member)]) if member else (lambda ds: ds[()])
+    frames = {k: pick(v) for k, v in fh["frames"].items()}
+    particles = {k: pick(v) if v.ndim == 2 else v[()] for k, v in fh["particles"].items()}
     print(f"VTK {vtkmodules.__version__}: {len(steps)} time steps")
-    if not np.allclose(steps, frames["time"][()], rtol=1e-15, atol=0):
+    if not np.allclose(steps, frames["time"], rtol=1e-15, atol=0):
         print("time values differ from /frames/time")
         return 1
     for r, t in enumerate(steps):
@@ -48,7 +52,7 @@ def main(path: str) -> int:
         arrays = {}
         for i in range(pd.GetNumberOfArrays()):
             name, a = pd.GetArrayName(i), vtk_to_numpy(pd.GetArray(i))
-            src = frames[name][r] if name in frames else fh["particles"][name][()]
+            src = frames[name][r] if name in frames else particles[name]
             if src.ndim == 2:  # vectors: 3 components, the file's d first
                 same = a.shape == (n, 3) and np.array_equal(a[:, :d], src)
                 same &= d == 3 or not np.any(a[:, 2])
