@@ -151,7 +151,7 @@ MARKS = {"compile": "MLIR module conversion jit(rollout)", "write": "MARK write"
 
 def _signalled_run(tmp_path, where: str, sig: int, delay: float):
     out = tmp_path / "run.h5"
-    cmd = [sys.executable, "-c", WRAP, where, "run", LATTICE, "-o", str(out)] + _sets(TINY)
+    cmd = [sys.executable, "-c", WRAP, where, "run", LATTICE, "--out", str(out)] + _sets(TINY)
     env = {**os.environ, "JAX_LOG_COMPILES": "1" if where == "compile" else "0"}
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env
@@ -302,7 +302,9 @@ def test_ensemble_of_different_record_counts_refused_before_running(tmp_path, ca
     csv = tmp_path / "m.csv"
     csv.write_text("time.dt\n2e-5\n1e-5\n")  # 0.004 s: 2 records at 2e-5 s, 4 at 1e-5 s
     sets = _sets(["lattice.counts=[3, 3, 2]", "time.duration=0.004"])
-    assert main(["run", LATTICE, "--ensemble", str(csv), "-o", str(tmp_path / "e.h5")] + sets) == 2
+    assert (
+        main(["run", LATTICE, "--ensemble", str(csv), "--out", str(tmp_path / "e.h5")] + sets) == 2
+    )
     err = capsys.readouterr().err
     assert "2 vs 4 records" in err and "time.dt = 2e-05 / 1e-05" in err and "members [1]" in err
     assert "stopped before running" not in err and "different shapes" not in err
@@ -313,7 +315,9 @@ def test_ensemble_notes_are_one_line_warnings(tmp_path, capsys, monkeypatch):
     csv = tmp_path / "m.csv"
     csv.write_text("time.dt\n2e-5\n1e-5\n")  # same time.steps: two batches, same records
     sets = _sets(["lattice.counts=[3, 3, 2]", "time.steps=400"])
-    assert main(["run", LATTICE, "--ensemble", str(csv), "-o", str(tmp_path / "e.h5")] + sets) == 2
+    assert (
+        main(["run", LATTICE, "--ensemble", str(csv), "--out", str(tmp_path / "e.h5")] + sets) == 2
+    )
     err = capsys.readouterr().err.splitlines()
     notes = [ln for ln in err if "batches" in ln]
     assert notes == [
@@ -341,7 +345,7 @@ def test_sweep_with_frames_writes_one_xdmf_per_member(tmp_path, capsys):
     out = tmp_path / "sw.h5"
     sets = _sets(TINY + ["output.frames=true"])
     sweep = ["--sweep", "contact.normal.k_maxwell=1e3,2e3"]
-    assert main(["run", LATTICE, "-o", str(out)] + sweep + sets) == 0
+    assert main(["run", LATTICE, "--out", str(out)] + sweep + sets) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["xdmf"] == [str(tmp_path / f"sw.member-{m}.xdmf") for m in (0, 1)]
     with h5py.File(out) as fh:

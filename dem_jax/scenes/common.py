@@ -43,7 +43,9 @@ def base_schema() -> dict:
         },
         "time": {
             "dt": Field(float, positive=True, doc="time step, s"),
-            "duration": Field(float, 0.0, nonneg=True, doc="s (0: use steps)"),
+            "duration": Field(
+                float, 0.0, nonneg=True, doc="s (0: use steps); at least one record_every x dt"
+            ),
             "steps": Field(int, 0, nonneg=True),
             "record_every": Field(int, 100, positive=True),
             "mass_scaling": Field(float, 1.0, positive=True),
