@@ -239,14 +239,12 @@ def _interrupts(command: str):
     os.set_blocking(wfd, False)
 
     def watch():
-        try:
-            data = os.read(rfd, 1)
-        except OSError:
-            return
-        if not data:  # main() returned and closed the pipe
-            return
-        time.sleep(GRACE_S)
-        _finish(command, data[0])
+        # owns rfd: closing it here, not in main, keeps a reused fd number from being read
+        with os.fdopen(rfd, "rb", buffering=0) as pipe:
+            while data := pipe.read(1):  # b"": main() returned and closed the write end
+                if data[0] in (signal.SIGINT, signal.SIGTERM):
+                    time.sleep(GRACE_S)
+                    _finish(command, data[0])
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     old_fd = signal.set_wakeup_fd(wfd, warn_on_full_buffer=False)
@@ -257,8 +255,7 @@ def _interrupts(command: str):
         signal.set_wakeup_fd(old_fd)
         for s, h in old.items():
             signal.signal(s, h)
-        os.close(wfd)  # the watcher reads EOF and ends
-        os.close(rfd)
+        os.close(wfd)  # the watcher reads EOF, closes its end and ends
 
 
 def _note_warning(command: str):
