@@ -186,8 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # After SIGINT / SIGTERM the main thread gets GRACE_S seconds to unwind (removing its temporary
-# file, atomic_path) before the watcher thread does the same cleanup and exits: a signal that
-# arrives during an XLA compile (C++) reaches the Python handler only once the compile returns.
+# file, atomic_path) before the watcher thread does the same cleanup and exits. A Python handler
+# runs only when the main thread is back in the interpreter; the XLA compiles tried here return
+# at once (a SIGINT during jit(rollout)'s compile was handled within 0.2 s), the watcher is for C++
+# code that does not.
 GRACE_S = 1.0
 _EXIT_LOCK = threading.Lock()
 
