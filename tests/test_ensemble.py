@@ -425,7 +425,9 @@ def test_two_processes_jax_distributed_shard_and_write_once(tmp_path, member_2e3
     assert [r["processes"] for r in results] == [2, 2] and results[0]["devices"] == 4
     assert results[0]["padded"] == 1  # 3 members on 4 devices
     assert results[0]["compliance"] == results[1]["compliance"]  # the same gathered records
-    assert [p.name for p in tmp_path.iterdir()] == ["mp.h5"]  # one file, no leftovers
+    # one HDF5 and (frames) one XDMF per member, from process 0; no leftovers
+    xdmfs = [f"mp.member-{m}.xdmf" for m in range(3)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mp.h5", *xdmfs]
     one = member_2e3
     with h5py.File(out, "r") as fh:
         np.testing.assert_allclose(
