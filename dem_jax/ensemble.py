@@ -412,7 +412,7 @@ def member_materials(cfgs: list[dict], sim: Simulation, index: Sequence[int] | N
 def _lattice_analytic(cfg: dict, material: Material, t) -> dict:
     """/creep/analytic_strain and analytic_compliance of a lattice_creep member (its own
     contact parameters and load history)."""
-    from dem_jax import load as ld
+    from dem_jax import load_history as ld
     from dem_jax.scenes import lattice
 
     dim, r = cfg["scene"]["dim"], cfg["particles"]["radius"]

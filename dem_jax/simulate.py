@@ -72,7 +72,7 @@ class Scene:
     friction: a Coulomb cap on particle contacts (mu in :class:`Material`).
     wall_friction: likewise for wall contacts.
     gravity: (dim,) m/s^2 or None. walls: plane walls. load_ramp: s, the loads ramp over it.
-    load_history: None, or a normalized :class:`dem_jax.load.LoadHistory` that replaces the
+    load_history: None, or a normalized :class:`dem_jax.load_history.LoadHistory` that replaces the
     ramp: the controlled walls' loads times ``load.stress_at(load_history, t)``.
     capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
     parameters. neighbor_method: "cell" | "all_pairs".

@@ -59,7 +59,7 @@ import numpy as np
 import optax
 
 from dem_jax import cache, creep, scenes
-from dem_jax import load as ld
+from dem_jax import load_history as ld
 from dem_jax.config import ConfigError, apply_overrides, without_none
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import bodies, check_dim, material_from_cfg, scene_from_cfg

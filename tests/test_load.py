@@ -1,4 +1,4 @@
-"""Load histories (dem_jax/load.py): evaluation, validation, the superposed closed forms."""
+"""Load histories (dem_jax/load_history.py): evaluation, validation, the superposed closed forms."""
 
 import tomllib
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dem_jax import creep, scenes
-from dem_jax import load as ld
+from dem_jax import load_history as ld
 from dem_jax.cli import main
 from dem_jax.config import ConfigError
 from dem_jax.driver import run_config

@@ -9,7 +9,7 @@ import numpy as np
 
 from dem_jax import creep
 from dem_jax.config import ConfigError, Field, Optional
-from dem_jax.load import normalized
+from dem_jax.load_history import normalized
 from dem_jax.simulate import Material, Scene, Simulation, System, make_simulation
 
 CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
@@ -270,7 +270,7 @@ def scene_from_cfg(
     friction), neighbour settings, time step, damping, gravity, the load ramp, and the
     compensated positions for a run computing in ``dtype`` (:func:`compensated_for`).
 
-    ``history``: the scene's :class:`dem_jax.load.LoadHistory` (Pa), its platens' loads set at
+    ``history``: the scene's :class:`dem_jax.load_history.LoadHistory` (Pa), its platens' loads set at
     its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
     the step as it was; any other history is handed to the walls normalized."""
     nb = cfg["neighbors"]

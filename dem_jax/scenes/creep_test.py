@@ -3,9 +3,9 @@
 The sample is a packing made by :func:`dem_jax.packing.make_packing` (seeded, deterministic),
 periodic along the lateral axes, between a fixed bottom plate (z = 0) and a top plate (z = H0).
 A constant stress is applied to the top plate from t = 0, reaching its target over a smoothstep
-ramp of ``load.ramp`` s (:func:`dem_jax.load.ramp_factor`), and the creep curve is recorded;
+ramp of ``load.ramp`` s (:func:`dem_jax.load_history.ramp_factor`), and the creep curve is recorded;
 or the stress follows a load history (``load.history``, ``load.unload_at`` for creep then
-recovery: :mod:`dem_jax.load`; in compression the platen cannot pull, a negative stress is a
+recovery: :mod:`dem_jax.load_history`; in compression the platen cannot pull, a negative stress is a
 config error).
 Two modes (``load.mode``):
 
@@ -65,7 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax import load as ld
+from dem_jax import load_history as ld
 from dem_jax import packing as pk
 from dem_jax.config import ConfigError, Field
 from dem_jax.rollout import make_rollout
@@ -300,7 +300,7 @@ def make_measure(scene: Scene, mode: str, h0: float):
 
 def creep_group(rec, mode, history, area, height, pack, ref_overlap) -> dict:
     """The ``/creep`` group from the records (NumPy); ``history``: the applied
-    :class:`dem_jax.load.LoadHistory` (Pa)."""
+    :class:`dem_jax.load_history.LoadHistory` (Pa)."""
     t = np.asarray(rec["time"])
     strain = np.asarray(rec["plate_displacement"]) / height
     stress = np.asarray(ld.stress_at(history, t))

@@ -18,7 +18,7 @@ which tends to A_c [ (n_z - 1) J_c(t - t_r/2) + 2 J_w(t - t_r/2) ] / H0 once t >
 stored as ``/creep/analytic_compliance``. The particles' inertia makes the simulated curve
 oscillate about it during and shortly after the ramp (the "initial transient").
 
-Any other load history sigma(t) (``load.history``, ``load.unload_at``: :mod:`dem_jax.load`)
+Any other load history sigma(t) (``load.history``, ``load.unload_at``: :mod:`dem_jax.load_history`)
 superposes the same way: the strain is A_c [ (n_z - 1) u_c(t) + 2 u_w(t) ] / H0 with u the
 contact response to the force history A_c sigma(t) per unit area
 (:func:`dem_jax.creep.history_response`), stored as ``/creep/analytic_strain`` (always) and,
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import creep
-from dem_jax import load as ld
+from dem_jax import load_history as ld
 from dem_jax.config import ConfigError, Field
 from dem_jax.scenes.common import (
     apply_field,
