@@ -405,7 +405,8 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
     """One step of the walls: positions by their velocity, controlled components by the load.
 
     The load is ``load * factor(t)``: the smoothstep ``ramp_factor(t / ramp)`` (ramp 0: 1), or,
-    with ``history`` (a normalized :class:`dem_jax.load_history.LoadHistory`), ``stress_at(history, t)``.
+    with ``history`` (a normalized :class:`dem_jax.load_history.LoadHistory`),
+    ``stress_at(history, t)``.
 
     force_on_walls: (W, dim) N, the particles' push on each wall. Semi-implicit Euler (the
     velocity is updated first, then the position), consistent with the particles' leapfrog;

@@ -270,8 +270,8 @@ def scene_from_cfg(
     friction), neighbour settings, time step, damping, gravity, the load ramp, and the
     compensated positions for a run computing in ``dtype`` (:func:`compensated_for`).
 
-    ``history``: the scene's :class:`dem_jax.load_history.LoadHistory` (Pa), its platens' loads set at
-    its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
+    ``history``: the scene's :class:`dem_jax.load_history.LoadHistory` (Pa), its platens' loads
+    set at its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
     the step as it was; any other history is handed to the walls normalized."""
     nb = cfg["neighbors"]
     shear = material.shear is not None
