@@ -13,6 +13,7 @@ from fitting.data import CreepCurve, save_curve
 # A tiny DEM fit: a lattice of 3 x 3 columns of 3 spheres (configs/lattice_creep.toml), 1 ms ramp,
 # data to 20 ms (about 1000 steps of 2e-5 s), one Kelvin unit, one Levenberg-Marquardt
 # iteration, no calibration run and no sensitivity: the run is mostly compilation.
+DT_1MS = "time.dt=1e-3"
 TINY_SETS = ["lattice.counts=[3, 3, 3]", "time.record_every=50", "load.ramp=0.001", "time.dt=2e-5"]
 # the column's compliance for contacts of 1e3 N/m (Maxwell) + one Kelvin unit (2e3 N/m, 5 ms):
 # D = 2 R J_c (dem_jax/scenes/lattice.py), R = 1 mm
@@ -96,8 +97,12 @@ def test_no_progress_without_a_terminal(tmp_path, capsys):
     [
         (['fit.free=["k_maxwel"]'], "fit.free: unknown parameter 'k_maxwel'; choose from"),
         (["fit.scene_set=3"], "fit.scene_set must be a list"),
-        # the tiny scene's dt raised to 5 s: far above its stable step for any law the data allow
-        ([f"fit.scene_set={TINY_SETS[:-1] + ['time.dt=5.0']!r}"], "time.dt = 5 s is above the"),
+        # the tiny scene's dt raised to 1 ms (40x its stable step for any law the data allow;
+        # a record every step, so that the 0.02 s run still holds one record interval)
+        (
+            [f"fit.scene_set={[TINY_SETS[0], 'time.record_every=1', TINY_SETS[2], DT_1MS]!r}"],
+            "time.dt = 0.001 s is above the",
+        ),
         ([f"fit.scene_set={TINY_SETS + ['lattice.countz=3']!r}"], "unknown config key 'lattice"),
     ],
     ids=["free", "scene_set_type", "dt", "scene_key"],
