@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax import quasistatic
 from dem_jax.simulate import Material, Simulation, System, make_simulation, prepare, remap_contacts
 
 
@@ -143,6 +144,7 @@ def run(
             sim, system = grow(sim, system, max(2 * cap, int(nb.max_count) + 2), new_ccap)
             grown += 1
             continue
+        quasistatic.check(new_system)  # a failed quasi-static step stops the run
         system, done = new_system, done + length
         out.append(jax.tree_util.tree_map(np.asarray, rec))
         bar.update(done * record_every)

@@ -89,6 +89,10 @@ class Scene:
     module docstring): ``System.pos_lo`` and ``WallState.origin_lo``. False (default): no low
     parts, no extra work. Configs: ``numerics.compensated`` ("auto": on in float32 only;
     :func:`dem_jax.scenes.common.compensated_for`).
+    integrator: "explicit" (velocity Verlet, this module) or "quasistatic" (every step an
+    equilibrium solve, :mod:`dem_jax.quasistatic`; docs/quasistatic.md). The quasi-static
+    settings: dt_growth (factor per step) and dt_max (s) of a geometric time grid from ``dt``;
+    tolerance (force residual relative to the applied load), max_newton and max_krylov.
     """
 
     dim: int
@@ -114,6 +118,12 @@ class Scene:
     damping: float = 0.0
     ensemble_axis: str | None = None
     compensated: bool = False
+    integrator: str = "explicit"
+    dt_growth: float = 1.0
+    dt_max: float = math.inf
+    tolerance: float = 1e-8
+    max_newton: int = 20
+    max_krylov: int = 1000
 
     @property
     def n(self) -> int:
@@ -129,7 +139,8 @@ class System(NamedTuple):
     wall_contacts over (W, P) (None without
     walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push.
     pos_lo (P, dim): the low part of the positions (true position pos + pos_lo) when the scene
-    is ``compensated``, else None (:func:`positions` gives the sum)."""
+    is ``compensated``, else None (:func:`positions` gives the sum). solver: the quasi-static
+    integrator's state (:class:`dem_jax.quasistatic.SolverState`), None for the explicit one."""
 
     pos: jax.Array
     vel: jax.Array
@@ -143,6 +154,7 @@ class System(NamedTuple):
     nbrs: NeighborList
     time: jax.Array
     pos_lo: jax.Array | None = None
+    solver: object = None
 
 
 def positions(sys: System) -> jax.Array:
@@ -235,13 +247,19 @@ def check_material(scene: Scene, material: Material) -> None:
 
 
 def prepare(scene: Scene, material: Material) -> Prepared:
-    """Step coefficients, computed once per rollout (differentiable in the material)."""
+    """Step coefficients, computed once per rollout (differentiable in the material); the
+    parameters themselves where the step computes them (per-particle fields, mixed per contact;
+    a quasi-static run whose dt grows)."""
+
+    per_step = scene.integrator == "quasistatic" and scene.dt_growth != 1.0
 
     def coeffs(p, uniform=True):
         if p is None:
             return None
         if scene.heterogeneous and not uniform:
             return p  # mixed per contact inside the step
+        if per_step:
+            return p  # a geometric time grid: coefficients per step (dem_jax.quasistatic)
         return creep.coefficients(p, scene.dt, scene.scheme)
 
     return Prepared(
@@ -290,11 +308,21 @@ def stable_dt(scene: Scene, material: Material) -> float:
     return 2.0 / w * (math.sqrt(1.0 + zeta**2) - zeta)
 
 
+def largest_dt(scene: Scene) -> float:
+    """The largest step of the run: ``dt``, or ``dt_max`` on a growing quasi-static grid
+    (``dt`` itself when dt_max is unbounded: the grid's own length decides, see
+    :func:`dem_jax.quasistatic.time_grid`)."""
+    if scene.integrator == "quasistatic" and scene.dt_growth > 1.0 and math.isfinite(scene.dt_max):
+        return max(scene.dt, scene.dt_max)
+    return scene.dt
+
+
 def check_dt(scene: Scene, material: Material, allow_unstable: bool = False) -> float:
     """Reject a dt above :func:`stable_dt` (unless ``allow_unstable``) and warn about trapezoid
-    ringing (dt > 2 tau of a unit). Returns the stable limit."""
+    ringing (dt > 2 tau of a unit; at the largest step of a quasi-static grid). Returns the
+    stable limit (the quasi-static integrator is not bound by it: only the ringing is checked)."""
     limit = stable_dt(scene, material)
-    if scene.dt > limit and not allow_unstable:
+    if scene.dt > limit and not allow_unstable and scene.integrator == "explicit":
         raise ValueError(
             f"time.dt = {scene.dt:.4g} s is above the stable explicit step {limit:.4g} s for this "
             "scene (contact stiffness and smallest particle mass); lower time.dt, raise the "
@@ -305,11 +333,11 @@ def check_dt(scene: Scene, material: Material, allow_unstable: bool = False) -> 
             p = getattr(material, name)
             if p is None or (name.endswith("shear") and not scene.shear):
                 continue
-            units = creep.ringing_units(p, scene.dt)
+            units = creep.ringing_units(p, largest_dt(scene))
             if units:
                 warnings.warn(
                     f"contact.{name.replace('_', '.')}: the trapezoid scheme rings for "
-                    f"{', '.join(units)} at dt = {scene.dt:.3g} s; use contact.scheme = "
+                    f"{', '.join(units)} at dt = {largest_dt(scene):.3g} s; use contact.scheme = "
                     "'exponential' or a dt below 2 c/k of that unit",
                     stacklevel=2,
                 )
@@ -328,6 +356,43 @@ class Simulation(NamedTuple):
     init: object
     step: object
     neighbor_fns: object
+    parts: object = None
+
+
+class ParticleForces(NamedTuple):
+    """What the particle-contact half of a step hands on: force (dim, P) N and torque ((3, P)
+    or (P,), None without rotation) summed over each particle's slots; ``result`` the slots'
+    :class:`contacts.PairResult`; the transposed positions, velocities and low parts, the
+    particles' spin as broadcast in the slots, the contact normals (dim, S, P), overlaps and
+    ``active`` (S, P), the partner index of every slot (S, P) and the slots' step coefficients
+    (normal, shear)."""
+
+    force: jax.Array
+    torque: jax.Array | None
+    result: ct.PairResult
+    pos_t: jax.Array
+    vel_t: jax.Array
+    lo_t: jax.Array | None
+    w_i: jax.Array | None
+    normal: jax.Array
+    overlap: jax.Array
+    active: jax.Array
+    partner: jax.Array
+    coeffs_n: object
+    coeffs_t: object
+
+
+class StepParts(NamedTuple):
+    """The pieces of the step another integrator reuses (:mod:`dem_jax.quasistatic`):
+    ``maybe_rebuild(pos, nbrs, contacts)``, ``particle_forces(prep, contacts, nbrs, pos, pos_lo,
+    vel, spin, dt)``, ``wall_forces(prep, wall_contacts, walls, particle_forces, dt)``,
+    ``wrap(pos)``, ``disp(a, b)`` (minimum-image b - a)."""
+
+    maybe_rebuild: object
+    particle_forces: object
+    wall_forces: object
+    wrap: object
+    disp: object
 
 
 def remap_contacts(old_idx, new_idx, cs, sentinel: int):
@@ -388,8 +453,13 @@ def make_simulation(scene: Scene) -> Simulation:
             wf = jnp.zeros((len(walls), dim), dtype)
         zero = jnp.zeros((), dtype)
         lo = jnp.zeros_like(pos) if scene.compensated else None
+        solver = None
+        if scene.integrator == "quasistatic":
+            from dem_jax import quasistatic
+
+            solver = quasistatic.init_solver(scene, pos, dtype)
         return System(
-            pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero, lo
+            pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero, lo, solver
         )
 
     def maybe_rebuild(pos, nbrs, cs):
@@ -406,7 +476,7 @@ def make_simulation(scene: Scene) -> Simulation:
 
         return jax.lax.cond(need, rebuild, lambda a: a, (nbrs, cs))
 
-    def slot_coeffs(params, j):
+    def slot_coeffs(params, j, dt=dt):
         mixed = jax.tree_util.tree_map(lambda a: _harmonic(a[None, :], a[j]), params)
         return creep.coefficients(mixed, dt, scene.scheme)
 
@@ -437,33 +507,19 @@ def make_simulation(scene: Scene) -> Simulation:
             comps.append(dc)
         return comps
 
-    def step(prep: Prepared, sys: System) -> System:
-        dtype = sys.pos.dtype
+    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt):
+        """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
+        (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
+        (sums over slots, the contacts' new state and the geometry the wall contacts reuse)."""
+        dtype = pos.dtype
         rad = radius.astype(dtype)
-        mass = jnp.asarray(scene.mass, dtype)
-        inv_m = 1.0 / mass[:, None]
-        g = 0.0 if gravity is None else gravity.astype(dtype)
-        keep = 1.0 - 0.5 * dt * scene.damping  # trapezoidal drag: first half of the kick
-        v_half = (keep * sys.vel if scene.damping else sys.vel) + 0.5 * dt * (sys.force * inv_m + g)
-        if comp:
-            pos, pos_lo = drift(sys.pos, sys.pos_lo, dt * v_half)
-        else:
-            pos, pos_lo = wrap(sys.pos + dt * v_half), None
-        w_half = None
-        if scene.rotation:
-            inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
-            inv_i = inv_i[:, None] if dim == 3 else inv_i
-            w_old = keep * sys.omega if scene.damping else sys.omega
-            w_half = w_old + 0.5 * dt * sys.torque * inv_i
-        t_new = sys.time + dt
-
-        nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
         # structure of arrays: components first, slots before particles
         jt = nbrs.idx.T  # (S, P)
         valid = jt < p_count
         j = jnp.where(valid, jt, 0)
         pos_t, vel_t = pos.T, v_half.T  # (dim, P)
         d = min_image(pos_t[:, j] - pos_t[:, None, :])
+        lo_t = None
         if comp:  # the image of the high difference (nearly exact), plus the low difference
             lo_t = pos_lo.T  # one gather of all components: 1.12x the plain float32 step on
             d_lo = lo_t[:, j] - lo_t[:, None, :]  # the bench lattice, 1.18x per component
@@ -482,6 +538,7 @@ def make_simulation(scene: Scene) -> Simulation:
         # engine_profile.md, section 2026-12-12).
         n, overlap, active = materialize(n, overlap, active)
         v_rel = vel_t[:, j] - vel_t[:, None, :]
+        w_i = None
         if scene.rotation:
             # contact point at the middle of the overlap: lever arms sum to the distance, so the
             # tangential forces conserve angular momentum (orbital + spin)
@@ -493,8 +550,8 @@ def make_simulation(scene: Scene) -> Simulation:
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
         v_rel = materialize(v_rel)  # arm_i is not stored: recomputed from the stored n, overlap
         if scene.heterogeneous:
-            cn = slot_coeffs(prep.normal, j)
-            ctt = slot_coeffs(prep.shear, j) if scene.shear else None
+            cn = slot_coeffs(prep.normal, j, dt)
+            ctt = slot_coeffs(prep.shear, j, dt) if scene.shear else None
         else:
             cn, ctt = prep.normal, prep.shear
         res = ct.pair_law(
@@ -504,33 +561,68 @@ def make_simulation(scene: Scene) -> Simulation:
         torque = None
         if scene.rotation:
             torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
+        return ParticleForces(
+            force, torque, res, pos_t, vel_t, lo_t, w_i, n, overlap, active, j, cn, ctt
+        )
 
+    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt):
+        """Particle-wall contacts with the walls in state ``wst`` (at the end of a step of
+        ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
+        walls with their recorded torque, wall force (W, dim), wall
+        :class:`contacts.PairResult`, the wall geometry (overlap (W, P), normal (dim, W, P)))."""
+        rad = radius.astype(pf.pos_t.dtype)
+        force, torque = pf.force, pf.torque
+        ov, nw, vw = wl.geometry(walls, wst, pf.pos_t, rad, pf.lo_t)
+        v_rel_w = vw - pf.vel_t[:, None, :]
+        if scene.rotation:
+            arm_w = (rad[None, :] - 0.5 * ov) * nw
+            v_rel_w = v_rel_w - ct.spin_cross(pf.w_i, arm_w)
+        rw = ct.pair_law(
+            prep.wall_normal,
+            prep.wall_shear,
+            wcs,
+            nw,
+            ov,
+            v_rel_w,
+            ov > 0,
+            dt,
+            prep.wall_mu,
+        )
+        force = force + jnp.sum(rw.force, axis=1)
+        if scene.rotation:
+            torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=-2)
+        wf = -jnp.sum(rw.force, axis=-1).T
+        wst = wl.record_torque(walls, wst, pf.pos_t, rad, ov, nw, rw.force)
+        return force, torque, rw.state, wst, wf, rw, (ov, nw)
+
+    def step(prep: Prepared, sys: System) -> System:
+        dtype = sys.pos.dtype
+        mass = jnp.asarray(scene.mass, dtype)
+        inv_m = 1.0 / mass[:, None]
+        g = 0.0 if gravity is None else gravity.astype(dtype)
+        keep = 1.0 - 0.5 * dt * scene.damping  # trapezoidal drag: first half of the kick
+        v_half = (keep * sys.vel if scene.damping else sys.vel) + 0.5 * dt * (sys.force * inv_m + g)
+        if comp:
+            pos, pos_lo = drift(sys.pos, sys.pos_lo, dt * v_half)
+        else:
+            pos, pos_lo = wrap(sys.pos + dt * v_half), None
+        w_half = None
+        if scene.rotation:
+            inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
+            inv_i = inv_i[:, None] if dim == 3 else inv_i
+            w_old = keep * sys.omega if scene.damping else sys.omega
+            w_half = w_old + 0.5 * dt * sys.torque * inv_i
+        t_new = sys.time + dt
+
+        nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
+        pf = particle_forces(prep, cs, nbrs, pos, pos_lo, v_half, w_half)
+        force, torque = pf.force, pf.torque
         wcs, wst, wf = None, None, None
         if walls:
             wst = wl.advance(
                 walls, sys.walls, sys.wall_force, t_new, dt, scene.load_ramp, scene.damping
             )
-            ov, nw, vw = wl.geometry(walls, wst, pos_t, rad, lo_t if comp else None)
-            v_rel_w = vw - vel_t[:, None, :]
-            if scene.rotation:
-                arm_w = (rad[None, :] - 0.5 * ov) * nw
-                v_rel_w = v_rel_w - ct.spin_cross(w_i, arm_w)
-            rw = ct.pair_law(
-                prep.wall_normal,
-                prep.wall_shear,
-                sys.wall_contacts,
-                nw,
-                ov,
-                v_rel_w,
-                ov > 0,
-                dt,
-                prep.wall_mu,
-            )
-            force = force + jnp.sum(rw.force, axis=1)
-            if scene.rotation:
-                torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=-2)
-            wcs, wf = rw.state, -jnp.sum(rw.force, axis=-1).T
-            wst = wl.record_torque(walls, wst, pos_t, rad, ov, nw, rw.force)
+            force, torque, wcs, wst, wf, *_ = wall_forces(prep, sys.wall_contacts, wst, pf)
 
         force = force.T  # (P, dim)
         vel = v_half + 0.5 * dt * (force * inv_m + g)
@@ -541,9 +633,16 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.damping:  # second half of the trapezoidal drag, implicit
             vel = vel / (1.0 + 0.5 * dt * scene.damping)
             omega = None if omega is None else omega / (1.0 + 0.5 * dt * scene.damping)
-        return System(pos, vel, force, omega, torque, res.state, wcs, wst, wf, nbrs, t_new, pos_lo)
+        return System(
+            pos, vel, force, omega, torque, pf.result.state, wcs, wst, wf, nbrs, t_new, pos_lo
+        )
 
-    return Simulation(scene, init, step, nfns)
+    parts = StepParts(maybe_rebuild, particle_forces, wall_forces, wrap, disp)
+    if scene.integrator == "quasistatic":
+        from dem_jax import quasistatic
+
+        step = quasistatic.make_step(scene, parts)
+    return Simulation(scene, init, step, nfns, parts)
 
 
 # --------------------------------------------------------------------------- diagnostics

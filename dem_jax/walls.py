@@ -406,6 +406,13 @@ def ramp_factor(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+def load_factor(t, ramp):
+    """The fraction of its target load a load-controlled wall carries at time t (s): the
+    smoothstep :func:`ramp_factor` of t / ramp (1 for ramp <= 0). The one home of the load
+    history: the explicit step (:func:`advance`) and the quasi-static step both call it."""
+    return ramp_factor(t / ramp) if ramp > 0 else 1.0
+
+
 def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping=0.0):
     """One step of the walls: positions by their velocity, controlled components by the load.
 
@@ -419,8 +426,7 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
     if bool(np.any([w.controlled for w in walls])):
         load = jnp.asarray([w.load for w in walls], state.velocity.dtype)
         mass = jnp.asarray([w.mass for w in walls], state.velocity.dtype)[:, None]
-        factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
-        acc = (load * factor + force_on_walls) / mass
+        acc = (load * load_factor(t, ramp) + force_on_walls) / mass
         v = state.velocity + dt * acc
         if damping:  # the scene's background drag, implicit
             v = (v - 0.5 * dt * damping * state.velocity) / (1.0 + 0.5 * dt * damping)

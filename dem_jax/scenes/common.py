@@ -11,6 +11,7 @@ from dem_jax import creep
 from dem_jax.config import ConfigError, Field, Optional
 from dem_jax.simulate import Material, Scene
 
+INTEGRATORS = ("explicit", "quasistatic")
 CREEP_KEYS = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
 LINEAR_KEYS = ("k", "c")
 
@@ -49,6 +50,21 @@ def base_schema() -> dict:
             "mass_scaling": Field(float, 1.0, positive=True),
             "damping": Field(float, 0.0, nonneg=True, doc="background drag rate, 1/s (0: none)"),
             "allow_unstable_dt": Field(bool, False),
+            "integrator": Field(
+                str,
+                "explicit",
+                choices=INTEGRATORS,
+                doc="explicit (velocity Verlet) or quasistatic (equilibrium per step)",
+            ),
+            "dt_growth": Field(
+                float, 1.0, positive=True, doc="quasistatic: dt factor per step (>= 1)"
+            ),
+            "dt_max": Field(float, 0.0, nonneg=True, doc="quasistatic: largest dt, s (0: none)"),
+            "tolerance": Field(
+                float, 1e-8, positive=True, doc="quasistatic: force residual / applied load"
+            ),
+            "max_newton": Field(int, 20, positive=True, doc="quasistatic: Newton iterations"),
+            "max_krylov": Field(int, 1000, positive=True, doc="quasistatic: Krylov per solve"),
         },
         "contact": {
             "scheme": Field(str, "trapezoid", choices=creep.SCHEMES),
@@ -234,10 +250,19 @@ def gravity(cfg: dict) -> tuple | None:
 
 
 def n_steps(cfg: dict) -> int:
-    """time.steps, or time.duration / time.dt rounded up to a multiple of time.record_every."""
+    """time.steps, or the steps to cover time.duration (time.duration / time.dt; on a growing
+    quasi-static grid :func:`dem_jax.quasistatic.steps_to_cover`), rounded up to a multiple of
+    time.record_every."""
     t = cfg["time"]
     k = t["record_every"]
-    steps = t["steps"] or math.ceil(t["duration"] / t["dt"])
+    if t["integrator"] == "quasistatic" and t["dt_growth"] < 1.0:
+        raise ConfigError(f"time.dt_growth must be >= 1, got {t['dt_growth']}")
+    if t["integrator"] == "quasistatic" and t["dt_growth"] > 1.0 and not t["steps"]:
+        from dem_jax.quasistatic import steps_to_cover
+
+        steps = steps_to_cover(t["duration"], t["dt"], t["dt_growth"], t["dt_max"] or math.inf)
+    else:
+        steps = t["steps"] or math.ceil(t["duration"] / t["dt"])
     if steps <= 0:
         raise ConfigError("set time.duration (s) or time.steps")
     return int(math.ceil(steps / k) * k)
@@ -274,7 +299,35 @@ def scene_from_cfg(
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,
         compensated=compensated_for(cfg["numerics"]["compensated"], dtype),
+        **integrator_from_cfg(cfg),
     )
+
+
+def require_explicit(cfg: dict, why: str) -> None:
+    """Refuse ``time.integrator = "quasistatic"`` in a scene whose physics needs inertia."""
+    if cfg["time"]["integrator"] != "explicit":
+        raise ConfigError(
+            f"time.integrator = {cfg['time']['integrator']!r} is not supported by scene "
+            f"{cfg['scene']['kind']!r} ({why}); use time.integrator = 'explicit'"
+        )
+
+
+def integrator_from_cfg(cfg: dict) -> dict:
+    """The :class:`Scene` fields of ``[time]``'s integrator keys; the explicit integrator sets
+    none (its Scene, and so its compiled program, is the one of a config without the keys)."""
+    t = cfg["time"]
+    if t["integrator"] == "explicit":
+        return {}
+    if t["dt_max"] and t["dt_max"] < t["dt"]:
+        raise ConfigError(f"time.dt_max = {t['dt_max']} s is below time.dt = {t['dt']} s")
+    return {
+        "integrator": t["integrator"],
+        "dt_growth": float(t["dt_growth"]),
+        "dt_max": float(t["dt_max"]) if t["dt_max"] else math.inf,
+        "tolerance": float(t["tolerance"]),
+        "max_newton": int(t["max_newton"]),
+        "max_krylov": int(t["max_krylov"]),
+    }
 
 
 # --------------------------------------------------------------------------- fit files, zones

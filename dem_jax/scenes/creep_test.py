@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import packing as pk
+from dem_jax import quasistatic
 from dem_jax.config import ConfigError, Field
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import (
@@ -255,7 +256,8 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     def post(rec):
         if not scene.compensated:  # compensated positions resolve sub-spacing creep
             warn_unresolved_creep(rec["plate_displacement"], every, h0, "creep_test")
-        return {"creep": creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)}
+        group = creep_group(rec, mode, sigma, ramp, area, h0, pack, ref_overlap)
+        return {"creep": {**group, **quasistatic.creep_records(rec, every)}}
 
     measure = make_measure(scene, mode, h0)
     every = cfg["time"]["record_every"]
@@ -286,7 +288,7 @@ def make_measure(scene: Scene, mode: str, h0: float):
             if lo is not None:
                 disp = disp - (lo[1, -1] - lo[0, -1])
             force = s.wall_force[1, axis]
-        return {
+        out = {
             "time": s.time,
             "plate_displacement": disp,
             "plate_force": force,
@@ -295,6 +297,9 @@ def make_measure(scene: Scene, mode: str, h0: float):
             "elastic_energy": e["elastic"],
             "max_overlap": jnp.max(s.contacts.delta) / r_mean,
         }
+        if s.solver is not None:
+            out.update(quasistatic.measure(s))
+        return out
 
     return measure
 
@@ -359,6 +364,7 @@ def make_runner(setup: Setup):
             out.append(rec)
         if bool(system.nbrs.overflow):
             raise RuntimeError("neighbour buffer overflow: raise neighbors.capacity")
+        quasistatic.check(system)
         return setup.post(jax.tree_util.tree_map(lambda *x: np.concatenate(x), *out))["creep"]
 
     return run

@@ -27,7 +27,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax import creep
+from dem_jax import creep, quasistatic
 from dem_jax.config import ConfigError, Field
 from dem_jax.scenes.common import (
     apply_field,
@@ -36,6 +36,7 @@ from dem_jax.scenes.common import (
     check_dim,
     material_from_cfg,
     n_steps,
+    require_explicit,
     scene_from_cfg,
     warn_unresolved_creep,
 )
@@ -136,13 +137,16 @@ def build_creep(cfg: dict) -> Setup:
         gap = s.walls.origin[1, -1] - s.walls.origin[0, -1]
         if s.walls.origin_lo is not None:  # compensated: the high parts' gap, then the low parts
             gap = gap + (s.walls.origin_lo[1, -1] - s.walls.origin_lo[0, -1])
-        return {
+        out = {
             "time": s.time,
             "height": gap,
             "platen_force": s.wall_force[1, -1],
             "kinetic_energy": e["kinetic"],
             "elastic_energy": e["elastic"],
         }
+        if s.solver is not None:
+            out.update(quasistatic.measure(s))
+        return out
 
     def post(rec):
         if not scene.compensated:  # compensated positions resolve sub-spacing creep
@@ -163,6 +167,7 @@ def build_creep(cfg: dict) -> Setup:
                     material, n_z, area_col, height, t, ramp
                 ),
                 "measured_stress": rec["platen_force"] / area,
+                **quasistatic.creep_records(rec, cfg["time"]["record_every"]),
             }
         }
 
@@ -185,6 +190,7 @@ def build_creep(cfg: dict) -> Setup:
 def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     if cfg["scene"]["dim"] != 3:
         raise ConfigError("lattice_bench is a 3D scene (scene.dim = 3)")
+    require_explicit(cfg, "a free lattice moving from random velocities: inertia is its physics")
     n = cfg["lattice"]["n"]
     r = cfg["particles"]["radius"]
     s = cfg["lattice"]["spacing"] * 2.0 * r

@@ -64,6 +64,7 @@ from dem_jax.scenes.common import (
     laws_from_fit,
     material_from_cfg,
     n_steps,
+    require_explicit,
     scene_from_cfg,
 )
 from dem_jax.scenes.setup import Setup
@@ -317,6 +318,7 @@ def _tags(split, pos, machine) -> np.ndarray:
 
 def build(cfg: dict, dtype=np.float64) -> Setup:
     dim = check_dim(cfg)
+    require_explicit(cfg, "the kneading flow is driven by the rotor's inertia and large strain")
     cfg_laws = _with_fit_laws(cfg)
     machine = build_machine(cfg, dim)
     fl = cfg["filling"]

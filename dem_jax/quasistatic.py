@@ -1,0 +1,588 @@
+"""The quasi-static creep integrator: every step an equilibrium solve (docs/quasistatic.md).
+
+Over one step of length dt the creep law's own step (:func:`dem_jax.creep.step`, either
+scheme) makes every contact force affine in the contact's displacement increment,
+f' = h_n + k_step du, so a step of a creep test is an incremental elastic problem
+(../shared/docs/quasistatic.md). Unknowns ``z`` (one flat vector): the particles' displacement
+increments dx (P, dim) m, their rotation increments times the mean radius r dtheta ((P, 3) in
+3D, (P,) in 2D; only with rotation) and the displacement of every load-controlled component of
+a plane wall (the platen) m. Residual ``R(z)`` (N): the force on every particle (contacts,
+walls, gravity), its torque / r, and the net force on every controlled wall component
+(prescribed load: target times :func:`dem_jax.walls.load_factor` + the particles' push). The contact
+forces come from the explicit engine's own contact functions
+(:class:`dem_jax.simulate.StepParts`) with the increment as the drift of the step, so the
+tension rule, the Coulomb cap (Kelvin displacements kept on slip), contacts that open (dropped)
+and form (through the neighbour list, rebuilt at the predicted positions when needed) are those
+of the explicit engine. Scaling the rotations and torques by r makes R the negative gradient
+of the step's elastic energy in one unit, so the tangent is symmetric where the law is
+(normal-only contacts: exactly).
+
+Solve: semi-smooth Newton on R with the matrix-free tangent J = dR/dz of the active piece
+(``jax.linearize``; the active set is re-read at every iterate), each Newton system
+(-J + reg) dz = R solved by Jacobi-preconditioned CG (normal-only scenes: J symmetric) or
+BiCGStab (shear: the turning of the shear history makes J slightly non-symmetric). The Jacobi
+diagonal is built from the contacts' step stiffnesses (:func:`dem_jax.creep.step_stiffness`)
+and normals. Warm start: the previous step's increment scaled by the ratio of the steps.
+Convergence: max |R| <= ``tolerance`` * the largest prescribed load (torques / r counted as
+forces); at most ``max_newton`` Newton systems per step, ``max_krylov`` Krylov iterations each.
+
+Regularisation: ``reg`` (``REG`` times the mean Jacobi diagonal, on every unknown) enters the
+Newton *operator only*, never the residual, so a rattler (no contact: zero row), a sphere's
+spin about its only contact normal or a free lateral translation gets a finite increment (zero
+where its residual is zero) and the converged state is the equilibrium of the unregularised
+network: the regularisation changes the path of Newton, not its fixed point.
+
+Gradients: the step's solution is differentiated implicitly (``jax.lax.custom_root``): forward
+mode solves J dz = -dR/dtheta theta_dot and reverse mode one transposed system per step
+(``lax.custom_linear_solve`` with the same Krylov method), never the Newton or Krylov
+iterations.
+
+Failures are never silent: the solver state carries the first failed step (Newton budget spent
+above the tolerance, a non-finite residual, or a solution that left the neighbour list's skin);
+the host drivers call :func:`check`, which raises :class:`ConvergenceError` naming the step,
+time and residual.
+
+Time grid: dt_k = min(dt * growth^k, dt_max) (``time.dt``, ``time.dt_growth``,
+``time.dt_max``); with a growing grid the creep coefficients are computed in the step.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dem_jax import creep
+from dem_jax import walls as wl
+
+GAP = 1e-6  # contacts within GAP * mean radius of touching count in the Newton operator
+REG = 1e-9  # operator regularisation relative to the mean Jacobi diagonal (module docstring)
+TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
+
+FAILURES = {
+    1: "the Newton iteration did not reach the tolerance within time.max_newton systems",
+    2: "the residual is not finite",
+    3: "the solution left the neighbour list's skin (raise neighbors.skin or lower time.dt)",
+}
+
+
+class ConvergenceError(RuntimeError):
+    """A quasi-static step failed (:func:`check`); the message names the step, time, residual."""
+
+
+class SolverState(NamedTuple):
+    """The quasi-static integrator's part of :class:`dem_jax.simulate.System`.
+
+    step: steps done (int32). dt: length of the last step, s. increment: the last step's
+    solution ``z`` (warm start). newton, krylov: Newton systems and Krylov iterations of the
+    last step; krylov_total: Krylov iterations since t = 0 (int32). residual: max |R| of the
+    last step / the applied load. failure: 0, or the :data:`FAILURES` code of the first failed
+    step, whose index, end time (s) and relative residual are failed_step, failed_time,
+    failed_residual.
+    """
+
+    step: jax.Array
+    dt: jax.Array
+    increment: jax.Array
+    newton: jax.Array
+    krylov: jax.Array
+    krylov_total: jax.Array
+    residual: jax.Array
+    failure: jax.Array
+    failed_step: jax.Array
+    failed_time: jax.Array
+    failed_residual: jax.Array
+
+
+# --------------------------------------------------------------------------- time grid
+
+
+def dt_at(dt: float, growth: float, dt_max: float, k):
+    """Length (s) of step k (0-based) of the grid dt_k = min(dt growth^k, dt_max)."""
+    if growth == 1.0:
+        return dt
+    return jnp.minimum(dt * jnp.power(growth, jnp.asarray(k, jnp.result_type(float))), dt_max)
+
+
+def steps_to_cover(duration: float, dt: float, growth: float, dt_max: float = math.inf) -> int:
+    """Fewest steps of the grid :func:`dt_at` whose end time reaches ``duration`` (s)."""
+    if duration <= 0:
+        return 0
+    t, k = 0.0, 0
+    while t < duration * (1.0 - 1e-12):
+        t += min(dt * growth**k, dt_max)
+        k += 1
+    return k
+
+
+def time_grid(dt: float, growth: float, dt_max: float, steps: int) -> np.ndarray:
+    """End times (s) of the first ``steps`` steps of the grid (host side, for checks)."""
+    return np.cumsum([min(dt * growth**k, dt_max) for k in range(steps)])
+
+
+# --------------------------------------------------------------------------- layout
+
+
+def _controlled(walls) -> list[tuple[int, int]]:
+    """(wall, component) of every load-controlled wall component, in order."""
+    return [(w, c) for w, wall in enumerate(walls) for c, on in enumerate(wall.controlled) if on]
+
+
+def _sizes(scene) -> tuple[int, int, int]:
+    rot = 0
+    if scene.rotation:
+        rot = scene.n * (3 if scene.dim == 3 else 1)
+    return scene.n * scene.dim, rot, len(_controlled(scene.walls))
+
+
+def init_solver(scene, pos, dtype) -> SolverState:
+    """The solver state at t = 0 (no previous increment: the first step starts from zero)."""
+    size = sum(_sizes(scene))
+    i0 = jnp.zeros((), jnp.int32)
+    f0 = jnp.zeros((), dtype)
+    return SolverState(
+        i0, jnp.asarray(scene.dt, dtype), jnp.zeros((size,), dtype), i0, i0, i0, f0, i0,
+        i0 - 1, f0, f0,
+    )  # fmt: skip
+
+
+def reference_load(scene) -> float:
+    """The force scale of the tolerance (N): the largest prescribed wall load component, else
+    the largest particle weight. Raises ValueError when the scene has neither."""
+    loads = [
+        abs(float(v)) for w in scene.walls for v, on in zip(w.load, w.controlled, strict=True) if on
+    ]
+    if loads and max(loads) > 0:
+        return max(loads)
+    if scene.gravity is not None and np.any(np.asarray(scene.gravity) != 0):
+        return float(np.max(scene.mass) * np.max(np.abs(scene.gravity)))
+    raise ValueError(
+        "time.integrator = 'quasistatic' needs a load to set its tolerance against: a "
+        "load-controlled wall (a creep test's platen) or gravity"
+    )
+
+
+def check_scene(scene) -> None:
+    """Refuse what the quasi-static step does not integrate, naming the key."""
+    if any(not isinstance(w, wl.PlaneWall) for w in scene.walls):
+        raise ValueError(
+            "time.integrator = 'quasistatic' supports plane walls only (prescribed or "
+            "load-controlled); rotating cylinders and pins drive inertial flows: use "
+            "time.integrator = 'explicit'"
+        )
+    if scene.damping:
+        raise ValueError(
+            "time.damping is a drag of the explicit integrator; the quasi-static one has no "
+            "inertia to damp: set time.damping = 0 with time.integrator = 'quasistatic'"
+        )
+    if scene.compensated:
+        raise ValueError(
+            "time.integrator = 'quasistatic' does not carry compensated positions: run in "
+            "float64 (dem-jax run --dtype float64) or set numerics.compensated = false"
+        )
+    if scene.dt_growth < 1.0 or not scene.dt_max > 0:
+        raise ValueError(
+            f"time.dt_growth must be >= 1 and time.dt_max > 0, got {scene.dt_growth}, "
+            f"{scene.dt_max}"
+        )
+    reference_load(scene)
+
+
+# --------------------------------------------------------------------------- Krylov solvers
+
+
+def _dot(a, b):
+    return jnp.sum(a * b)
+
+
+def pcg(matvec, b, minv, atol, maxiter):
+    """Preconditioned CG for a symmetric positive (semi-)definite ``matvec`` from x = 0:
+    (x, iterations, |r|_2). Stops at |r|_2 <= atol or after ``maxiter`` iterations."""
+    z = minv * b
+    init = (jnp.zeros_like(b), b, z, z, _dot(b, z), jnp.zeros((), jnp.int32))
+
+    def cond(c):
+        return (jnp.sqrt(_dot(c[1], c[1])) > atol) & (c[5] < maxiter)
+
+    def body(c):
+        x, r, _, p, rz, k = c
+        ap = matvec(p)
+        pap = _dot(p, ap)
+        alpha = jnp.where(pap > 0, rz / jnp.where(pap > 0, pap, 1.0), 0.0)
+        x, r = x + alpha * p, r - alpha * ap
+        z = minv * r
+        rz_new = _dot(r, z)
+        beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
+        return x, r, z, z + beta * p, rz_new, k + 1
+
+    x, r, *_, k = jax.lax.while_loop(cond, body, init)
+    return x, k, jnp.sqrt(_dot(r, r))
+
+
+def bicgstab(matvec, b, minv, atol, maxiter):
+    """Right-preconditioned BiCGStab for a general ``matvec`` from x = 0: (x, iterations,
+    |r|_2); same stopping rule as :func:`pcg`. Two operator products per iteration."""
+    one = jnp.ones((), b.dtype)
+    init = (jnp.zeros_like(b), b, b, jnp.zeros_like(b), jnp.zeros_like(b), one, one, one)
+    init = init + (jnp.zeros((), jnp.int32),)
+
+    def safe(num, den):
+        ok = den != 0
+        return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+    def cond(c):
+        return (jnp.sqrt(_dot(c[1], c[1])) > atol) & (c[8] < maxiter)
+
+    def body(c):
+        x, r, r_hat, p, v, rho, alpha, omega, k = c
+        rho_new = _dot(r_hat, r)
+        beta = safe(rho_new, rho) * safe(alpha, omega)
+        p = r + beta * (p - omega * v)
+        ph = minv * p
+        v = matvec(ph)
+        alpha = safe(rho_new, _dot(r_hat, v))
+        s = r - alpha * v
+        sh = minv * s
+        t = matvec(sh)
+        omega = safe(_dot(t, s), _dot(t, t))
+        x = x + alpha * ph + omega * sh
+        r = s - omega * t
+        return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1
+
+    out = jax.lax.while_loop(cond, body, init)
+    return out[0], out[8], jnp.sqrt(_dot(out[1], out[1]))
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def _step_coeffs(scene, prep, dt_n):
+    """``prep`` with the creep coefficients of a step of ``dt_n`` (growing grids only)."""
+    if scene.dt_growth == 1.0:
+        return prep
+
+    def c(p, uniform=True):
+        if p is None or (scene.heterogeneous and not uniform):
+            return p
+        return creep.coefficients(p, dt_n, scene.scheme)
+
+    return prep._replace(
+        normal=c(prep.normal, False),
+        shear=c(prep.shear, False),
+        wall_normal=c(prep.wall_normal),
+        wall_shear=c(prep.wall_shear),
+    )
+
+
+def make_step(scene, parts):
+    """``step(prepared, system) -> system``: one quasi-static step (module docstring)."""
+    check_scene(scene)
+    dim, p_count = scene.dim, scene.n
+    walls = scene.walls
+    n_x, n_r, n_w = _sizes(scene)
+    ctrl = _controlled(walls)
+    ctrl_w = np.asarray([w for w, _ in ctrl], int)
+    ctrl_c = np.asarray([c for _, c in ctrl], int)
+    ctrl_mask = np.asarray([w.controlled for w in walls], bool) if walls else None
+    r_ref = float(np.mean(scene.radius))
+    f_ref = reference_load(scene)
+    tol_abs = scene.tolerance * f_ref
+    krylov = bicgstab if scene.shear else pcg
+    gravity = None if scene.gravity is None else np.asarray(scene.gravity, float)
+
+    def split(z):
+        dx = z[:n_x].reshape(p_count, dim)
+        dth = None
+        if n_r:
+            r = z[n_x : n_x + n_r] / r_ref
+            dth = r.reshape(p_count, 3) if dim == 3 else r
+        return dx, dth, z[n_x + n_r :]
+
+    def moved_walls(wst, dw, dt_n):
+        """Walls at the end of the step: controlled components moved by ``dw``, the others by
+        their prescribed velocity; velocity = increment / dt_n."""
+        inc = dt_n * wst.velocity
+        if n_w:
+            inc = jnp.where(ctrl_mask, inc.at[ctrl_w, ctrl_c].set(dw), inc)
+        return wst._replace(origin=wst.origin + inc, velocity=inc / dt_n)
+
+    def evaluate(prep, sys, nbrs, cs, z, dt_n, t_new):
+        """Every force of the state ``z``: (residual R (flat, N), particle forces, wall
+        results, walls)."""
+        dx, dth, dw = split(z)
+        pos = parts.wrap(sys.pos + dx)
+        w = None if dth is None else dth / dt_n
+        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n)
+        force, torque, wall = pf.force, pf.torque, None
+        wst, wf = None, None
+        if walls:
+            wst = moved_walls(sys.walls, dw, dt_n)
+            force, torque, wcs, wst, wf, rw, geo = parts.wall_forces(
+                prep, sys.wall_contacts, wst, pf, dt_n
+            )
+            wall = (wcs, wf, rw, geo)
+        f = force.T  # (P, dim)
+        if gravity is not None:
+            f = f + jnp.asarray(scene.mass, f.dtype)[:, None] * jnp.asarray(gravity, f.dtype)
+        parts_r = [f.reshape(-1)]
+        if n_r:
+            parts_r.append((torque.T if dim == 3 else torque).reshape(-1) / r_ref)
+        if n_w:
+            load = jnp.asarray([w.load for w in walls], f.dtype)
+            parts_r.append((load * wl.load_factor(t_new, scene.load_ramp) + wf)[ctrl_w, ctrl_c])
+        return jnp.concatenate(parts_r), pf, f, torque, wall, wst, pos
+
+    def near_contacts(prep, pf, wall):
+        """The contacts about to form: overlap in (-GAP r, 0] (S, P) and (W, P), as 0/1
+        weights times their normal step stiffness (see :func:`near_operator`)."""
+        dtype = pf.force.dtype
+        gap = -GAP * r_ref
+        valid = pf.partner < p_count
+        kn = creep.step_stiffness(pf.coeffs_n)
+        near = (valid & ~pf.active & (pf.overlap > gap)).astype(dtype) * kn
+        near_w = None
+        if walls:
+            ov = wall[3][0]
+            near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * creep.step_stiffness(prep.wall_normal)
+        return jax.lax.stop_gradient(near), jax.lax.stop_gradient(near_w)
+
+    def near_operator(pf, wall, near, near_w, v):
+        """-(dR/dz) v of normal springs at the contacts about to form, (flat): added to the
+        Newton operator only (module docstring), it keeps a touching contact from reading as a
+        free direction."""
+        dx = v[:n_x].reshape(p_count, dim).T  # (dim, P)
+        n, j = jax.lax.stop_gradient(pf.normal), pf.partner
+        j = jnp.where(j < p_count, j, 0)
+        dv = dx[:, j] - dx[:, None, :]
+        s = sum(dv[c] * n[c] for c in range(dim)) * near  # (S, P)
+        out_x = jnp.stack([-jnp.sum(s * n[c], 0) for c in range(dim)])
+        out_w = None
+        if walls:
+            nw = jax.lax.stop_gradient(wall[3][1])  # (dim, W, P)
+            dw_full = jnp.zeros((len(walls), dim), v.dtype)
+            if n_w:
+                dw_full = dw_full.at[ctrl_w, ctrl_c].set(v[n_x + n_r :])
+            dvw = dw_full.T[:, :, None] - dx[:, None, :]  # (dim, W, P)
+            sw = sum(dvw[c] * nw[c] for c in range(dim)) * near_w  # (W, P)
+            out_x = out_x - jnp.stack([jnp.sum(sw * nw[c], 0) for c in range(dim)])
+            if n_w:
+                out_w = jnp.stack([jnp.sum(sw[w] * nw[c, w]) for w, c in ctrl])
+        pieces = [out_x.T.reshape(-1)]
+        if n_r:
+            pieces.append(jnp.zeros((n_r,), v.dtype))
+        if n_w:
+            pieces.append(out_w)
+        return jnp.concatenate(pieces)
+
+    def jacobi(prep, pf, wall, near, near_w):
+        """Diagonal (flat, N/m) of -J from the contacts' step stiffnesses and normals (the
+        contacts about to form counted with their normal stiffness)."""
+        dtype = pf.force.dtype
+        kn = creep.step_stiffness(pf.coeffs_n)
+        kt = creep.step_stiffness(pf.coeffs_t) if scene.shear else 0.0
+        act = pf.active.astype(dtype)
+        n = pf.normal  # (dim, S, P)
+        d_x = jnp.stack(
+            [
+                jnp.sum(act * (kn * n[c] ** 2 + kt * (1 - n[c] ** 2)) + near * n[c] ** 2, 0)
+                for c in range(dim)
+            ]
+        )
+        d_r = None
+        if n_r:
+            rad = jnp.asarray(scene.radius, dtype)
+            arm2 = (rad / r_ref) ** 2
+            if dim == 3:
+                d_r = jnp.stack([jnp.sum(act * kt * (1 - n[c] ** 2), 0) * arm2 for c in range(3)])
+            else:
+                d_r = jnp.sum(act * kt, 0) * arm2
+        d_w = None
+        if walls:
+            rw = wall[2]
+            wact = (rw.state.delta > 0).astype(dtype)  # (W, P)
+            kwn = creep.step_stiffness(prep.wall_normal)
+            kwt = creep.step_stiffness(prep.wall_shear) if scene.shear else 0.0
+            nrm = np.asarray([w.normal for w in walls], float)  # (W, dim), static
+            per = [
+                wact * (kwn * nrm[:, c, None] ** 2 + kwt * (1 - nrm[:, c, None] ** 2))
+                + near_w * nrm[:, c, None] ** 2
+                for c in range(dim)
+            ]
+            d_x = d_x + jnp.stack([jnp.sum(p, 0) for p in per])
+            if n_r:
+                arm2 = (jnp.asarray(scene.radius, dtype) / r_ref) ** 2
+                if dim == 3:
+                    d_r = (
+                        d_r
+                        + jnp.stack(
+                            [jnp.sum(wact * kwt * (1 - nrm[:, c, None] ** 2), 0) for c in range(3)]
+                        )
+                        * arm2
+                    )
+                else:
+                    d_r = d_r + jnp.sum(wact * kwt, 0) * arm2
+            if n_w:
+                d_w = jnp.stack([jnp.sum(per[c][w]) for w, c in ctrl])
+        pieces = [d_x.T.reshape(-1)]
+        if n_r:
+            pieces.append((d_r.T if dim == 3 else d_r).reshape(-1))
+        if n_w:
+            pieces.append(d_w)
+        d = jnp.concatenate(pieces)
+        mean = jnp.sum(d) / jnp.maximum(jnp.sum(d > 0), 1)
+        reg = REG * mean
+        return jax.lax.stop_gradient(d + reg), jax.lax.stop_gradient(reg)
+
+    def step(prep, sys):
+        st = sys.solver
+        dtype = sys.pos.dtype
+        dt_n = dt_at(scene.dt, scene.dt_growth, scene.dt_max, st.step)
+        dt_n = jnp.asarray(dt_n, dtype)
+        prep_n = _step_coeffs(scene, prep, dt_n)
+        t_new = sys.time + dt_n
+        z0 = st.increment * (dt_n / st.dt)  # warm start: the last increment, rescaled
+        pos_pred = parts.wrap(sys.pos + split(z0)[0])
+        nbrs, cs = parts.maybe_rebuild(pos_pred, sys.nbrs, sys.contacts)
+
+        def residual(z):
+            return evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)[0]
+
+        _, pf0, _, _, wall0, _, _ = evaluate(prep_n, sys, nbrs, cs, z0, dt_n, t_new)
+        near, near_w = near_contacts(prep_n, pf0, wall0)
+        diag, reg = jacobi(prep_n, pf0, wall0, near, near_w)
+        minv = 1.0 / diag
+
+        def operator(lin):
+            """The Newton operator reg v - J v + (contacts about to form) v."""
+            return lambda v: reg * v - lin(v) + near_operator(pf0, wall0, near, near_w, v)
+
+        def newton(res, z_init):
+            def cond(c):
+                return ~c[4] & (c[1] < scene.max_newton + 1)
+
+            def body(c):
+                z, evals, kry, _, _ = c
+                r, lin = jax.linearize(res, z)
+                rn = jnp.max(jnp.abs(r))
+                conv = rn <= tol_abs
+                last = evals >= scene.max_newton
+
+                def solve(_):
+                    dz, k, _ = krylov(operator(lin), r, minv, 0.5 * tol_abs, scene.max_krylov)
+                    return z + dz, k
+
+                keep = (z, jnp.zeros((), jnp.int32))
+                z, k = jax.lax.cond(conv | last, lambda _: keep, solve, None)
+                return z, evals + 1, kry + k, rn, conv
+
+            i0 = jnp.zeros((), jnp.int32)
+            init = (z_init, i0, i0, jnp.asarray(jnp.inf, dtype), jnp.zeros((), bool))
+            z, evals, kry, rn, conv = jax.lax.while_loop(cond, body, init)
+            return z, (evals - 1, kry, rn, conv)
+
+        def tangent_solve(g, y):
+            def sol(mv, b):
+                atol = TANGENT_RTOL * jnp.sqrt(_dot(b, b))
+                return -krylov(lambda v: reg * v - mv(v), b, minv, atol, scene.max_krylov)[0]
+
+            return jax.lax.custom_linear_solve(g, y, sol, sol)
+
+        z, (newton_n, kry, rn, conv) = jax.lax.custom_root(
+            residual, z0, newton, tangent_solve, has_aux=True
+        )
+        _, pf, f, torque, wall, wst, pos = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
+
+        dx, dth, _ = split(z)
+        d = parts.disp(nbrs.ref_pos, pos)
+        stale = jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+        rel = rn / f_ref
+        code = jnp.where(~jnp.isfinite(rn), 2, jnp.where(~conv, 1, jnp.where(stale, 3, 0))).astype(
+            jnp.int32
+        )
+        first = (st.failure == 0) & (code > 0)
+        solver = SolverState(
+            st.step + 1,
+            dt_n,
+            z,
+            newton_n,
+            kry,
+            st.krylov_total + kry,
+            rel,
+            jnp.where(first, code, st.failure),
+            jnp.where(first, st.step, st.failed_step),
+            jnp.where(first, t_new, st.failed_time),
+            jnp.where(first, rel, st.failed_residual),
+        )
+        wcs, wf = (None, None) if wall is None else wall[:2]
+        omega = None if dth is None else dth / dt_n
+        tq = None if torque is None else (torque.T if dim == 3 else torque)
+        return sys._replace(
+            pos=pos,
+            vel=dx / dt_n,
+            force=f,
+            omega=omega,
+            torque=tq,
+            contacts=pf.result.state,
+            wall_contacts=wcs,
+            walls=wst,
+            wall_force=wf,
+            nbrs=nbrs,
+            time=t_new,
+            solver=solver,
+        )
+
+    return step
+
+
+# --------------------------------------------------------------------------- records, checks
+
+
+def check(system) -> None:
+    """Raise :class:`ConvergenceError` if a quasi-static step of ``system`` (concrete) failed;
+    no-op for the explicit integrator."""
+    st = system.solver
+    if st is None:
+        return
+    code = int(np.max(np.asarray(st.failure)))
+    if code == 0:
+        return
+    i = int(np.argmax(np.asarray(st.failure).reshape(-1) > 0))
+    step = int(np.asarray(st.failed_step).reshape(-1)[i])
+    t = float(np.asarray(st.failed_time).reshape(-1)[i])
+    r = float(np.asarray(st.failed_residual).reshape(-1)[i])
+    raise ConvergenceError(
+        f"quasi-static step {step} (t = {t:.6g} s) failed: {FAILURES[code]}; residual "
+        f"{r:.3g} x the applied load (time.tolerance). Raise time.max_newton / "
+        "time.max_krylov or time.tolerance, or lower time.dt"
+    )
+
+
+def measure(system) -> dict:
+    """Traced per-record solver values (a scene's ``measure`` adds them when ``solver`` is set):
+    ``solver_krylov_total`` (cumulative Krylov iterations), ``solver_newton`` (Newton systems of
+    the record's last step) and ``solver_residual`` (its max |R| / applied load)."""
+    st = system.solver
+    return {
+        "solver_krylov_total": st.krylov_total,
+        "solver_newton": st.newton,
+        "solver_residual": st.residual,
+    }
+
+
+def creep_records(rec: dict, record_every: int) -> dict:
+    """The ``/creep`` solver datasets from the records of :func:`measure` (host side):
+    ``solver_iterations`` (mean Krylov iterations per step over each record interval),
+    ``newton_iterations`` and ``residual`` (relative to the applied load). Empty for the
+    explicit integrator."""
+    if "solver_krylov_total" not in rec:
+        return {}
+    total = np.asarray(rec["solver_krylov_total"], float)
+    per = np.diff(np.concatenate([[0.0], total])) / record_every
+    return {
+        "solver_iterations": per,
+        "newton_iterations": np.asarray(rec["solver_newton"]),
+        "residual": np.asarray(rec["solver_residual"]),
+    }
