@@ -59,7 +59,10 @@ from dem_jax import creep
 from dem_jax import walls as wl
 
 GAP = 1e-6  # contacts within GAP * mean radius of touching count in the Newton operator
-REG = 1e-9  # operator regularisation relative to the mean Jacobi diagonal (module docstring)
+REG = 1e-4  # operator regularisation relative to the mean Jacobi diagonal (module docstring)
+ETA = 1e-3  # Krylov tolerance of a Newton system relative to its right-hand side (inexact)
+LINE_SEARCH = 8  # most halvings of a Newton step
+TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there
 TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
 
 FAILURES = {
@@ -95,6 +98,22 @@ class SolverState(NamedTuple):
     failed_step: jax.Array
     failed_time: jax.Array
     failed_residual: jax.Array
+
+
+class Problem(NamedTuple):
+    """One step's equilibrium problem (``make_step(...).problem(prepared, system)``): the
+    residual ``R(z)``, ``operator_at(z, lin)`` (the Newton operator, inverse
+    Jacobi diagonal and regularisation at an iterate), the warm start ``z0``, and the step's
+    coefficients, neighbour list, contact states, dt and end time."""
+
+    residual: object
+    operator_at: object
+    z0: jax.Array
+    prep: object
+    nbrs: object
+    contacts: object
+    dt: jax.Array
+    time: jax.Array
 
 
 # --------------------------------------------------------------------------- time grid
@@ -259,6 +278,28 @@ def bicgstab(matvec, b, minv, atol, maxiter):
 # --------------------------------------------------------------------------- the step
 
 
+def line_search(res, z, dz, r2):
+    """The step alpha dz, alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH), first to lower |R|_2
+    by the Armijo margin (the last tried otherwise): a Newton step across many contacts that
+    change status (tension rule, slip) can raise the residual."""
+
+    def norm(a):
+        r = res(z + a * dz)
+        return jnp.sqrt(_dot(r, r))
+
+    def cond(c):
+        a, n, i = c
+        return ~(n < (1.0 - 1e-4 * a) * r2) & (i < LINE_SEARCH)
+
+    def body(c):
+        a, _, i = c
+        return 0.5 * a, norm(0.5 * a), i + 1
+
+    one = jnp.ones((), z.dtype)
+    a, *_ = jax.lax.while_loop(cond, body, (one, norm(one), jnp.zeros((), jnp.int32)))
+    return a * dz
+
+
 def _step_coeffs(scene, prep, dt_n):
     """``prep`` with the creep coefficients of a step of ``dt_n`` (growing grids only)."""
     if scene.dt_growth == 1.0:
@@ -336,8 +377,11 @@ def make_step(scene, parts):
         return jnp.concatenate(parts_r), pf, f, torque, wall, wst, pos
 
     def near_contacts(prep, pf, wall):
-        """The contacts about to form: overlap in (-GAP r, 0] (S, P) and (W, P), as 0/1
-        weights times their normal step stiffness (see :func:`near_operator`)."""
+        """The contacts about to form (overlap in (-GAP r, 0]), as their normal step stiffness
+        (S, P) and (W, P), 0 elsewhere (see :func:`near_operator`). Not the contacts in
+        tension (overlapping, element force < 0, applied force 0): counting those too made
+        Newton converge linearly (100 spheres, compression: 20 systems per step instead of
+        1-4) where the exact tangent with the line search converges in a few."""
         dtype = pf.force.dtype
         gap = -GAP * r_ref
         valid = pf.partner < p_count
@@ -346,7 +390,8 @@ def make_step(scene, parts):
         near_w = None
         if walls:
             ov = wall[3][0]
-            near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * creep.step_stiffness(prep.wall_normal)
+            kw = creep.step_stiffness(prep.wall_normal)
+            near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * kw
         return jax.lax.stop_gradient(near), jax.lax.stop_gradient(near_w)
 
     def near_operator(pf, wall, near, near_w, v):
@@ -436,7 +481,8 @@ def make_step(scene, parts):
         reg = REG * mean
         return jax.lax.stop_gradient(d + reg), jax.lax.stop_gradient(reg)
 
-    def step(prep, sys):
+    def problem(prep, sys):
+        """The step's equilibrium problem at ``sys``: the pieces :func:`step` solves."""
         st = sys.solver
         dtype = sys.pos.dtype
         dt_n = dt_at(scene.dt, scene.dt_growth, scene.dt_max, st.step)
@@ -450,14 +496,28 @@ def make_step(scene, parts):
         def residual(z):
             return evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)[0]
 
-        _, pf0, _, _, wall0, _, _ = evaluate(prep_n, sys, nbrs, cs, z0, dt_n, t_new)
-        near, near_w = near_contacts(prep_n, pf0, wall0)
-        diag, reg = jacobi(prep_n, pf0, wall0, near, near_w)
-        minv = 1.0 / diag
+        def operator_at(z, lin):
+            """(Newton operator, inverse Jacobi diagonal, reg) at the iterate z with the
+            linearised residual ``lin``: reg v - J v plus the normal springs of the contacts
+            about to form (:func:`near_contacts`; never in the residual, so never in the
+            solution)."""
+            _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
+            near, near_w = near_contacts(prep_n, pf, wall)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w)
 
-        def operator(lin):
-            """The Newton operator reg v - J v + (contacts about to form) v."""
-            return lambda v: reg * v - lin(v) + near_operator(pf0, wall0, near, near_w, v)
+            def op(v):
+                return reg * v - lin(v) + near_operator(pf, wall, near, near_w, v)
+
+            return op, 1.0 / diag, reg
+
+        return Problem(residual, operator_at, z0, prep_n, nbrs, cs, dt_n, t_new)
+
+    def step(prep, sys):
+        st = sys.solver
+        dtype = sys.pos.dtype
+        pb = problem(prep, sys)
+        residual, operator_at, z0 = pb.residual, pb.operator_at, pb.z0
+        prep_n, nbrs, cs, dt_n, t_new = pb.prep, pb.nbrs, pb.contacts, pb.dt, pb.time
 
         def newton(res, z_init):
             def cond(c):
@@ -471,8 +531,11 @@ def make_step(scene, parts):
                 last = evals >= scene.max_newton
 
                 def solve(_):
-                    dz, k, _ = krylov(operator(lin), r, minv, 0.5 * tol_abs, scene.max_krylov)
-                    return z + dz, k
+                    r2 = jnp.sqrt(_dot(r, r))
+                    atol = jnp.maximum(ETA * r2, 0.5 * tol_abs)  # inexact Newton
+                    op, minv, _ = operator_at(z, lin)
+                    dz, k, _ = krylov(op, r, minv, atol, scene.max_krylov)
+                    return z + line_search(res, z, dz, r2), k
 
                 keep = (z, jnp.zeros((), jnp.int32))
                 z, k = jax.lax.cond(conv | last, lambda _: keep, solve, None)
@@ -481,18 +544,30 @@ def make_step(scene, parts):
             i0 = jnp.zeros((), jnp.int32)
             init = (z_init, i0, i0, jnp.asarray(jnp.inf, dtype), jnp.zeros((), bool))
             z, evals, kry, rn, conv = jax.lax.while_loop(cond, body, init)
-            return z, (evals - 1, kry, rn, conv)
+            # aux as floats: custom_root's JVP gives its aux float tangents, which integer or
+            # boolean aux (float0 tangents) would fail (jacfwd: "Custom JVP rule must produce
+            # primal and tangent outputs with corresponding shapes and dtypes")
+            aux = jnp.stack([evals - 1, kry, conv]).astype(dtype)
+            return z, (aux, rn)
+
+        # preconditioner and regularisation of the implicit derivative (exact tangent): the
+        # Newton preconditioner at the warm start (its contacts about to form count: at the
+        # lattice's first step every contact is touching and the exact diagonal is zero)
+        _, minv_t, reg_t = operator_at(z0, lambda v: v)
+        reg_t = reg_t * (TANGENT_REG / REG)
 
         def tangent_solve(g, y):
             def sol(mv, b):
                 atol = TANGENT_RTOL * jnp.sqrt(_dot(b, b))
-                return -krylov(lambda v: reg * v - mv(v), b, minv, atol, scene.max_krylov)[0]
+                op = lambda v: reg_t * v - mv(v)  # noqa: E731
+                return -krylov(op, b, minv_t, atol, scene.max_krylov)[0]
 
             return jax.lax.custom_linear_solve(g, y, sol, sol)
 
-        z, (newton_n, kry, rn, conv) = jax.lax.custom_root(
-            residual, z0, newton, tangent_solve, has_aux=True
-        )
+        z, (aux, rn) = jax.lax.custom_root(residual, z0, newton, tangent_solve, has_aux=True)
+        aux, rn = jax.lax.stop_gradient(aux), jax.lax.stop_gradient(rn)
+        newton_n, kry = aux[0].astype(jnp.int32), aux[1].astype(jnp.int32)
+        conv = aux[2] > 0.5
         _, pf, f, torque, wall, wst, pos = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
 
         dx, dth, _ = split(z)
@@ -534,6 +609,7 @@ def make_step(scene, parts):
             solver=solver,
         )
 
+    step.problem = problem  # for tests and probes
     return step
 
 

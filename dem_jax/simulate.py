@@ -121,7 +121,7 @@ class Scene:
     integrator: str = "explicit"
     dt_growth: float = 1.0
     dt_max: float = math.inf
-    tolerance: float = 1e-8
+    tolerance: float = 1e-6
     max_newton: int = 20
     max_krylov: int = 1000
 

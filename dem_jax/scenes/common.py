@@ -61,7 +61,7 @@ def base_schema() -> dict:
             ),
             "dt_max": Field(float, 0.0, nonneg=True, doc="quasistatic: largest dt, s (0: none)"),
             "tolerance": Field(
-                float, 1e-8, positive=True, doc="quasistatic: force residual / applied load"
+                float, 1e-6, positive=True, doc="quasistatic: force residual / applied load"
             ),
             "max_newton": Field(int, 20, positive=True, doc="quasistatic: Newton iterations"),
             "max_krylov": Field(int, 1000, positive=True, doc="quasistatic: Krylov per solve"),

@@ -1,0 +1,247 @@
+"""The quasi-static creep integrator (dem_jax/quasistatic.py, docs/quasistatic.md)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax import creep, quasistatic, rollout, scenes
+from dem_jax.config import ConfigError
+from dem_jax.rollout import make_rollout
+from dem_jax.simulate import Material, Scene, make_simulation, prepare
+from dem_jax.walls import PlaneWall
+
+QS = ["time.integrator=quasistatic"]
+
+
+def lattice(overrides):
+    return scenes.build(scenes.load_config("configs/lattice_creep.toml", QS + overrides))
+
+
+def run_creep(setup):
+    sysf, rec, _ = rollout.run(
+        setup.sim, setup.material, setup.system, setup.steps, setup.record_every, setup.measure
+    )
+    return sysf, setup.post(rec)["creep"]
+
+
+@pytest.mark.parametrize("scheme", ["trapezoid", "exponential"])
+def test_lattice_follows_closed_form_at_25x_the_explicit_step(scheme):
+    # configs/lattice_creep.toml steps explicitly at 2e-5 s; 5e-4 s is 25x that, 300 steps.
+    # No inertia: the curve follows the closed form (Boltzmann superposition of the contact
+    # compliance) from the end of the ramp on, to the schemes' accuracy (dt / tau_min = 0.05:
+    # trapezoid ~ (dt/tau)^2 / 12 = 2e-4 of the fast unit's share, measured 4e-5).
+    setup = lattice([f"contact.scheme={scheme}", "time.dt=5e-4", "time.duration=0.15"])
+    assert setup.steps <= 1000
+    _, c = run_creep(setup)
+    after = c["time"] >= setup.cfg["load"]["ramp"]
+    rel = np.abs(c["compliance"] / c["analytic_compliance"] - 1.0)[after]
+    assert rel.max() < 1e-3, rel.max()
+    assert np.all(c["residual"] <= setup.cfg["time"]["tolerance"])
+    assert np.all(c["solver_iterations"] > 0)
+
+
+def test_two_spheres_under_a_held_load_follow_the_contact_compliance():
+    # Two discs between the plates (2D, two such columns side by side, a periodic cell needs
+    # two): three identical contacts in series (wall law = particle law), each carrying the
+    # column force F from the first step on (no ramp). The trapezoid
+    # step inverted for a force history is creep.displacement_history: the equilibrium solve
+    # must reproduce it to the solver tolerance (1e-10 of the load: rtol 1e-7 leaves room for
+    # the residual's spread over the three contacts); and that history converges to F J(t) with the
+    # load applied over the first step (J(t - dt/2) up to O(dt^2)).
+    dt = 1e-3
+    setup = lattice(
+        ["scene.dim=2", "lattice.counts=[2, 2]", "lattice.gap=0.2", "neighbors.capacity=2"]
+        + ["load.ramp=0", f"time.dt={dt}", "time.duration=0.2", "time.record_every=1"]
+        + ["time.tolerance=1e-10"]
+    )
+    _, c = run_creep(setup)
+    r = setup.cfg["particles"]["radius"]
+    height = 4.0 * r
+    area = 2.0 * r * (1.0 + setup.cfg["lattice"]["gap"]) * 2.0 * r  # spacing x disc thickness
+    force = setup.cfg["load"]["stress"] * area
+    per_contact = c["strain"] * height / 3.0  # m
+    f_hist = np.full(len(per_contact) + 1, force)
+    f_hist[0] = 0.0
+    u = np.asarray(creep.displacement_history(setup.material.normal, f_hist, dt, "trapezoid"))
+    np.testing.assert_allclose(per_contact, u[1:], rtol=1e-7)
+    t = c["time"]
+    j_shift = np.asarray(creep.compliance(setup.material.normal, t - dt / 2))
+    late = t >= 0.02
+    # second order: (dt / tau_fast)^2 = 1e-2 of the fast unit (1/3 of J early on), decaying
+    assert np.max(np.abs(per_contact / force / j_shift - 1.0)[late]) < 2e-3
+
+
+def test_unconverged_step_raises_the_documented_error():
+    setup = lattice(["time.dt=5e-4", "time.steps=10", "time.max_newton=1", "time.max_krylov=2"])
+    with pytest.raises(quasistatic.ConvergenceError, match=r"step 0 \(t = 0.0005 s\).*residual"):
+        run_creep(setup)
+
+
+def test_pin_machine_refuses_the_quasistatic_integrator():
+    cfg = scenes.load_config("configs/pin_machine.toml", QS)
+    with pytest.raises(ConfigError, match="time.integrator"):
+        scenes.build(cfg)
+
+
+def test_geometric_time_grid():
+    assert quasistatic.steps_to_cover(1.0, 0.1, 1.0) == 10
+    n = quasistatic.steps_to_cover(3.0, 1e-3, 1.1, 0.1)
+    t = quasistatic.time_grid(1e-3, 1.1, 0.1, n)
+    assert t[-1] >= 3.0 > t[-2]
+    assert np.isclose(np.diff(t).max(), 0.1)
+
+
+# --------------------------------------------------------------------------- tiny 2D scenes
+
+R = 1e-3
+LAW = creep.CreepParams(1e3, 1e3, [2e3, 5e3], [20.0, 500.0])
+SHEAR = creep.CreepParams(5e2, 5e2, [1e3, 2.5e3], [10.0, 250.0])
+G = (0.0, -981.0)  # 100 g: a weight of 6e-3 N on a 1 mm disc (overlap ~6e-6 m)
+
+
+def disc_scene(walls, friction=False, rotation=False, dt=1e-3):
+    mass = np.array([1000.0 * np.pi * R**2 * 2 * R])
+    return Scene(
+        dim=2,
+        box=(20 * R, 20 * R),
+        periodic=(False, False),
+        radius=np.array([R]),
+        mass=mass,
+        inertia=0.5 * mass * R**2,
+        dt=dt,
+        scheme="exponential",
+        rotation=rotation,
+        shear=True,
+        wall_friction=friction,
+        gravity=G,
+        walls=walls,
+        capacity=1,
+        skin=0.1 * R,
+        neighbor_method="all_pairs",
+        integrator="quasistatic",
+        tolerance=1e-9,
+    )
+
+
+def material(mu=None):
+    return Material(normal=LAW, shear=SHEAR, wall_normal=LAW, wall_shear=SHEAR, wall_mu=mu)
+
+
+def one_step(scene, mat, pos, wall_delta=None):
+    sim = make_simulation(scene)
+    sys0 = sim.init(jnp.asarray(pos), jnp.zeros((1, 2)), mat)
+    if wall_delta is not None:  # contacts at rest at this overlap (no stored force)
+        sys0 = sys0._replace(wall_contacts=sys0.wall_contacts._replace(delta=wall_delta))
+    sys1 = jax.jit(sim.step)(prepare(scene, mat), sys0)
+    quasistatic.check(sys1)
+    return sys0, sys1
+
+
+def test_a_contact_opens_in_a_step_and_the_force_balance_holds():
+    # A disc on a floor, pressed at rest (force-free reference overlap 2e-6 m) by a lid that
+    # lifts by 5e-6 m in the step: the lid contact opens (state dropped), the disc's weight
+    # goes to the floor contact, which forms in the same step (it starts touching).
+    ov = 2e-6
+    floor = PlaneWall(normal=(0.0, 1.0), origin=(0.0, 0.0))
+    lid = PlaneWall(normal=(0.0, -1.0), origin=(0.0, 2 * R - ov), velocity=(0.0, 5e-3))
+    scene = disc_scene((floor, lid))
+    _, s1 = one_step(scene, material(), [[5 * R, R]], jnp.asarray([[0.0], [ov]]))
+    weight = scene.mass[0] * 981.0
+    assert float(s1.wall_contacts.delta[1, 0]) == 0.0  # the lid contact is gone
+    assert float(s1.wall_contacts.normal.f[1, 0]) == 0.0
+    # the floor carries the weight: net force on the disc zero to the tolerance
+    np.testing.assert_allclose(np.asarray(s1.wall_force)[0], [0.0, -weight], atol=1e-9 * weight)
+    assert float(s1.solver.residual) <= 1e-9
+
+
+def test_a_contact_slides_in_a_step_and_the_force_balance_holds():
+    # A disc on a floor under its weight is pushed sideways by a wall moving 1e-5 m in the step
+    # (without spin, so it cannot roll): the floor contact reaches the Coulomb cap and slides;
+    # the pushing wall carries mu times the floor's normal force.
+    mu = 0.3
+    floor = PlaneWall(normal=(0.0, 1.0), origin=(0.0, 0.0))
+    pusher = PlaneWall(normal=(1.0, 0.0), origin=(4 * R, 0.0), velocity=(1e-2, 0.0))
+    scene = disc_scene((floor, pusher), friction=True)
+    _, s1 = one_step(scene, material(mu), [[5 * R, R]], jnp.asarray([[0.0], [0.0]]))
+    wf = np.asarray(s1.wall_force)
+    weight = scene.mass[0] * 981.0
+    f_n = float(s1.wall_contacts.normal.f[0, 0])
+    f_t = np.asarray(s1.wall_contacts.shear.f[:, 0, 0])
+    assert np.isclose(np.linalg.norm(f_t), mu * f_n, rtol=1e-9)  # sliding at the cap
+    np.testing.assert_allclose(wf.sum(0), [0.0, -weight], atol=1e-9 * weight)  # balance
+    assert float(s1.solver.residual) <= 1e-9
+    assert float(s1.pos[0, 0] - 5 * R) > 5e-6  # it moved with the pusher
+
+
+def test_a_rattler_gives_a_finite_converged_solve_and_the_regularisation_moves_nothing(
+    monkeypatch,
+):
+    # A disc between a floor and a load-controlled lid, and a smaller disc in the gap with no
+    # contact (a rattler: a zero row of the tangent). The solve is finite and converged, the
+    # rattler stays put, and the loaded disc's equilibrium does not depend on the operator
+    # regularisation (it enters the Newton operator, not the residual).
+    load = 6e-3  # N
+    floor = PlaneWall(normal=(0.0, 1.0), origin=(0.0, 0.0))
+    lid = PlaneWall(
+        normal=(0.0, -1.0), origin=(0.0, 2 * R), controlled=(False, True), load=(0.0, -load)
+    )
+    radius = np.array([R, 0.5 * R])
+    mass = 1000.0 * np.pi * radius**2 * 2 * R
+
+    def solve(reg):
+        monkeypatch.setattr(quasistatic, "REG", reg)
+        scene = disc_scene((floor, lid)).replace(
+            radius=radius, mass=mass, inertia=0.5 * mass * radius**2, gravity=None
+        )
+        return one_step(scene, material(), [[5 * R, R], [12 * R, R]])[1]
+
+    a, b = solve(1e-9), solve(1e-2)
+    for s in (a, b):
+        assert np.all(np.isfinite(np.asarray(s.pos)))
+        assert int(s.solver.failure) == 0 and float(s.solver.residual) <= 1e-9
+        np.testing.assert_array_equal(np.asarray(s.pos[1]), [12 * R, R])
+    k = 1.0 / float(creep.compliance(LAW, 0.0))
+    # both converge to one equilibrium: positions agree to the tolerance's displacement scale
+    # (1e-9 load / k), while the regularisation alone would shift it by reg / k ~ 1e-2
+    assert abs(float(a.walls.origin[1, 1] - b.walls.origin[1, 1])) < 10 * 1e-9 * load / k
+    np.testing.assert_allclose(np.asarray(a.wall_force)[1, 1], load, rtol=1e-8)
+
+
+# --------------------------------------------------------------------------- gradients
+
+
+def test_gradients_reverse_and_forward_match_central_differences():
+    # d(final compliance)/d(normal parameters) of a 2D column of 3 discs, 20 quasi-static
+    # steps: reverse mode (one adjoint solve per step) and forward mode (jacfwd, what the LM
+    # fit uses) against central differences of relative step 1e-4 (the response is smooth:
+    # no contact changes status). Solved to 1e-12 of the load: at the default 1e-6 the
+    # solutions' own error (~1e-6 relative, not smooth in theta) spoils the differences.
+    setup = lattice(
+        ["scene.dim=2", "lattice.counts=[2, 3]", "lattice.gap=0.2", "time.dt=2e-3"]
+        + ["time.steps=20", "time.tolerance=1e-12"]
+        + ["time.record_every=20", "neighbors.capacity=2"]
+    )
+    roll = make_rollout(setup.sim, setup.measure, 20, 1)
+    base = setup.material
+    theta0 = jnp.asarray([1e3, 1e3, 2e3, 5e3, 20.0, 500.0])
+
+    def loss(theta):
+        law = creep.CreepParams(theta[0], theta[1], theta[2:4], theta[4:6])
+        _, rec = roll(base._replace(normal=law, wall_normal=law), setup.system)
+        return setup.compliance(rec)[-1] * 1e3  # 1/kPa, order 1
+
+    g_rev = np.asarray(jax.jit(jax.grad(loss))(theta0))
+    g_fwd = np.asarray(jax.jit(jax.jacfwd(loss))(theta0))
+    f = jax.jit(loss)
+    g_fd = []
+    for i in range(6):
+        h = 1e-4 * float(theta0[i])
+        e = jnp.zeros(6).at[i].set(h)
+        g_fd.append((float(f(theta0 + e)) - float(f(theta0 - e))) / (2 * h))
+    g_fd = np.asarray(g_fd)
+    scale = np.abs(g_fd)
+    np.testing.assert_allclose(g_rev, g_fd, rtol=1e-5, atol=1e-5 * scale.max() * 1e-3)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
