@@ -245,3 +245,19 @@ def test_gradients_reverse_and_forward_match_central_differences():
     scale = np.abs(g_fd)
     np.testing.assert_allclose(g_rev, g_fd, rtol=1e-5, atol=1e-5 * scale.max() * 1e-3)
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)
+
+
+def test_geometric_time_grid_follows_the_closed_form():
+    # dt = 5e-4 s growing by 5 % per step to 0.02 s: 1 s of creep in 107 steps. The fast
+    # Kelvin unit (tau 0.01 s) has relaxed (e^-5) before the steps pass tau/5 = 2e-3 s (at
+    # t ~ 0.04 s), the accuracy rule of docs/quasistatic.md; measured 2.9e-4 after the ramp.
+    setup = lattice(
+        ["contact.scheme=exponential", "time.dt=5e-4", "time.dt_growth=1.05"]
+        + ["time.dt_max=0.02", "time.duration=1.0", "time.record_every=1"]
+    )
+    assert setup.steps == quasistatic.steps_to_cover(1.0, 5e-4, 1.05, 0.02) == 107
+    _, c = run_creep(setup)
+    t = c["time"]
+    np.testing.assert_allclose(t, quasistatic.time_grid(5e-4, 1.05, 0.02, setup.steps))
+    after = t >= setup.cfg["load"]["ramp"]
+    assert np.max(np.abs(c["compliance"] / c["analytic_compliance"] - 1.0)[after]) < 1e-3
