@@ -50,8 +50,8 @@ def timed_run(setup):
         t0 = time.perf_counter()
         system, rec, _ = rollout.run(
             setup.sim, setup.material, setup.system, setup.steps, setup.record_every,
-            setup.measure, progress=False,
-        )  # fmt: skip
+            setup.measure, chunk_records=setup.steps // setup.record_every, progress=False,
+        )  # fmt: skip  (one chunk: one compilation)
         jax.block_until_ready(system.pos)
         out.append(time.perf_counter() - t0)
     return out, setup.post(rec)["creep"]

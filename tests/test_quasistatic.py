@@ -10,6 +10,7 @@ import pytest
 from dem_jax import creep, quasistatic, rollout, scenes
 from dem_jax.config import ConfigError
 from dem_jax.rollout import make_rollout
+from dem_jax.scenes import creep_test as ctm
 from dem_jax.simulate import Material, Scene, make_simulation, prepare
 from dem_jax.walls import PlaneWall
 
@@ -261,3 +262,38 @@ def test_geometric_time_grid_follows_the_closed_form():
     np.testing.assert_allclose(t, quasistatic.time_grid(5e-4, 1.05, 0.02, setup.steps))
     after = t >= setup.cfg["load"]["ramp"]
     assert np.max(np.abs(c["compliance"] / c["analytic_compliance"] - 1.0)[after]) < 1e-3
+
+
+@pytest.mark.parametrize("mode", ["compression", "shear"])
+def test_creep_test_follows_the_correspondence_principle(mode):
+    # The 60-disc 2D creep test without spin (with spin the Newton stalls in the ramp:
+    # docs/quasistatic.md), quasi-statically at 1 ms (125x the shipped explicit step). Every
+    # contact has the same law shape, so J_creep(t) / J_elastic = k_M U(t) (linear
+    # viscoelastic correspondence, U the one-contact response to the ramp), as the explicit
+    # test (tests/test_creep_test.py) checks to 1 % in compression and 5 % in shear.
+    from tests.test_creep_test import _elastic, _load_integral
+
+    ramp = 0.02
+    cfg = scenes.load_config(
+        "configs/creep_test.toml",
+        QS
+        + ["scene.dim=2", f"load.mode={mode}", "packing.n_particles=60", "load.stress=25"]
+        + ["contact.rotation=false", "time.dt=1e-3", "time.duration=0.05", f"load.ramp={ramp}"]
+        + ["time.record_every=1"],
+    )
+    setup = scenes.build(cfg)
+    run = ctm.make_runner(setup)
+    m = setup.material
+    elastic = m._replace(
+        normal=_elastic(m.normal),
+        shear=_elastic(m.shear),
+        wall_normal=_elastic(m.wall_normal),
+        wall_shear=_elastic(m.wall_shear),
+    )
+    c, e = run(), run(elastic)
+    assert np.max(c["residual"]) <= cfg["time"]["tolerance"]
+    t = c["time"]
+    late = t > 0.04
+    predicted = float(m.normal.k_maxwell) * _load_integral(m.normal, t[late], ramp)
+    ratio = c["compliance"][late] / e["compliance"][late].mean()
+    np.testing.assert_allclose(ratio, predicted, rtol=0.01 if mode == "compression" else 0.05)
