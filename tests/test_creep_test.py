@@ -51,14 +51,17 @@ def curves(dim, mode, *extra):
     """(creep law, elastic contacts) /creep outputs of one setup."""
     s = setup(dim, mode, *extra)
     run = ctm.make_runner(s)
-    m = s.material
-    elastic = m._replace(
+    return run(), run(elastic_material(s.material))
+
+
+def elastic_material(m):
+    """``m`` with every law made elastic (:func:`_elastic`)."""
+    return m._replace(
         normal=_elastic(m.normal),
         shear=_elastic(m.shear),
         wall_normal=_elastic(m.wall_normal),
         wall_shear=_elastic(m.wall_shear),
     )
-    return run(), run(elastic)
 
 
 def _load_integral(params, t, ramp):

@@ -271,7 +271,7 @@ def test_creep_test_follows_the_correspondence_principle(mode):
     # contact has the same law shape, so J_creep(t) / J_elastic = k_M U(t) (linear
     # viscoelastic correspondence, U the one-contact response to the ramp), as the explicit
     # test (tests/test_creep_test.py) checks to 1 % in compression and 5 % in shear.
-    from tests.test_creep_test import _elastic, _load_integral
+    from tests.test_creep_test import _load_integral, elastic_material
 
     ramp = 0.02
     cfg = scenes.load_config(
@@ -284,13 +284,7 @@ def test_creep_test_follows_the_correspondence_principle(mode):
     setup = scenes.build(cfg)
     run = ctm.make_runner(setup)
     m = setup.material
-    elastic = m._replace(
-        normal=_elastic(m.normal),
-        shear=_elastic(m.shear),
-        wall_normal=_elastic(m.wall_normal),
-        wall_shear=_elastic(m.wall_shear),
-    )
-    c, e = run(), run(elastic)
+    c, e = run(), run(elastic_material(m))
     assert np.max(c["residual"]) <= cfg["time"]["tolerance"]
     t = c["time"]
     late = t > 0.04
