@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 
-def config(n, integrator, duration, tolerance, max_newton, rotation):
+def config(n, integrator, duration, tolerance, max_newton, rotation, inertia=False):
     from dem_jax import scenes
 
     over = [
@@ -38,6 +38,7 @@ def config(n, integrator, duration, tolerance, max_newton, rotation):
             "time.record_every=1",
             f"time.tolerance={tolerance}",
             f"time.max_newton={max_newton}",
+            f"time.inertia={str(inertia).lower()}",
         ]
     return scenes.load_config("configs/creep_test.toml", over)
 
@@ -49,8 +50,14 @@ def timed_run(setup):
     for _ in range(2):  # first: compile + run; second: run (the compiled chunks are cached)
         t0 = time.perf_counter()
         system, rec, _ = rollout.run(
-            setup.sim, setup.material, setup.system, setup.steps, setup.record_every,
-            setup.measure, chunk_records=setup.steps // setup.record_every, progress=False,
+            setup.sim,
+            setup.material,
+            setup.system,
+            setup.steps,
+            setup.record_every,
+            setup.measure,
+            chunk_records=setup.steps // setup.record_every,
+            progress=False,
         )  # fmt: skip  (one chunk: one compilation)
         jax.block_until_ready(system.pos)
         out.append(time.perf_counter() - t0)
@@ -69,6 +76,7 @@ def main(argv=None):
         action="store_true",
         help="particle spin in both runs (default off: the quasi-static Newton stalls with spin)",
     )
+    ap.add_argument("--inertia", action="store_true", help="quasi-static: time.inertia = true")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dem_jax import scenes
@@ -77,7 +85,10 @@ def main(argv=None):
     for n in args.n:
         curves = {}
         for integ in ("quasistatic",) + (() if args.skip_explicit else ("explicit",)):
-            cfg = config(n, integ, args.duration, args.tolerance, args.max_newton, args.rotation)
+            cfg = config(
+                n, integ, args.duration, args.tolerance, args.max_newton, args.rotation,
+                args.inertia,
+            )  # fmt: skip
             setup = scenes.build(cfg)
             row = {"n": n, "integrator": integ, "steps": setup.steps, "dt": cfg["time"]["dt"]}
             try:

@@ -366,11 +366,19 @@ def make_step(scene, parts):
             )
             wall = (wcs, wf, rw, geo)
         f = force.T  # (P, dim)
+        mass = jnp.asarray(scene.mass, f.dtype)[:, None]
         if gravity is not None:
-            f = f + jnp.asarray(scene.mass, f.dtype)[:, None] * jnp.asarray(gravity, f.dtype)
+            f = f + mass * jnp.asarray(gravity, f.dtype)
+        if scene.qs_inertia:  # backward Euler: m (v' - v) / dt with v' = dx / dt
+            f = f - mass * (dx / dt_n - sys.vel) / dt_n
         parts_r = [f.reshape(-1)]
         if n_r:
-            parts_r.append((torque.T if dim == 3 else torque).reshape(-1) / r_ref)
+            tq = torque.T if dim == 3 else torque
+            if scene.qs_inertia:
+                inertia = jnp.asarray(scene.inertia, f.dtype)
+                inertia = inertia[:, None] if dim == 3 else inertia
+                tq = tq - inertia * (dth / dt_n - sys.omega) / dt_n
+            parts_r.append(tq.reshape(-1) / r_ref)
         if n_w:
             load = jnp.asarray([w.load for w in walls], f.dtype)
             parts_r.append((load * wl.load_factor(t_new, scene.load_ramp) + wf)[ctrl_w, ctrl_c])
@@ -422,7 +430,7 @@ def make_step(scene, parts):
             pieces.append(out_w)
         return jnp.concatenate(pieces)
 
-    def jacobi(prep, pf, wall, near, near_w):
+    def jacobi(prep, pf, wall, near, near_w, dt_n):
         """Diagonal (flat, N/m) of -J from the contacts' step stiffnesses and normals (the
         contacts about to form counted with their normal stiffness)."""
         dtype = pf.force.dtype
@@ -471,6 +479,10 @@ def make_step(scene, parts):
                     d_r = d_r + jnp.sum(wact * kwt, 0) * arm2
             if n_w:
                 d_w = jnp.stack([jnp.sum(per[c][w]) for w, c in ctrl])
+        if scene.qs_inertia:
+            d_x = d_x + jnp.asarray(scene.mass, dtype)[None, :] / dt_n**2
+            if n_r:
+                d_r = d_r + jnp.asarray(scene.inertia, dtype) / (r_ref * dt_n) ** 2
         pieces = [d_x.T.reshape(-1)]
         if n_r:
             pieces.append((d_r.T if dim == 3 else d_r).reshape(-1))
@@ -503,7 +515,7 @@ def make_step(scene, parts):
             solution)."""
             _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
             near, near_w = near_contacts(prep_n, pf, wall)
-            diag, reg = jacobi(prep_n, pf, wall, near, near_w)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n)
 
             def op(v):
                 return reg * v - lin(v) + near_operator(pf, wall, near, near_w, v)

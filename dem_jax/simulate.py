@@ -92,7 +92,8 @@ class Scene:
     integrator: "explicit" (velocity Verlet, this module) or "quasistatic" (every step an
     equilibrium solve, :mod:`dem_jax.quasistatic`; docs/quasistatic.md). The quasi-static
     settings: dt_growth (factor per step) and dt_max (s) of a geometric time grid from ``dt``;
-    tolerance (force residual relative to the applied load), max_newton and max_krylov.
+    tolerance (force residual relative to the applied load), max_newton and max_krylov;
+    qs_inertia: the particles' inertia as backward Euler in each step (``time.inertia``).
     """
 
     dim: int
@@ -124,6 +125,7 @@ class Scene:
     tolerance: float = 1e-6
     max_newton: int = 20
     max_krylov: int = 1000
+    qs_inertia: bool = False
 
     @property
     def n(self) -> int:

@@ -65,6 +65,9 @@ def base_schema() -> dict:
             ),
             "max_newton": Field(int, 20, positive=True, doc="quasistatic: Newton iterations"),
             "max_krylov": Field(int, 1000, positive=True, doc="quasistatic: Krylov per solve"),
+            "inertia": Field(
+                bool, False, doc="quasistatic: backward-Euler inertia m (v' - v) / dt per step"
+            ),
         },
         "contact": {
             "scheme": Field(str, "trapezoid", choices=creep.SCHEMES),
@@ -327,6 +330,7 @@ def integrator_from_cfg(cfg: dict) -> dict:
         "tolerance": float(t["tolerance"]),
         "max_newton": int(t["max_newton"]),
         "max_krylov": int(t["max_krylov"]),
+        "qs_inertia": bool(t["inertia"]),
     }
 
 
