@@ -291,3 +291,15 @@ def test_creep_test_follows_the_correspondence_principle(mode):
     predicted = float(m.normal.k_maxwell) * _load_integral(m.normal, t[late], ramp)
     ratio = c["compliance"][late] / e["compliance"][late].mean()
     np.testing.assert_allclose(ratio, predicted, rtol=0.01 if mode == "compression" else 0.05)
+
+
+def test_inertia_option_is_backward_euler():
+    # time.inertia: a free disc under gravity has no static equilibrium (the solve fails) but a
+    # backward-Euler one: from rest, m (v' - 0) / dt = m g, so v' = g dt and dx = g dt^2.
+    dt = 1e-4  # dx = 1e-5 m, inside the skin
+    scene = disc_scene(()).replace(qs_inertia=True, dt=dt)
+    _, s1 = one_step(scene, material(), [[5 * R, 5 * R]])
+    np.testing.assert_allclose(np.asarray(s1.vel[0]), np.asarray(G) * dt, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(s1.pos[0]), [5 * R, 5 * R + G[1] * dt**2], rtol=1e-12)
+    with pytest.raises(quasistatic.ConvergenceError):
+        one_step(scene.replace(qs_inertia=False), material(), [[5 * R, 5 * R]])
