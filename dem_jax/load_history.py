@@ -67,6 +67,16 @@ def ramp_factor(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+def load_factor(t, ramp, history=None):
+    """The fraction of its target load a load-controlled wall carries at time t (s): with a
+    normalized ``history``, :func:`stress_at`; else the smoothstep :func:`ramp_factor` of
+    t / ramp (1 for ramp <= 0). The one home of the prescribed load: the explicit step
+    (:func:`dem_jax.walls.advance`) and the quasi-static step both call it."""
+    if history is not None:
+        return stress_at(history, t)
+    return ramp_factor(t / ramp) if ramp > 0 else 1.0
+
+
 def _shape(x, smooth: bool):
     """0 -> 1 over x in [0, 1]: the smoothstep or straight (clipped outside)."""
     return ramp_factor(x) if smooth else jnp.clip(x, 0.0, 1.0)

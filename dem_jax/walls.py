@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dem_jax.load_history import ramp_factor, stress_at
+from dem_jax.load_history import load_factor, ramp_factor
 from dem_jax.space import two_sum
 
 
@@ -418,11 +418,7 @@ def advance(walls: tuple, state: WallState, force_on_walls, t, dt, ramp, damping
     if bool(np.any([w.controlled for w in walls])):
         load = jnp.asarray([w.load for w in walls], state.velocity.dtype)
         mass = jnp.asarray([w.mass for w in walls], state.velocity.dtype)[:, None]
-        if history is not None:
-            factor = stress_at(history, t)
-        else:
-            factor = ramp_factor(t / ramp) if ramp > 0 else 1.0
-        acc = (load * factor + force_on_walls) / mass
+        acc = (load * load_factor(t, ramp, history) + force_on_walls) / mass
         v = state.velocity + dt * acc
         if damping:  # the scene's background drag, implicit
             v = (v - 0.5 * dt * damping * state.velocity) / (1.0 + 0.5 * dt * damping)
