@@ -303,3 +303,28 @@ def test_inertia_option_is_backward_euler():
     np.testing.assert_allclose(np.asarray(s1.pos[0]), [5 * R, 5 * R + G[1] * dt**2], rtol=1e-12)
     with pytest.raises(quasistatic.ConvergenceError):
         one_step(scene.replace(qs_inertia=False), material(), [[5 * R, 5 * R]])
+
+
+def test_lattice_creep_then_recovery_follows_the_superposed_closed_form():
+    """Issue 16 with the quasi-static integrator: creep to 0.1 s, unloading to a 1 % holding
+    stress (a platen cannot pull), piecewise-linear segments; no inertia, so the strain follows
+    the closed form by Boltzmann superposition (creep.history_response) within 1e-3 on the
+    hold and in the recovery, right from the end of each ramp (measured 6e-6 and 2e-5; the
+    explicit run needs 2 ramps and 1 %: tests/test_load.py)."""
+    hold = 5.0
+    history = "load.history=[[0.0, 0.0], [0.02, 500.0], [0.1, 500.0], [0.12, 5.0]]"
+    sets = ["scene.dim=2", "lattice.counts=[3, 8]", "contact.scheme=exponential"]
+    sets += [history, "time.dt=5e-4", "time.duration=0.2", "time.record_every=4"]
+    from dem_jax.config import apply_overrides, load_toml
+
+    base = load_toml("configs/lattice_creep.toml")
+    base["load"] = {}
+    setup = scenes.build(scenes.resolve_config(apply_overrides(base, QS + sets)))
+    _, c = run_creep(setup)
+    t, e, a = c["time"], c["strain"], c["analytic_strain"]
+    for w in ((t >= 0.02) & (t <= 0.1), t >= 0.12):
+        assert w.sum() > 20
+        err = np.max(np.abs(e[w] / a[w] - 1.0))
+        assert err < 1e-3, err
+    assert e[-1] < 0.2 * np.max(e)  # it recovers
+    np.testing.assert_allclose(c["stress"][t >= 0.12], hold, rtol=1e-12)
