@@ -3,7 +3,7 @@
 Over one step of length dt the creep law's own step (:func:`dem_jax.creep.step`, either
 scheme) makes every contact force affine in the contact's displacement increment,
 f' = h_n + k_step du, so a step of a creep test is an incremental elastic problem
-(../shared/docs/quasistatic.md). Unknowns ``z`` (one flat vector): the particles' displacement
+(docs/quasistatic.md). Unknowns ``z`` (one flat vector): the particles' displacement
 increments dx (P, dim) m, their rotation increments times the mean radius r dtheta ((P, 3) in
 3D, (P,) in 2D; only with rotation) and the displacement of every load-controlled component of
 a plane wall (the platen) m. Residual ``R(z)`` (N): the force on every particle (contacts,
