@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dem_jax.space import min_image
 from dem_jax.walls import Cylinder, Pin
 
 
@@ -161,8 +162,9 @@ def polydisperse_radii(target_volume, radius, polydispersity, dim, rng) -> np.nd
 
 
 def _min_image_z(d, length):
+    """Minimum image along z (the axis of a periodic annulus of ``length`` m; None: free)."""
     if length is not None:
-        d[..., -1] -= length * np.round(d[..., -1] / length)
+        d[..., -1] = min_image(d[..., -1], length, 1.0 / length)
     return d
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from dem_jax import contacts as ct
 from dem_jax import creep
 from dem_jax import walls as wl
-from dem_jax.fusion import materialize
+from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
 from dem_jax.neighbors import NeighborList, match_slots, neighbor_list
 from dem_jax.space import displacement_fn, two_sum, wrap_fn
 
@@ -501,16 +501,6 @@ def make_simulation(scene: Scene) -> Simulation:
         s, e = two_sum(hi, -shift)
         return wrapped, lo + ((s - wrapped) + e)
 
-    def min_image(d):
-        """Minimum image per periodic component of d (dim,) + X."""
-        comps = []
-        for c in range(dim):
-            dc = d[c]
-            if scene.periodic[c]:
-                dc = dc - box[c] * jnp.round(dc * (1.0 / box[c]))
-            comps.append(dc)
-        return comps
-
     def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt):
         """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
         (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
@@ -518,39 +508,14 @@ def make_simulation(scene: Scene) -> Simulation:
         dtype = pos.dtype
         rad = radius.astype(dtype)
         # structure of arrays: components first, slots before particles
-        jt = nbrs.idx.T  # (S, P)
-        valid = jt < p_count
-        j = jnp.where(valid, jt, 0)
+        j, valid = slot_partners(nbrs.idx, p_count)  # (S, P)
         pos_t, vel_t = pos.T, v_half.T  # (dim, P)
-        d = min_image(pos_t[:, j] - pos_t[:, None, :])
-        lo_t = None
-        if comp:  # the image of the high difference (nearly exact), plus the low difference
-            lo_t = pos_lo.T  # one gather of all components: 1.12x the plain float32 step on
-            d_lo = lo_t[:, j] - lo_t[:, None, :]  # the bench lattice, 1.18x per component
-            d = [dc + d_lo[c] for c, dc in enumerate(d)]
-        dist2 = sum(dc * dc for dc in d)
-        ok = valid & (dist2 > 0)
-        inv_dist = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
-        n = jnp.stack([dc * inv_dist for dc in d])  # (dim, S, P)
-        r_i, r_j = rad[None, :], rad[j]
-        overlap = jnp.where(ok, r_i + r_j - dist2 * inv_dist, 0.0)
-        active = ok & (overlap > 0)
-        # Store the shared geometry once, in two stages (n, overlap, active; then v_rel, computed
-        # from them): XLA:CPU would otherwise recompute it inside each of the ~20 fusions that
-        # read it (measured: benchmarks/results/engine_profile.md).
-        n, overlap, active = materialize(n, overlap, active)
-        v_rel = vel_t[:, j] - vel_t[:, None, :]
-        w_i = None
-        if scene.rotation:
-            # contact point at the middle of the overlap: lever arms sum to the distance, so the
-            # tangential forces conserve angular momentum (orbital + spin)
-            w_t = w_half.T if dim == 3 else w_half
-            w_j = w_t[:, j] if dim == 3 else w_t[j]
-            w_i = w_t[:, None, :] if dim == 3 else w_t[None, :]
-            arm_i = (r_i - 0.5 * overlap) * n
-            arm_j = (r_j - 0.5 * overlap) * n
-            v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
-        v_rel = materialize(v_rel)  # arm_i is not stored: recomputed from the stored n, overlap
+        lo_t = pos_lo.T if comp else None
+        spin = w_half if scene.rotation else None
+        g = pair_geometry(
+            pos_t, j, valid, rad, box, scene.periodic, lo_t=lo_t, vel_t=vel_t, spin=spin, store=True
+        )
+        n, overlap, active, v_rel, arm_i = g.normal, g.overlap, g.active, g.v_rel, g.arm_i
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j, dt)
             ctt = slot_coeffs(prep.shear, j, dt) if scene.shear else None
@@ -564,7 +529,7 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.rotation:
             torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
         return ParticleForces(
-            force, torque, res, pos_t, vel_t, lo_t, w_i, n, overlap, active, j, cn, ctt
+            force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt
         )
 
     def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt):
@@ -574,11 +539,9 @@ def make_simulation(scene: Scene) -> Simulation:
         :class:`contacts.PairResult`, the wall geometry (overlap (W, P), normal (dim, W, P)))."""
         rad = radius.astype(pf.pos_t.dtype)
         force, torque = pf.force, pf.torque
-        ov, nw, vw = wl.geometry(walls, wst, pf.pos_t, rad, pf.lo_t)
-        v_rel_w = vw - pf.vel_t[:, None, :]
-        if scene.rotation:
-            arm_w = (rad[None, :] - 0.5 * ov) * nw
-            v_rel_w = v_rel_w - ct.spin_cross(pf.w_i, arm_w)
+        ov, nw, arm_w, v_rel_w = wall_geometry(
+            walls, wst, pf.pos_t, pf.vel_t, rad, lo_t=pf.lo_t, spin=pf.w_i
+        )
         rw = ct.pair_law(
             prep.wall_normal,
             prep.wall_shear,

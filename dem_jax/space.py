@@ -63,11 +63,14 @@ def min_image(d: jax.Array, box, inv_box) -> jax.Array:
     """Minimum-image reduction ``d - L round(d / L)`` of displacements ``d`` (..., dim), m.
 
     ``inv_box`` is ``1/L`` on periodic axes and ``0`` on free ones (free axes are untouched).
-    Both ``box`` and ``inv_box`` are cast to ``d.dtype``.
+    Both ``box`` and ``inv_box`` are cast to ``d.dtype``. The one home of the formula: the
+    engine (jax arrays) and the host-side packing and filling (a NumPy ``d`` gives a NumPy
+    result) call it.
     """
-    side = jnp.asarray(box, dtype=d.dtype)
-    inv = jnp.asarray(inv_box, dtype=d.dtype)
-    return d - side * jnp.round(d * inv)
+    xp = jnp if isinstance(d, jax.Array) else np
+    side = xp.asarray(box, dtype=d.dtype)
+    inv = xp.asarray(inv_box, dtype=d.dtype)
+    return d - side * xp.round(d * inv)
 
 
 def displacement_fn(box, periodic: Sequence[bool]) -> Callable[[jax.Array, jax.Array], jax.Array]:

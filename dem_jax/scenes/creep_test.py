@@ -69,6 +69,7 @@ from dem_jax import load_history as ld
 from dem_jax import packing as pk
 from dem_jax import quasistatic
 from dem_jax.config import ConfigError, Field
+from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import (
     base_schema,
@@ -87,7 +88,6 @@ from dem_jax.simulate import (
     check_dt,
     check_material,
     energies,
-    prepare,
 )
 from dem_jax.walls import PlaneWall
 
@@ -164,43 +164,25 @@ def contacts_at_rest(sim, material, system: System) -> System:
     step would load it by the whole overlap. Here the previous overlap (``ContactState.delta``)
     of every contact is set to its present one, all other history staying zero (no force, no
     Kelvin displacement, no shear history): the first step sees du = 0, the overlap at t = 0 is
-    the contact's force-free reference. The overlaps are computed on the host as the engine does
-    (r_i + r_j - |x_j - x_i|, minimum image; r - (x - origin) . normal for walls) in its
-    contact layout (slot-major ``(S, P)`` and ``(W, P)``, see :mod:`dem_jax.contacts`); a
-    layout that cannot be told from the shapes falls back to one jitted engine step from rest
-    (it does not move the particles), of which only the ``delta`` fields are kept.
+    the contact's force-free reference. The overlaps are those the step computes, from the same
+    functions (:func:`dem_jax.geometry.pair_geometry` and :func:`~dem_jax.geometry.
+    wall_geometry`, in the system's dtype and the contacts' slot-major layout).
     """
+    del material  # the geometry does not depend on it
     scene = sim.scene
-    pos = np.asarray(system.pos, float)
-    rad = np.asarray(scene.radius, float)
-    idx = np.asarray(system.nbrs.idx)
-    n, slots = idx.shape
-    delta = system.contacts.delta
-    wall_delta = None if system.wall_contacts is None else system.wall_contacts.delta
-    w = len(scene.walls)
-    if n == slots or delta.shape != (slots, n) or (w and wall_delta.shape != (w, n)):
-        stepped = jax.jit(sim.step)(prepare(scene, material), system)
-        new_delta = stepped.contacts.delta
-        new_wall = None if w == 0 else stepped.wall_contacts.delta
-    else:
-        box = np.asarray(scene.box, float)
-        per = np.asarray(scene.periodic)
-        j = np.where(idx < n, idx, 0)
-        d = pos[j] - pos[:, None, :]  # (P, S, dim)
-        d = np.where(per, d - box * np.round(d / box), d)
-        ov = rad[:, None] + rad[j] - np.sqrt(np.sum(d * d, axis=-1))
-        ov = np.where((idx < n) & (ov > 0), ov, 0.0)
-        new_delta = jnp.asarray(ov.T, delta.dtype)
-        new_wall = None
-        if w:
-            origin = np.asarray(system.walls.origin, float)  # (W, dim)
-            normals = np.asarray([wall.normal for wall in scene.walls], float)
-            dist = np.einsum("wpd,wd->wp", pos[None] - origin[:, None], normals)
-            ov_w = rad[None, :] - dist
-            new_wall = jnp.asarray(np.where(ov_w > 0, ov_w, 0.0), wall_delta.dtype)
-    out = system._replace(contacts=system.contacts._replace(delta=new_delta))
-    if w:
-        out = out._replace(wall_contacts=system.wall_contacts._replace(delta=new_wall))
+    dtype = system.pos.dtype
+    rad = jnp.asarray(scene.radius, dtype)
+    pos_t = system.pos.T
+    lo_t = None if system.pos_lo is None else system.pos_lo.T
+    j, valid = slot_partners(system.nbrs.idx, scene.n)
+    g = pair_geometry(pos_t, j, valid, rad, scene.box, scene.periodic, lo_t=lo_t)
+    delta = jnp.where(g.active, g.overlap, 0.0)
+    out = system._replace(contacts=system.contacts._replace(delta=delta))
+    if scene.walls:
+        vel_t = system.vel.T
+        ov = wall_geometry(scene.walls, system.walls, pos_t, vel_t, rad, lo_t=lo_t).overlap
+        wall_delta = jnp.where(ov > 0, ov, 0.0)
+        out = out._replace(wall_contacts=system.wall_contacts._replace(delta=wall_delta))
     return out
 
 

@@ -55,6 +55,7 @@ from dem_jax import kneading as kn
 from dem_jax import walls as wl
 from dem_jax.config import ConfigError, Field, Optional
 from dem_jax.filling import Annulus, fill_annulus
+from dem_jax.geometry import pair_geometry, slot_partners
 from dem_jax.scenes.common import (
     apply_field,
     apply_zones,
@@ -402,32 +403,21 @@ def machine_of(setup: Setup) -> tuple[Machine, dict]:
 
 
 def _contact_geometry(scene: Scene, s):
-    """Per slot (d, S, P): x_j - x_i (minimum image), unit normal, distance (S, P), partner
-    index (S, P) and the filled-slot mask."""
-    p = scene.n
-    jt = s.nbrs.idx.T
-    valid = jt < p
-    j = jnp.where(valid, jt, 0)
-    pos_t = s.pos.T
-    comps = []
-    for c in range(scene.dim):
-        dc = pos_t[c][j] - pos_t[c][None, :]
-        if scene.periodic[c]:
-            dc = dc - scene.box[c] * jnp.round(dc / scene.box[c])
-        comps.append(dc)
-    dx = jnp.stack(comps)
-    d2 = jnp.sum(dx * dx, axis=0)
-    ok = valid & (d2 > 0)
-    dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, d2, 1.0)), 0.0)
-    n = dx * jnp.where(ok, 1.0 / jnp.where(ok, dist, 1.0), 0.0)
-    return dx, n, dist, j, ok
+    """Per slot (d, S, P): x_j - x_i (minimum image, with the low parts of compensated
+    positions, as the step measures it), unit normal, distance (S, P), partner index (S, P),
+    the filled-slot mask and the partners' centre-velocity difference v_j - v_i (d, S, P)."""
+    j, valid = slot_partners(s.nbrs.idx, scene.n)
+    rad = jnp.asarray(scene.radius, s.pos.dtype)
+    lo_t = None if s.pos_lo is None else s.pos_lo.T
+    g = pair_geometry(s.pos.T, j, valid, rad, scene.box, scene.periodic, lo_t=lo_t, vel_t=s.vel.T)
+    return jnp.stack(g.d), g.normal, g.distance, j, g.ok, g.v_rel
 
 
 def _forces(scene: Scene, walls, s):
     """Arms (d, S + W, P) m, forces on the particles (d, S + W, P) N, contact mask (S + W, P),
     and the particle contacts' applied normal force (S, P) N with its mask."""
     rad = jnp.asarray(scene.radius, s.pos.dtype)
-    dx, n, dist, j, ok = _contact_geometry(scene, s)
+    dx, n, dist, j, ok, dv = _contact_geometry(scene, s)
     cs = s.contacts
     act = ok & (cs.delta > 0)
     fn = jnp.where(act, jnp.maximum(cs.normal.f, 0.0), 0.0)
@@ -447,7 +437,7 @@ def _forces(scene: Scene, walls, s):
     arms = jnp.concatenate([arm, arm_w], axis=1)
     forces = jnp.concatenate([force, force_w], axis=1)
     mask = jnp.concatenate([act, wact], axis=0)
-    return arms, forces, mask, fn, act, (dx, dist, j, ok)
+    return arms, forces, mask, fn, act, (dx, dist, j, ok, dv)
 
 
 def _stats(x, mask):
@@ -515,14 +505,12 @@ def make_measure(scene: Scene, machine: Machine, cfg: dict, tags, volume):
     def measure(mat, s):
         dtype = s.pos.dtype
         rad = r_np.astype(dtype)
-        arms, forces, mask, fn, act, (dx, dist, j, ok) = _forces(scene, walls, s)
+        arms, forces, mask, fn, act, (dx, dist, j, ok, dv) = _forces(scene, walls, s)
         sigma = kn.particle_stress(arms, forces, mask, volume.astype(dtype))
         pressure, von_mises = kn.stress_invariants(sigma)
         loaded = jnp.any(mask, axis=0)
         # velocity gradient over the neighbours closer than the skin (gap < skin)
         near = ok & (dist < rad[None, :] + rad[j] + skin)
-        vel_t = s.vel.T
-        dv = vel_t[:, j] - vel_t[:, None, :]
         gdot = kn.shear_rate(kn.velocity_gradient(dx, dv, near))
         # with dim neighbours the fit is exact but ill-conditioned (rates of 1e5 1/s seen for
         # nearly collinear pairs): a rate needs dim + 1 neighbours, else it is 0
