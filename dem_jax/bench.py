@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import cache, scenes
-from dem_jax.rollout import make_rollout
+from dem_jax.capacity import GROWTH, Overflow
+from dem_jax.rollout import grow, make_rollout
 
 # The benchmark scene of issue 3 (also shipped as configs/lattice_bench.toml; a test checks
 # that the two agree).
@@ -66,26 +67,36 @@ def bench_config(n=20, steps=1000, scheme="trapezoid", overrides=None) -> dict:
 
 
 def run_bench(cfg: dict, dtype: str = "float64") -> dict:
-    """Compile once, run once; time both. Returns the JSON record of issue 3."""
+    """Compile once, run once; time both. Returns the JSON record of issue 3. A neighbour
+    overflow grows the buffers by the drivers' policy (:mod:`dem_jax.capacity`, honouring
+    ``neighbors.on_overflow``) and compiles and times the run again from the start: the record
+    is that of the run that fitted."""
     cache.enable()  # before the first compile: a later process loads it
     dt = np.float64 if dtype == "float64" else np.float32
     setup = scenes.build(cfg, dtype=dt)
     steps = setup.steps
+    sim, system0 = setup.sim, setup.system
 
     def measure(mat, s):  # the scene's records (mean normal force, contacts) + overflow
         return dict(setup.measure(mat, s), overflow=s.nbrs.overflow)
 
-    fn = jax.jit(make_rollout(setup.sim, measure, steps, 1))
-    t0 = time.perf_counter()
-    compiled = fn.lower(setup.material, setup.system).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    system, rec = compiled(setup.material, setup.system)
-    jax.block_until_ready(system.pos)
-    seconds = time.perf_counter() - t0
-    if bool(rec["overflow"][-1]):
-        raise RuntimeError("neighbour overflow in the benchmark; raise neighbors.capacity")
-    p = setup.sim.scene.n
+    grown = 0
+    while True:
+        fn = jax.jit(make_rollout(sim, measure, steps, 1))
+        t0 = time.perf_counter()
+        compiled = fn.lower(setup.material, system0).compile()
+        t_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        system, rec = compiled(setup.material, system0)
+        jax.block_until_ready(system.pos)
+        seconds = time.perf_counter() - t0
+        if not bool(rec["overflow"][-1]):
+            break
+        over = Overflow.of(system.nbrs, sim.scene.capacity)
+        sizes = GROWTH.next(over, grown, cfg["neighbors"]["on_overflow"], "in the benchmark")
+        sim, system0 = grow(sim, system0, *sizes)
+        grown += 1
+    p = sim.scene.n
     pairs = float(rec["contacts"][-1]) / 2.0
     return {
         "particles": p,
@@ -93,6 +104,7 @@ def run_bench(cfg: dict, dtype: str = "float64") -> dict:
         "dtype": dtype,
         "scheme": cfg["contact"]["scheme"],
         "contacts_mean": float(rec["contacts"][-1]) / p,
+        "capacity": sim.scene.capacity,  # neighbour slots of the timed run
         "seconds": seconds,
         "compile_seconds": t_compile,
         "particle_steps_per_s": p * steps / seconds,

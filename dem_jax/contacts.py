@@ -171,7 +171,7 @@ def pair_law(
     state = reset(state, active)
     du_n = jnp.where(active, overlap - state.delta, 0.0)
     normal, f_n = scalar_step(coeffs_n, state.normal, du_n, per_contact)
-    # Stored once (no-op scatters, see neighbors._materialize): f_applied, v_t and the trial
+    # Stored once (no-op scatters, :func:`dem_jax.fusion.materialize`): f_applied, v_t and the trial
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
     # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))

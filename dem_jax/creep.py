@@ -332,8 +332,8 @@ def _sum_units(terms):
 
     The unit count N is static and small (1..3 in practice). Written as ``jnp.sum`` over the unit
     axis or as ``tensordot``, the vmapped step compiles on XLA:CPU to a reduction or a tiny matrix
-    product per contact, 1.3x to 10x slower than these fused multiply-adds (measured with
-    benchmarks/bench_creep.py, 1e5 contacts, N = 2; float32 with shared coefficients was the worst).
+    product per contact, slower than these fused multiply-adds (benchmarks/bench_creep.py times
+    the contact step: benchmarks/results/creep_throughput.md).
     """
     out = terms[0]
     for t in terms[1:]:

@@ -54,6 +54,7 @@ process 0 writes the HDF5. Tested on the CPU with 4 forced host devices
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import warnings
@@ -65,8 +66,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dem_jax import cache, scenes
+from dem_jax.capacity import GROWTH, Overflow
 from dem_jax.config import ConfigError, parse_override
-from dem_jax.rollout import CapacityError, Progress, grow, make_rollout
+from dem_jax.rollout import Progress, grow, make_rollout
 from dem_jax.scenes.common import apply_field, material_from_cfg
 from dem_jax.simulate import (
     Material,
@@ -210,7 +212,7 @@ def run_batch(
     measure: Callable,
     chunk_records: int | None = None,
     on_overflow: str = "grow",
-    max_grow: int = 6,
+    max_grow: int = GROWTH.retries,
     shard_over: bool | Mesh = False,
     pad: bool = True,
     system_batched: bool = False,
@@ -255,27 +257,21 @@ def run_batch(
         new_sys, rec = _jitted(sim, measure, record_every, length, sync_rebuild)(materials, systems)
         flags = to_host(new_sys.nbrs.overflow)[:b]
         if flags.any():
-            nb = jax.tree_util.tree_map(to_host, new_sys.nbrs)
             bad = [int(i) for i in np.flatnonzero(flags)]
-            cap, ccap = sim.scene.capacity, int(nb.cell_capacity)
-            max_cell = int(np.max(nb.max_cell_count))
-            cells = max_cell > ccap
-            if on_overflow != "grow" or grown >= max_grow:
-                raise CapacityError(
-                    f"neighbour buffer overflow in ensemble member(s) {bad} (capacity {cap}, "
-                    f"cell_capacity {ccap}); raise neighbors.capacity / neighbors.cell_capacity "
-                    "(or on_overflow = 'grow')"
-                )
-            new_ccap = max(2 * ccap, max_cell + 2) if cells else ccap
-            new_cap = max(2 * cap, int(np.max(nb.max_count)) + 2)
+            nb = jax.tree_util.tree_map(to_host, new_sys.nbrs)
+            over = Overflow.of(nb, sim.scene.capacity)
+            policy = dataclasses.replace(GROWTH, retries=max_grow)
+            new_cap, new_ccap = policy.next(
+                over, grown, on_overflow, f"in ensemble member(s) {bad}"
+            )
             warnings.warn(
-                f"ensemble member(s) {bad} overflowed the neighbour buffer (capacity {cap}); "
+                f"ensemble member(s) {bad} overflowed the neighbour buffer ({over.need()}); "
                 f"re-running records {done}..{done + length} of the batch with capacity "
                 f"{new_cap}",
                 stacklevel=2,
             )
             info["overflows"].append({"record": done, "members": bad, "capacity": new_cap})
-            sim, systems = _grow_batched(sim, systems, b + n_pad, new_cap, new_ccap or None)
+            sim, systems = _grow_batched(sim, systems, b + n_pad, new_cap, new_ccap)
             if mesh is not None:
                 systems = shard(systems, mesh)
             grown += 1

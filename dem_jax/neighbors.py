@@ -43,9 +43,10 @@ sorted by id. On a free (non-periodic) axis particles may lie outside ``[0, L)``
 coordinate is clamped to the first/last layer of cells (clamping never moves two particles
 further apart in cell coordinates, so no pair is lost; only the edge cells get fuller). On a
 periodic axis positions are folded into the box for the cell search only (``ref_pos`` is the
-position as given). XLA:CPU notes that shaped this: row gathers ``x[idx]`` of ``(P, K, 3)`` are
-~10x slower than 1-D or slice gathers, ``argsort`` ~5x slower than a one-operand int32 sort,
-and a per-candidate ``top_k``/``sort`` costs more than the whole search here.
+position as given). XLA:CPU notes that shaped this (the stages are timed by
+benchmarks/bench_neighbors.py, benchmarks/results/neighbor_stages.md): row gathers ``x[idx]``
+of ``(P, K, 3)`` are much slower than 1-D or slice gathers, ``argsort`` slower than a
+one-operand int32 sort, and a per-candidate ``top_k``/``sort`` costs more than the whole search.
 
 Method ``"all_pairs"``: the ``(P, P)`` distance matrix, O(P^2) time and memory; the reference
 for small systems and tests.
@@ -65,6 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.capacity import CapacityError, Overflow
 from dem_jax.fusion import materialize
 from dem_jax.space import check_geometry, displacement_fn, min_image, wrap_fn
 
@@ -129,7 +131,8 @@ class NeighborFns(NamedTuple):
     Attributes:
       allocate: ``allocate(pos, radius, capacity=None, cell_capacity=None) -> NeighborList``;
         host side (not jit-able), validates the input, sizes the static parts from the data and
-        builds once. Raises ValueError if that first build overflows.
+        builds once. Raises :class:`dem_jax.capacity.CapacityError` (a ValueError) if that first
+        build overflows.
       update: ``update(pos, radius, nl) -> NeighborList``; rebuilds only when some particle
         moved more than ``cutoff_pad / 2`` since ``nl.ref_pos``.
       build: ``build(pos, radius, nl) -> NeighborList``; rebuilds unconditionally.
@@ -168,8 +171,8 @@ def _sort_rows(x: jax.Array) -> jax.Array:
     """Sort each row of a small-width int array ``(P, S)`` ascending.
 
     By rank: two fused ``(P, S, S)`` passes (compare-count, then place); ties (the sentinel)
-    keep their slot order. About 3x faster on XLA:CPU than ``jnp.sort`` for S ~ 8-16 (and as
-    fast as a sorting network over the columns, with far fewer kernels).
+    keep their slot order. Faster on XLA:CPU than ``jnp.sort`` at these widths (S ~ 8-16), and
+    as fast as a sorting network over the columns with far fewer kernels.
     """
     s = jnp.arange(x.shape[1], dtype=jnp.int32)
     before = (x[:, None, :] < x[:, :, None]) | (
@@ -671,8 +674,9 @@ def neighbor_list(
           A built :class:`NeighborList` (``n_builds == 1``).
 
         Raises:
-          ValueError: bad shapes or values, or the first build overflows (the message gives
-            the capacities that would have been needed).
+          ValueError: bad shapes or values.
+          dem_jax.capacity.CapacityError: the first build overflows (a ValueError too; the
+            message names the key to raise and the size the data need).
         """
         pos, radius = _dtypes(pos, radius)
         if pos.ndim != 2 or pos.shape[1] != dim or pos.shape[0] < 1:
@@ -718,26 +722,11 @@ def neighbor_list(
         )
         nl = build(pos, radius, empty)
         if bool(nl.overflow):
-            raise AllocationOverflow(int(nl.max_count), cap, int(nl.max_cell_count), ccap, method)
+            over = Overflow.of(nl, cap)
+            raise CapacityError(f"neighbour list overflows at allocation: {over.need()}", over)
         return nl
 
     return NeighborFns(allocate=allocate, update=update, build=build)
-
-
-class AllocationOverflow(ValueError):
-    """The neighbour list does not fit its buffers at allocation. ``count``: the largest partner
-    count found (a lower bound when a cell strip overflowed too), ``capacity``; ``cell_count``,
-    ``cell_capacity``: the largest strip occupancy and its slots (0 for all_pairs)."""
-
-    def __init__(self, count: int, capacity: int, cell_count: int, cell_capacity: int, method):
-        self.count, self.capacity = count, capacity
-        self.cell_count, self.cell_capacity = cell_count, cell_capacity
-        self.cells = method == "cell" and cell_count > cell_capacity
-        super().__init__(
-            f"neighbour list overflows at allocation: largest partner count {count} vs capacity "
-            f"{capacity}, largest strip occupancy {cell_count} vs cell_capacity {cell_capacity} "
-            f"(method {method!r})"
-        )
 
 
 # ----------------------------------------------------------------------------- history transfer

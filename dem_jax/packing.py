@@ -56,21 +56,24 @@ import dataclasses
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import creep
-from dem_jax.rollout import make_rollout
+from dem_jax.capacity import GROWTH, Overflow
+from dem_jax.geometry import pair_geometry, slot_partners
+from dem_jax.rollout import grow, make_rollout
 from dem_jax.simulate import (
     Material,
     Scene,
     energies,
     make_simulation,
-    remap_contacts,
     stable_dt,
 )
+from dem_jax.space import min_image
 from dem_jax.walls import PlaneWall
 
 __all__ = ["Packing", "make_packing", "slab_fraction", "pair_overlaps"]
@@ -130,11 +133,10 @@ def _volume(r: np.ndarray, dim: int) -> np.ndarray:
 
 
 def _min_image(d: np.ndarray, lateral: np.ndarray) -> np.ndarray:
-    """Minimum image on the lateral (periodic) axes of displacements d (..., dim)."""
-    out = d.copy()
-    k = len(lateral)
-    out[..., :k] -= lateral * np.round(d[..., :k] / lateral)
-    return out
+    """Minimum image on the lateral (periodic) axes of displacements d (..., dim); the last
+    axis (between the walls) is free."""
+    side = np.append(lateral, 1.0)
+    return min_image(d, side, np.append(1.0 / lateral, 0.0))
 
 
 def pair_overlaps(pos: np.ndarray, radius: np.ndarray, lateral) -> np.ndarray:
@@ -257,18 +259,14 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
     )
     material = Material(normal=law, wall_normal=law)
     scene = scene.replace(dt=0.8 * stable_dt(scene, material))
-    rad_pad = jnp.asarray(np.append(radius, 0.0), dtype)
-    lat = jnp.asarray(lateral, dtype)
+    rad_j = jnp.asarray(radius, dtype)
 
     def measure(mat, s):
         e = energies(scene, mat, s)
-        # largest relative pair overlap, from the positions and the neighbour list (P, S)
-        idx = s.nbrs.idx
-        pos_pad = jnp.concatenate([s.pos, jnp.full((1, dim), 1e9, dtype)])
-        d = pos_pad[idx] - s.pos[:, None, :]
-        d = d.at[..., :-1].add(-lat * jnp.round(d[..., :-1] / lat))
-        r_sum = rad_pad[:-1, None] + rad_pad[idx]
-        rho = 1.0 - jnp.sqrt(jnp.sum(d * d, axis=-1)) / r_sum
+        # largest relative pair overlap (r_i + r_j - d) / (r_i + r_j) over the listed pairs
+        j, valid = slot_partners(s.nbrs.idx, scene.n)
+        g = pair_geometry(s.pos.T, j, valid, rad_j, scene.box, scene.periodic)
+        rho = jnp.where(g.ok, g.overlap / (rad_j[None, :] + rad_j[j]), -jnp.inf)
         return {
             "f_bottom": -s.wall_force[0, -1],
             "f_top": s.wall_force[1, -1],
@@ -281,92 +279,141 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
     system = sim.init(jnp.asarray(pos, dtype), jnp.zeros(pos.shape, dtype), material)
     n_rec = 4  # records per chunk, averaged for the force readings
     roll = jax.jit(make_rollout(sim, measure, chunk // n_rec, n_rec))
-    t_chunk = (chunk // n_rec) * n_rec * scene.dt
-    f_low = f_high * cfg["final_pressure"] / cfg["pressure"]
-    steps, regrown, phase, held, relax = 0, 0, "approach", 0, 0
-    history, points = {}, []  # points: (platen z, relaxed mean wall force) of the unloading
-    z_goal, v = None, -v_a
-    while steps < max_steps:
-        wv = system.walls.velocity.at[1, -1].set(v)
+    goal = _Targets(
+        v_approach=v_a,
+        keep=cfg["keep"],
+        f_high=f_high,
+        f_low=f_high * cfg["final_pressure"] / cfg["pressure"],
+        narrow=cfg["final_pressure"] * height,
+        k_guess=f_high / (cfg["pressure"] * height),
+        t_chunk=(chunk // n_rec) * n_rec * scene.dt,
+    )
+    ph = _Phase(v=-v_a)
+    steps, grown, history = 0, 0, {}
+    while steps < max_steps and ph.name != "done":
+        wv = system.walls.velocity.at[1, -1].set(ph.v)
         system = system._replace(walls=system.walls._replace(velocity=wv))
         new, rec = roll(material, system)
-        if bool(new.nbrs.overflow):  # rare: size the buffers from what the build met
-            if regrown >= 4:
-                raise RuntimeError("packing: neighbour buffers keep overflowing")
-            scene = scene.replace(
-                capacity=max(scene.capacity, int(new.nbrs.max_count) + 4),
-                cell_capacity=max(scene.cell_capacity, int(new.nbrs.max_cell_count) + 4),
-            )
-            sim = make_simulation(scene)  # the system moves over, contact history kept
-            nbrs = sim.neighbor_fns.allocate(system.pos, jnp.asarray(radius, dtype))
-            cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, len(radius))
-            system = system._replace(nbrs=nbrs, contacts=cs)
+        if bool(new.nbrs.overflow):  # rare: grow, repeat the chunk, contact history kept
+            over = Overflow.of(new.nbrs, sim.scene.capacity)
+            sizes = GROWTH.next(over, grown, where="in the packing's compression")
+            sim, system = grow(sim, system, *sizes)
             roll = jax.jit(make_rollout(sim, measure, chunk // n_rec, n_rec))
-            regrown += 1
+            grown += 1
             continue
         system, steps = new, steps + chunk
-        m = {key: float(val[-1]) for key, val in rec.items()}
-        f_mean = 0.5 * float(np.mean(rec["f_top"]) + np.mean(rec["f_bottom"]))
-        ft, fb = m["f_top"] / f_high, m["f_bottom"] / f_high
-        calm = m["kinetic"] < 1e-2 * max(m["elastic"], 1e-300)
-        z = float(system.walls.origin[1, -1])
-        history[phase] = steps
-        if phase == "approach":  # at v_a until the packing carries the high load
-            if ft >= 1.0 and fb >= 0.5:
-                phase, v = "hold", 0.0
-            continue
-        if phase == "hold":  # relax at the high load; push on slowly if it gives way
-            held += 1
-            v = -0.2 * v_a if ft < 0.5 else 0.0
-            if v == 0.0 and ((calm and abs(fb / ft - 1.0) < 0.1) or held >= 10):
-                if cfg["keep"]:
-                    phase = "done"
-                    break
-                phase, relax = "unload", 99
-            else:
-                continue
-        # unloading (elastic): move the platen to z_goal in one chunk, relax two, read the force
-        if relax < 2:  # relax chunks start from rest (quench): the low-pressure packing is
-            relax += 1  # barely damped, its kinetic energy would blur the force reading
-            v = 0.0
-            system = system._replace(vel=jnp.zeros_like(system.vel))
-            continue
-        if z_goal is not None or phase == "unload":
-            points.append((z, f_mean))
-        loaded = [p[0] for p in points if p[1] > f_low]
-        free = [p[0] for p in points if p[1] <= f_low]
-        on_target = (
-            abs(f_mean - f_low) < 0.3 * f_low and abs(m["f_top"] - m["f_bottom"]) < 0.3 * f_low
+        last = {key: float(val[-1]) for key, val in rec.items()}
+        rd = _Reading(
+            f_top=last["f_top"],
+            f_bottom=last["f_bottom"],
+            f_mean=0.5 * float(np.mean(rec["f_top"]) + np.mean(rec["f_bottom"])),
+            calm=last["kinetic"] < 1e-2 * max(last["elastic"], 1e-300),
+            z=float(system.walls.origin[1, -1]),
         )
-        # near jamming the relaxed force keeps decaying slowly at a fixed platen (rearrangement),
-        # so a bracket narrower than a strain of final_pressure also ends the unloading
-        narrow = loaded and free and min(free) - max(loaded) < cfg["final_pressure"] * height
-        if on_target or narrow:
-            phase = "done"
-            break
-        phase = "unload"
-        z_goal = _next_platen_z(points, f_low, f_high / (cfg["pressure"] * height))
-        v, relax = (z_goal - z) / t_chunk, 0
-    converged = phase == "done"
+        history[ph.name] = steps
+        ph, quench = _advance(ph, rd, goal)
+        if quench:  # relax chunks start from rest: the low-pressure packing is barely damped,
+            system = system._replace(vel=jnp.zeros_like(system.vel))  # its kinetic energy
+            # would blur the force reading
+    converged = ph.name == "done"
     info = {
         "steps": steps,
         "phase_steps": history,
-        "unload_iterations": len(points),
-        "pressure_mean": f_mean / f_high * cfg["pressure"],
+        "unload_iterations": len(ph.points),
+        "pressure_mean": rd.f_mean / f_high * cfg["pressure"],
         "chunk_steps": chunk,
         "dt_reduced": scene.dt,
         "converged": converged,
-        "pressure_top": m["f_top"] / f_high * cfg["pressure"],
-        "pressure_bottom": m["f_bottom"] / f_high * cfg["pressure"],
-        "residual_overlap": m["rho_max"],
+        "pressure_top": rd.f_top / f_high * cfg["pressure"],
+        "pressure_bottom": rd.f_bottom / f_high * cfg["pressure"],
+        "residual_overlap": last["rho_max"],
     }
     if not converged:
         warnings.warn(
-            f"packing: compression did not finish within {max_steps} steps (phase {phase}); "
+            f"packing: compression did not finish within {max_steps} steps (phase {ph.name}); "
             "raise packing.max_steps",
             stacklevel=3,
         )
     return np.asarray(system.pos, float), float(system.walls.origin[1, -1]), info
+
+
+class _Targets(NamedTuple):
+    """The constants of a compression (reduced units): the approach speed, ``keep`` (no
+    unloading), the high and low wall forces, the platen-bracket width that ends the unloading
+    (a strain of final_pressure), the stiffness guess of the first unloading move and the
+    duration of one chunk."""
+
+    v_approach: float
+    keep: bool
+    f_high: float
+    f_low: float
+    narrow: float
+    k_guess: float
+    t_chunk: float
+
+
+class _Phase(NamedTuple):
+    """The host state of the compression between chunks: ``name`` "approach" | "hold" |
+    "unload" | "done"; ``v`` the platen velocity of the next chunk; ``held`` the hold chunks so
+    far; ``relax`` the relax chunks since the platen last moved; ``points`` the unloading's
+    (platen z, relaxed mean wall force)."""
+
+    name: str = "approach"
+    v: float = 0.0
+    held: int = 0
+    relax: int = 0
+    points: tuple = ()
+
+
+class _Reading(NamedTuple):
+    """What a chunk ends with: the walls' forces (N, last record; ``f_mean`` the mean of both
+    over the chunk's records), ``calm`` (kinetic < 1 % of the elastic energy), the platen z."""
+
+    f_top: float
+    f_bottom: float
+    f_mean: float
+    calm: bool
+    z: float
+
+
+def _advance(ph: _Phase, rd: _Reading, goal: _Targets) -> tuple[_Phase, bool]:
+    """One step of the compression's state machine after a chunk: the next state, and whether
+    the next chunk starts from rest (a quench before a force reading).
+
+    approach (platen at -v_a) until the packing carries the high load (top >= 1, bottom >= 0.5
+    of it); hold (relax; push on at 0.2 v_a if it gives way) until calm with top and bottom
+    within 10 % (or 10 chunks); then done (``keep``) or unload: move the platen to the next
+    z in one chunk, relax two chunks from rest, read the force, until the mean force is within
+    30 % of the low target (and top and bottom agree within 30 % of it) or the bracket is
+    narrower than ``goal.narrow``.
+    """
+    ft, fb = rd.f_top / goal.f_high, rd.f_bottom / goal.f_high
+    if ph.name == "approach":
+        if ft >= 1.0 and fb >= 0.5:
+            return ph._replace(name="hold", v=0.0), False
+        return ph, False
+    if ph.name == "hold":
+        held, v = ph.held + 1, (-0.2 * goal.v_approach if ft < 0.5 else 0.0)
+        settled = v == 0.0 and ((rd.calm and abs(fb / ft - 1.0) < 0.1) or held >= 10)
+        if not settled:
+            return ph._replace(held=held, v=v), False
+        if goal.keep:
+            return ph._replace(name="done", held=held, v=v), False
+        ph = ph._replace(name="unload", held=held, v=v, relax=2)  # read this chunk at once
+    if ph.relax < 2:
+        return ph._replace(relax=ph.relax + 1, v=0.0), True
+    points = ph.points + ((rd.z, rd.f_mean),)
+    loaded = [p[0] for p in points if p[1] > goal.f_low]
+    free = [p[0] for p in points if p[1] <= goal.f_low]
+    f_low = goal.f_low
+    on_target = abs(rd.f_mean - f_low) < 0.3 * f_low and abs(rd.f_top - rd.f_bottom) < 0.3 * f_low
+    # near jamming the relaxed force keeps decaying slowly at a fixed platen (rearrangement),
+    # so a bracket narrower than a strain of final_pressure also ends the unloading
+    narrow = loaded and free and min(free) - max(loaded) < goal.narrow
+    if on_target or narrow:
+        return ph._replace(name="done", points=points), False
+    z_goal = _next_platen_z(points, f_low, goal.k_guess)
+    return ph._replace(points=points, v=(z_goal - rd.z) / goal.t_chunk, relax=0), False
 
 
 def _next_platen_z(points, f_target, k_guess):

@@ -3,6 +3,7 @@ them in chunks (bounded memory, progress, neighbour-capacity overflow recovery).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 import time
@@ -13,11 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from dem_jax import quasistatic
+from dem_jax.capacity import (
+    GROWTH,
+    CapacityError,  # noqa: F401  (public here: rollout.CapacityError)
+    Overflow,
+)
 from dem_jax.simulate import Material, Simulation, System, make_simulation, prepare, remap_contacts
-
-
-class CapacityError(RuntimeError):
-    """The neighbour buffer overflowed and the driver was told not to grow it."""
 
 
 def make_rollout(
@@ -106,15 +108,16 @@ def run(
     chunk_records: int | None = None,
     on_overflow: str = "grow",
     progress: bool | None = None,
-    max_grow: int = 6,
+    max_grow: int = GROWTH.retries,
 ):
     """Run ``n_steps`` in jit-compiled chunks of ``chunk_records`` records.
 
-    After each chunk the host checks the neighbour overflow flag. ``on_overflow="grow"`` doubles
-    the capacity (or sizes it from the largest candidate count seen), moves the chunk's starting
-    state onto the larger buffer and repeats the chunk; ``"error"`` raises :class:`CapacityError`
-    naming the config key to raise. Returns (final system, records as NumPy arrays, simulation —
-    a new one if the capacity grew).
+    After each chunk the host checks the neighbour overflow flag. ``on_overflow="grow"`` grows
+    the buffers by the drivers' policy (:mod:`dem_jax.capacity`: double, or the largest count
+    seen + 2), moves the chunk's starting state onto them (:func:`grow`, history kept) and
+    repeats the chunk, at most ``max_grow`` times; ``"error"`` raises
+    :class:`~dem_jax.capacity.CapacityError` naming the config key to raise. Returns (final
+    system, records as NumPy arrays, simulation — a new one if the capacity grew).
     """
     if n_steps % record_every:
         raise ValueError(f"steps ({n_steps}) must be a multiple of record_every ({record_every})")
@@ -127,21 +130,9 @@ def run(
         length = min(chunk, n_records - done)
         new_system, rec = _jitted(sim, measure, record_every, length)(material, system)
         if bool(new_system.nbrs.overflow):
-            nb = new_system.nbrs
-            cap, ccap = sim.scene.capacity, int(nb.cell_capacity)
-            cells = int(nb.max_cell_count) > ccap  # a cell strip overflowed, not (only) a row
-            if on_overflow != "grow" or grown >= max_grow:
-                what = (
-                    f"a cell strip holds more particles than its {ccap} slots; raise "
-                    "neighbors.cell_capacity (0: sized from the data)"
-                    if cells
-                    else f"a particle has more candidate neighbours than neighbors.capacity = "
-                    f"{cap}; raise neighbors.capacity"
-                )
-                raise CapacityError(f"neighbour buffer overflow: {what} (or on_overflow = 'grow')")
-            new_ccap = max(2 * ccap, int(nb.max_cell_count) + 2) if cells else None
-            # max_count is a lower bound after a strip overflow: grow the slots too
-            sim, system = grow(sim, system, max(2 * cap, int(nb.max_count) + 2), new_ccap)
+            over = Overflow.of(new_system.nbrs, sim.scene.capacity)
+            sizes = dataclasses.replace(GROWTH, retries=max_grow).next(over, grown, on_overflow)
+            sim, system = grow(sim, system, *sizes)
             grown += 1
             continue
         quasistatic.check(new_system)  # a failed quasi-static step stops the run

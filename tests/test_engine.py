@@ -243,6 +243,8 @@ def test_overflow_is_an_error_or_is_grown():
 
     with pytest.raises(CapacityError, match="neighbors.capacity"):
         run(sim, mat, s0, 600, 50, measure, on_overflow="error")
+    with pytest.raises(CapacityError, match=r"at least \d+ \(still overflowing after 0 growths"):
+        run(sim, mat, s0, 600, 50, measure, max_grow=0)  # the retries spent: the one type
     _, rec, sim2 = run(sim, mat, s0, 600, 50, measure, on_overflow="grow")
     assert sim2.scene.capacity > 2
     assert rec["f"][-1] > 0  # the converging particles are in contact by the end

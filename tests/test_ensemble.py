@@ -127,6 +127,8 @@ def test_overflow_is_reported_by_member_and_grown():
 
     with pytest.raises(CapacityError, match=r"member\(s\) \[0, 1\]"):
         ensemble.run_batch(sim, mats, s0, 600, 50, measure, on_overflow="error")
+    with pytest.raises(CapacityError, match=r"raise neighbors.capacity to at least \d+ \(still"):
+        ensemble.run_batch(sim, mats, s0, 600, 50, measure, max_grow=0)
     with pytest.warns(UserWarning, match=r"member\(s\) \[0, 1\] overflowed"):
         _, rec, sim2, info = ensemble.run_batch(sim, mats, s0, 600, 50, measure, chunk_records=2)
     assert sim2.scene.capacity > 2 and info["overflows"]

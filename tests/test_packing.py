@@ -83,3 +83,68 @@ def test_bad_arguments_are_named():
         pk.make_packing(3, 10, 1e-3)
     with pytest.raises(ValueError, match="overlaps"):
         pk.make_packing(2, 60, 1e-3, overlaps="shrink")
+
+
+def _packing_at(monkeypatch, capacity):
+    """A small 2D packing (kept overlaps) whose compression starts with ``capacity`` partner
+    slots; returns (packing, the capacities of the simulations it made)."""
+    made = []
+    orig = pk.make_simulation
+
+    def make(scene):
+        if not made:
+            scene = scene.replace(capacity=capacity)
+        made.append(scene.capacity)
+        return orig(scene)
+
+    monkeypatch.setattr(pk, "make_simulation", make)
+    import dem_jax.rollout as ro
+
+    monkeypatch.setattr(ro, "make_simulation", make)  # the growth builds its simulation there
+    p = pk.make_packing(2, 40, 1e-3, 0.2, seed=2, overlaps="keep", cache=False)
+    monkeypatch.undo()
+    return p, made
+
+
+def test_compression_overflow_grows_and_gives_the_packing_of_the_larger_capacity(monkeypatch):
+    """Compression started with 4 slots (enough for the sparse insertion, not for the dense
+    packing): the policy grows the buffers and repeats the chunk, and the packing equals the
+    one compressed with the grown capacity from the start (same pairs found in every build:
+    the extra slots only hold empty entries, which add exact zeros)."""
+    grown, made = _packing_at(monkeypatch, 4)
+    assert made[0] == 4 and len(made) >= 2 and made[-1] > 4
+    ref, made_ref = _packing_at(monkeypatch, made[-1])
+    assert len(made_ref) == 1
+    np.testing.assert_allclose(grown.pos, ref.pos, rtol=0, atol=1e-12 * 1e-3)
+    assert grown.info["steps"] == ref.info["steps"]
+
+
+def test_compression_phases():
+    """The state machine of the compression, one chunk reading at a time: approach until the
+    load is reached, hold until calm and balanced, then (unless kept) move, relax twice from
+    rest, read, and stop once on target."""
+    goal = pk._Targets(
+        v_approach=0.05, keep=False, f_high=1.0, f_low=0.01, narrow=1e-4, k_guess=0.5,
+        t_chunk=10.0,
+    )  # fmt: skip
+
+    def read(f, calm=True, z=20.0):
+        return pk._Reading(f_top=f, f_bottom=f, f_mean=f, calm=calm, z=z)
+
+    ph = pk._Phase(v=-0.05)
+    ph, quench = pk._advance(ph, read(0.3), goal)
+    assert ph.name == "approach" and ph.v == -0.05 and not quench
+    ph, _ = pk._advance(ph, read(1.2), goal)
+    assert ph.name == "hold" and ph.v == 0.0
+    ph, _ = pk._advance(ph, read(0.4, calm=False), goal)  # gave way: push on slowly
+    assert ph.name == "hold" and ph.v == -0.2 * 0.05 and ph.held == 1
+    ph, _ = pk._advance(ph, read(1.0, z=20.0), goal)  # calm, balanced: first unloading move
+    assert ph.name == "unload" and ph.points == ((20.0, 1.0),)
+    assert ph.v == pytest.approx(((20.0 + (1.0 - 0.01) / 0.5) - 20.0) / 10.0)
+    for _ in range(2):  # two relax chunks from rest
+        ph, quench = pk._advance(ph, read(0.5), goal)
+        assert quench and ph.v == 0.0 and ph.name == "unload"
+    ph, quench = pk._advance(ph, read(0.011, z=21.9), goal)  # within 30 % of f_low: done
+    assert ph.name == "done" and not quench and len(ph.points) == 2
+    kept = pk._advance(pk._Phase("hold"), read(1.0), goal._replace(keep=True))[0]
+    assert kept.name == "done" and kept.points == ()

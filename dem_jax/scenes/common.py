@@ -8,6 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dem_jax import creep
+from dem_jax.capacity import GROWTH, CapacityError
 from dem_jax.config import ConfigError, Field, Optional
 from dem_jax.load_history import normalized
 from dem_jax.simulate import Material, Scene, Simulation, System, make_simulation
@@ -332,42 +333,27 @@ def scene_from_cfg(
 
 
 def init_system(
-    scene: Scene, material: Material, pos, vel, on_overflow: str, max_grow: int = 4
+    scene: Scene, material: Material, pos, vel, on_overflow: str
 ) -> tuple[Simulation, System]:
     """``make_simulation(scene)`` and its initial System at ``pos``, ``vel`` (m, m/s), with
-    ``neighbors.on_overflow`` applied at allocation as the rollout applies it during a run:
-    ``"grow"`` raises neighbors.capacity to the largest partner count + 2 (and
-    neighbors.cell_capacity when a cell strip is full) and allocates again; ``"error"`` raises a
-    ConfigError saying what to set. A capacity that suffices is kept as given. Every scene
-    builds its system here; run :func:`dem_jax.simulate.check_dt` on the returned
-    ``sim.scene`` (the stable-step bound counts the capacity's slots)."""
-    from dem_jax.neighbors import AllocationOverflow
-
-    for _ in range(max_grow + 1):
+    ``neighbors.on_overflow`` applied at allocation by the drivers' policy
+    (:data:`dem_jax.capacity.GROWTH`, with the exact counts of the allocation): ``"grow"``
+    raises neighbors.capacity to the largest partner count + 2 (and neighbors.cell_capacity
+    when a cell strip is full) and allocates again; ``"error"`` raises a
+    :class:`~dem_jax.capacity.CapacityError` (a ConfigError) saying what to set. A capacity
+    that suffices is kept as given. Every scene builds its system here; run
+    :func:`dem_jax.simulate.check_dt` on the returned ``sim.scene`` (the stable-step bound
+    counts the capacity's slots)."""
+    grown = 0
+    while True:
         sim = make_simulation(scene)
         try:
             return sim, sim.init(pos, vel, material)
-        except AllocationOverflow as e:
-            over = e
-        if on_overflow != "grow":
-            break
-        kw = {"capacity": max(scene.capacity, over.count + 2)}
-        if over.cells:
-            kw["cell_capacity"] = max(2 * over.cell_capacity, over.cell_count + 2)
-        scene = scene.replace(**kw)
-    if over.cells:
-        need = (
-            f"neighbors.cell_capacity = {over.cell_capacity} is below the {over.cell_count} "
-            f"particles of a cell strip at t = 0; raise neighbors.cell_capacity to at least "
-            f"{over.cell_count} (0: sized from the data)"
-        )
-    else:
-        need = (
-            f"neighbors.capacity = {over.capacity} is below the {over.count} neighbour "
-            f"candidates of a particle at t = 0; raise neighbors.capacity to at least "
-            f"{over.count}"
-        )
-    raise ConfigError(f"{need}, or set neighbors.on_overflow = 'grow' (the default)")
+        except CapacityError as e:
+            over = e.overflow
+        cap, ccap = GROWTH.next(over, grown, on_overflow, "at t = 0", exact=True)
+        scene = scene.replace(capacity=cap, cell_capacity=ccap or scene.cell_capacity)
+        grown += 1
 
 
 def require_explicit(cfg: dict, why: str) -> None:

@@ -68,6 +68,7 @@ import numpy as np
 from dem_jax import load_history as ld
 from dem_jax import packing as pk
 from dem_jax import quasistatic
+from dem_jax.capacity import CapacityError, Overflow
 from dem_jax.config import ConfigError, Field
 from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
 from dem_jax.rollout import make_rollout
@@ -331,8 +332,9 @@ def make_runner(setup: Setup):
 
     Runs ``setup.steps`` steps from ``setup.system`` one record at a time through a block
     compiled once per setup, so a new material does not recompile, and applies
-    ``setup.post``. Raises RuntimeError if the neighbour buffer overflowed (raise
-    ``neighbors.capacity``). Not differentiable (a host loop); for gradients use
+    ``setup.post``. Raises :class:`dem_jax.capacity.CapacityError` (a RuntimeError) if the
+    neighbour buffer overflowed, naming the key to raise (the block is not re-compiled to
+    grow). Not differentiable (a host loop); for gradients use
     :func:`dem_jax.rollout.make_rollout` with ``setup.measure``.
     """
     block = _block(setup.sim, setup.measure, setup.record_every)
@@ -344,8 +346,9 @@ def make_runner(setup: Setup):
         for _ in range(n_rec):
             system, rec = block(mat, system)
             out.append(rec)
-        if bool(system.nbrs.overflow):
-            raise RuntimeError("neighbour buffer overflow: raise neighbors.capacity")
+        if bool(system.nbrs.overflow):  # a fixed program: no growth here, the one error
+            over = Overflow.of(system.nbrs, setup.sim.scene.capacity)
+            raise CapacityError(f"neighbour buffer overflow in the creep run: {over.need()}", over)
         quasistatic.check(system)
         return setup.post(jax.tree_util.tree_map(lambda *x: np.concatenate(x), *out))["creep"]
 
