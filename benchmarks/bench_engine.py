@@ -28,12 +28,12 @@ Sections of the results:
 ``--engine REV`` runs everything on the engine as committed at REV (the working tree of this
 shared checkout changes under other people's hands); every row records the engine it ran.
 
-Profile (``--profile``): pieces of one step at ``--profile-n`` in isolation (jit'ed
-micro-benchmarks on a live state), the whole step, and counts from the compiled HLO of the
-rollout's loop body; the generated tables go between the markers of
-``benchmarks/results/engine_profile.md`` (the text around them is kept; ``--label`` names the
-block, one per label, e.g. one per engine revision). It also times prototypes of proposed
-optimisations (the step rebuilt from the pieces with one change each; not engine code).
+Profile (``--profile``): the engine's own stage functions at ``--profile-n`` in isolation
+(``StepParts``, ``geometry.pair_geometry``, the contact law's functions, the neighbour search's
+stages, ``remap_contacts``: jit'ed micro-benchmarks on a live state; no copy of the step), the
+whole step, and counts from the compiled HLO of the rollout's loop body; the generated tables
+go between the markers of ``benchmarks/results/engine_profile.md`` (the text around them is
+kept; ``--label`` names the block, one per label, e.g. one per engine revision).
 
 Usage:
     python benchmarks/bench_engine.py                       # scaling + physics + neighbors
@@ -248,8 +248,6 @@ class Worker:
             return profile_piece(self, msg["n"], msg["name"], msg["target_s"])
         if msg["cmd"] == "hlo":
             return hlo_report(msg["n"], msg["steps"], msg.get("dump"))
-        if msg["cmd"] == "proto":
-            return proto_report(self, msg["n"], msg.get("dump"))
         raise ValueError(f"unknown command {msg['cmd']!r}")
 
 
@@ -735,276 +733,109 @@ def _live_state(n: int):
 
 
 def profile_pieces(setup, sys0, prep) -> dict:
-    """name -> (function, args): the pieces of ``simulate.make_simulation.step`` in isolation.
+    """name -> (function, args): the engine's own stage functions, each on the arrays the
+    previous stages produced from a live state (precomputed).
 
-    The code mirrors the step (benchmark scene: 3D, periodic, rotation, shear, Coulomb cap,
-    uniform material); each piece takes the arrays the previous pieces produced, precomputed.
+    No copy of the step: the pieces are ``simulate.StepParts`` (maybe_rebuild,
+    particle_forces), :func:`dem_jax.geometry.pair_geometry`, the contact law's functions
+    (``contacts.reset``, ``contacts.scalar_step``, ``contacts.pair_law``), the neighbour
+    search's stages (``neighbors.cell_order``, ``neighbors.build_cell``, the factory's
+    ``build``) and ``simulate.remap_contacts``, so an engine change shows here as it is.
     """
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from dem_jax import contacts as ct
-    from dem_jax import creep
-    from dem_jax.fusion import materialize as _materialize
+    from dem_jax import neighbors as nb
+    from dem_jax.geometry import pair_geometry, slot_partners
     from dem_jax.rollout import make_rollout
     from dem_jax.simulate import remap_contacts
-    from dem_jax.space import displacement_fn, wrap_fn
 
     sim = setup.sim
-    scene = sim.scene
-    dim, dt, p_count = scene.dim, scene.dt, scene.n
+    scene, parts = sim.scene, sim.parts
+    dt, p_count = scene.dt, scene.n
     dtype = sys0.pos.dtype
     rad = jnp.asarray(scene.radius).astype(dtype)
-    disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
-    wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
     box = np.asarray(scene.box, float)
-    mass = jnp.asarray(scene.mass, dtype)
-    inv_m = 1.0 / mass[:, None]
-    inv_i = (1.0 / jnp.asarray(scene.inertia, dtype))[:, None]
+    r_max = float(np.max(scene.radius))
+    s, cs = sys0, sys0.contacts
+    w_half = s.omega  # the live state's spins and velocities stand in for the half-step ones
 
-    def min_image(d):
-        comps = []
-        for c in range(dim):
-            dc = d[c]
-            if scene.periodic[c]:
-                dc = dc - box[c] * jnp.round(dc * (1.0 / box[c]))
-            comps.append(dc)
-        return comps
+    def geometry(j, valid, pos_t, vel_t, spin):
+        return pair_geometry(
+            pos_t, j, valid, rad, box, scene.periodic, vel_t=vel_t, spin=spin, store=True
+        )
 
-    def integrate_first(pos, vel, force, omega, torque):
-        v_half = vel + 0.5 * dt * (force * inv_m)
-        return wrap(pos + dt * v_half), v_half, omega + 0.5 * dt * torque * inv_i
+    def particle_forces(c, nbrs, pos, vel, spin):
+        return parts.particle_forces(prep, c, nbrs, pos, None, vel, spin)
 
-    def integrate_second(v_half, w_half, force_t, torque_t):
-        force = force_t.T
-        return force, v_half + 0.5 * dt * force * inv_m, w_half + 0.5 * dt * torque_t.T * inv_i
-
-    def check(pos, ref_pos):
-        d = disp(ref_pos, pos)
-        return jnp.max(jnp.sum(d * d, axis=-1)) > (0.5 * scene.skin) ** 2
+    def pair_law(c, n, overlap, v_rel, active):
+        return ct.pair_law(prep.normal, prep.shear, c, n, overlap, v_rel, active, dt, prep.mu)
 
     def rebuild(pos, nbrs):
         return sim.neighbor_fns.build(pos, rad, nbrs)
 
-    def remap(old_idx, new_idx, cs):
-        return remap_contacts(old_idx, new_idx, cs, p_count)
+    def remap(old_idx, new_idx, c):
+        return remap_contacts(old_idx, new_idx, c, p_count)
 
-    def maybe_rebuild(pos, nbrs, cs):  # the step's check + cond (the branch not taken here)
-        need = check(pos, nbrs.ref_pos)
+    def cell_order(pos):
+        return nb.cell_order(pos, s.nbrs.grid, box, scene.periodic)
 
-        def rb(args):
-            nb, c = args
-            new = rebuild(pos, nb)
-            return new, remap(nb.idx, new.idx, c)
+    def build_cell(pos, nbrs):
+        return nb.build_cell(pos, rad, nbrs, box, scene.periodic, scene.skin, r_max)
 
-        return jax.lax.cond(need, rb, lambda a: a, (nbrs, cs))
+    roll = make_rollout(sim, lambda m, x: (), 20, 1)
 
-    def gathers(idx, pos, v_half, w_half):
-        jt = idx.T
-        valid = jt < p_count
-        j = jnp.where(valid, jt, 0)
-        return valid, j, pos.T[:, j], v_half.T[:, j], w_half.T[:, j], rad[j]
-
-    def geometry(valid, pos_j, pos, r_j):
-        d = min_image(pos_j - pos.T[:, None, :])
-        dist2 = sum(dc * dc for dc in d)
-        ok = valid & (dist2 > 0)
-        inv_dist = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, dist2, 1.0)), 0.0)
-        n = jnp.stack([dc * inv_dist for dc in d])
-        overlap = jnp.where(ok, rad[None, :] + r_j - dist2 * inv_dist, 0.0)
-        return n, overlap, ok & (overlap > 0)
-
-    def rel_velocity(vel_j, w_j, v_half, w_half, n, overlap, r_j):
-        v_rel = vel_j - v_half.T[:, None, :]
-        arm_i = (rad[None, :] - 0.5 * overlap) * n
-        arm_j = (r_j - 0.5 * overlap) * n
-        w_i = w_half.T[:, None, :]
-        return v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j), arm_i
-
-    def normal_creep(delta, normal, overlap, active, n):
-        delta = jnp.where(active, delta, 0.0)
-        normal = ct.reset(normal, active)
-        du_n = jnp.where(active, overlap - delta, 0.0)
-        normal, f_n = creep.step(prep.normal, normal, du_n)
-        f_applied = jnp.where(active, jnp.maximum(f_n, 0.0), 0.0)
-        return normal, f_applied, -f_applied * n
-
-    def projection(shear, active, n):
-        shear = ct.reset(shear, active)
-        return creep.CreepState(ct._to_plane(shear.f, n), ct._to_plane(shear.u_k, n))
-
-    def shear_creep(old, v_rel, n):
-        v_t = v_rel - ct.dot(v_rel, n) * n
-        return creep.step(prep.shear, old, v_t * dt)
-
-    def coulomb(f_t, f_applied):
-        cap = prep.mu * f_applied
-        mag2 = ct.dot(f_t, f_t)
-        slip = mag2 > cap * cap
-        return f_t * jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0)
-
-    def write_back(overlap, normal, f_t, u_k, active):
-        return ct.reset(
-            ct.ContactState(jnp.where(active, overlap, 0.0), normal, creep.CreepState(f_t, u_k)),
-            active,
-        )
-
-    def reduction(force_n, f_t, arm_i, active):
-        f_t = jnp.where(active, f_t, 0.0)
-        return jnp.sum(force_n + f_t, axis=1), jnp.sum(ct.cross(arm_i, f_t), axis=-2)
-
-    def pair_law(cs, n, overlap, v_rel, active):
-        return ct.pair_law(prep.normal, prep.shear, cs, n, overlap, v_rel, active, dt, prep.mu)
-
-    def step(s):
-        return sim.step(prep, s)
-
-    roll = make_rollout(sim, lambda m, s: (), 20, 1)
-
-    def steps20(mat, s):
-        return roll(mat, s)[0]
-
-    # ---- prototypes of optimisations (not in the engine): the step rebuilt from the pieces
-    slots = sys0.nbrs.idx.shape[1]
-
-    def gathers_1d(idx, pos, v_half, w_half):
-        """Slot-major 1-D gathers per component (flat (S * P,) indices) instead of row gathers."""
-        jt = idx.T
-        valid = jt < p_count
-        j = jnp.where(valid, jt, 0)
-        jf = j.reshape(-1)
-
-        def take(x):  # x (P,) -> (S, P)
-            return x.at[jf].get(mode="promise_in_bounds").reshape(j.shape)
-
-        def comps(a):
-            return jnp.stack([take(a[:, c]) for c in range(a.shape[1])])
-
-        return valid, j, comps(pos), comps(v_half), comps(w_half), take(rad)
-
-    def proto_step(s, gather_1d=False, materialize=False, unrolled=False):
-        pos, v_half, w_half = integrate_first(s.pos, s.vel, s.force, s.omega, s.torque)
-        nbrs, cs = maybe_rebuild(pos, s.nbrs, s.contacts)
-        g = gathers_1d if gather_1d else gathers
-        valid, j, pos_j, vel_j, w_j, r_j = g(nbrs.idx, pos, v_half, w_half)
-        n, overlap, active = geometry(valid, pos_j, pos, r_j)
-        if materialize:
-            n, overlap, active = _materialize(n, overlap, active)
-        v_rel, arm_i = rel_velocity(vel_j, w_j, v_half, w_half, n, overlap, r_j)
-        if materialize:
-            v_rel, arm_i = _materialize(v_rel, arm_i)
-        res = ct.pair_law(prep.normal, prep.shear, cs, n, overlap, v_rel, active, dt, prep.mu)
-        if unrolled:
-            force_t = sum(res.force[:, k] for k in range(slots))
-            torque_t = sum(ct.cross(arm_i[:, k], res.f_t[:, k]) for k in range(slots))
-        else:
-            force_t = jnp.sum(res.force, axis=1)
-            torque_t = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)
-        force, vel, omega = integrate_second(v_half, w_half, force_t, torque_t)
-        return s._replace(
-            pos=pos,
-            vel=vel,
-            force=force,
-            omega=omega,
-            torque=torque_t.T,
-            contacts=res.state,
-            nbrs=nbrs,
-            time=s.time + dt,
-        )
-
-    def proto20(**flags):
-        def run(s):
-            return jax.lax.scan(lambda c, _: (proto_step(c, **flags), None), s, None, 20)[0]
-
-        return run
+    def steps20(mat, x):
+        return roll(mat, x)[0]
 
     # The chain of intermediates, evaluated once (jit'ed) to feed the pieces.
     jj = jax.jit
-    s = sys0
-    pos, v_half, w_half = jj(integrate_first)(s.pos, s.vel, s.force, s.omega, s.torque)
-    cs = s.contacts
-    valid, j, pos_j, vel_j, w_j, r_j = jj(gathers)(s.nbrs.idx, pos, v_half, w_half)
-    n, overlap, active = jj(geometry)(valid, pos_j, pos, r_j)
-    v_rel, arm_i = jj(rel_velocity)(vel_j, w_j, v_half, w_half, n, overlap, r_j)
-    normal, f_applied, force_n = jj(normal_creep)(cs.delta, cs.normal, overlap, active, n)
-    old = jj(projection)(cs.shear, active, n)
-    shear, f_t = jj(shear_creep)(old, v_rel, n)
-    f_cap = jj(coulomb)(f_t, f_applied)
-    force_t, torque_t = jj(reduction)(force_n, f_cap, arm_i, active)
-    new_nbrs = jj(rebuild)(pos, s.nbrs)
-    # half-list cost estimate: the scatter-add that would give each partner its reaction
-    half_j = jnp.where(s.nbrs.idx > jnp.arange(p_count)[:, None], s.nbrs.idx, p_count).T
+    j, valid = jj(slot_partners, static_argnums=1)(s.nbrs.idx, p_count)
+    g = jj(geometry)(j, valid, s.pos.T, s.vel.T, w_half)
+    state = jj(ct.reset)(cs, g.active)
+    du_n = jnp.where(g.active, g.overlap - state.delta, 0.0)
+    v_t = g.v_rel - ct.dot(g.v_rel, g.normal) * g.normal
+    old_t = state.shear  # the engine projects it to the contact plane first: same cost
+    new_nbrs = jj(rebuild)(s.pos, s.nbrs)
 
-    def scatter_half(hj, f_t, t_t):
-        """Add S * P / 2 pair forces and torques onto the partners (P, 3) by scatter-add."""
-        keep = hj < p_count
-        jh = jnp.where(keep, hj, 0).reshape(-1)
-        f = jnp.where(keep[None], jnp.broadcast_to(f_t[:, None, :], (3,) + hj.shape), 0.0)
-        t = jnp.where(keep[None], jnp.broadcast_to(t_t[:, None, :], (3,) + hj.shape), 0.0)
-        f = f.reshape(3, -1).T
-        t = t.reshape(3, -1).T
-        zero = jnp.zeros((p_count, 3), f.dtype)
-        return zero.at[jh].add(f, mode="promise_in_bounds"), zero.at[jh].add(
-            t, mode="promise_in_bounds"
-        )
+    def normal_step(st, du):
+        return ct.scalar_step(prep.normal, st, du, False)
+
+    def shear_step(st, du):
+        return ct.scalar_step(prep.shear, st, du, False, lead=1)
 
     tri_a = jnp.ones(TRIAD_ELEMENTS, dtype)
     tri_b = jnp.full(TRIAD_ELEMENTS, 0.5, dtype)
     return {
         TRIAD: (lambda a, b: 1.5 * a + b, (tri_a, tri_b)),
-        "integrate: kick + drift (+ spin kick)": (
-            integrate_first,
-            (s.pos, s.vel, s.force, s.omega, s.torque),
+        "maybe_rebuild: check + cond (not taken)": (parts.maybe_rebuild, (s.pos, s.nbrs, cs)),
+        "pair geometry (geometry.pair_geometry, stored: n, overlap, v_rel)": (
+            geometry,
+            (j, valid, s.pos.T, s.vel.T, w_half),
         ),
-        "maybe_rebuild: displacement check only": (check, (pos, s.nbrs.ref_pos)),
-        "maybe_rebuild: check + cond (not taken)": (maybe_rebuild, (pos, s.nbrs, cs)),
-        "neighbour rebuild (cell search)": (rebuild, (pos, s.nbrs)),
-        "history re-match (remap_contacts)": (remap, (s.nbrs.idx, new_nbrs.idx, cs)),
-        "rebuild + re-match (taken branch)": (
-            lambda p, nb, c: (lambda new: (new, remap(nb.idx, new.idx, c)))(rebuild(p, nb)),
-            (pos, s.nbrs, cs),
-        ),
-        "gathers of neighbour data (pos, vel, spin, radius)": (
-            gathers,
-            (s.nbrs.idx, pos, v_half, w_half),
-        ),
-        "geometry + minimum image (n, overlap, active)": (geometry, (valid, pos_j, pos, r_j)),
-        "relative velocity at the contact point (spin)": (
-            rel_velocity,
-            (vel_j, w_j, v_half, w_half, n, overlap, r_j),
-        ),
-        "normal creep step (reset, du_n, step, f_applied)": (
-            normal_creep,
-            (cs.delta, cs.normal, overlap, active, n),
-        ),
-        "shear history reset + projection to the plane": (projection, (cs.shear, active, n)),
-        "shear creep step (v_t, step)": (shear_creep, (old, v_rel, n)),
-        "Coulomb cap": (coulomb, (f_t, f_applied)),
-        "state write-back (reset of the new state)": (
-            write_back,
-            (overlap, normal, f_cap, shear.u_k, active),
-        ),
-        "force + torque reduction over slots": (reduction, (force_n, f_cap, arm_i, active)),
-        "integrate: final kick": (integrate_second, (v_half, w_half, force_t, torque_t)),
-        "pair_law as one function (normal..write-back)": (
+        "contact reset (contacts.reset)": (ct.reset, (cs, g.active)),
+        "normal creep step (contacts.scalar_step)": (normal_step, (state.normal, du_n)),
+        "shear creep step (contacts.scalar_step, lead 1)": (shear_step, (old_t, v_t * dt)),
+        "pair_law as one function (contacts.pair_law)": (
             pair_law,
-            (cs, n, overlap, v_rel, active),
+            (cs, g.normal, g.overlap, g.v_rel, g.active),
         ),
-        "whole step, one call (jit(sim.step))": (step, (s,)),
-        "whole step in the rollout (scan of 20) / 20": (steps20, (setup.material, s)),
-        PROTO + "the engine's step rebuilt from the pieces": (proto20(), (s,)),
-        PROTO + "1-D slot-major gathers": (proto20(gather_1d=True), (s,)),
-        PROTO + "materialised geometry (n, overlap, active, v_rel, arm)": (
-            proto20(materialize=True),
-            (s,),
+        "particle forces (StepParts.particle_forces: geometry + pair_law + slot sums)": (
+            particle_forces,
+            (cs, s.nbrs, s.pos, s.vel, w_half),
         ),
-        PROTO + "slot sums written out": (proto20(unrolled=True), (s,)),
-        PROTO + "1-D gathers + materialised geometry": (
-            proto20(gather_1d=True, materialize=True),
-            (s,),
+        "whole step, one call (jit(sim.step))": (lambda x: sim.step(prep, x), (s,)),
+        RSTEP: (steps20, (setup.material, s)),
+        "neighbour rebuild (cell search, neighbor_fns.build)": (rebuild, (s.pos, s.nbrs)),
+        "cell search: cell order stage (neighbors.cell_order)": (cell_order, (s.pos,)),
+        "cell search: all stages (neighbors.build_cell)": (build_cell, (s.pos, s.nbrs)),
+        "history re-match (simulate.remap_contacts)": (remap, (s.nbrs.idx, new_nbrs.idx, cs)),
+        "rebuild + re-match (taken branch)": (
+            lambda p, n_, c: (lambda new: (new, remap(n_.idx, new.idx, c)))(rebuild(p, n_)),
+            (s.pos, s.nbrs, cs),
         ),
-        SCATTER: (scatter_half, (half_j, force_t, torque_t)),
     }
 
 
@@ -1233,39 +1064,6 @@ def _profile_entry(worker: Worker, n: int) -> dict:
     return worker.profile_cache[n]
 
 
-def proto_report(worker: Worker, n: int, dump: str | None) -> dict:
-    """HLO of the combined prototype's loop, and every prototype's agreement with the
-    engine after 20 steps (max |difference| / max |value| of force, velocity, position)."""
-    import jax
-    import numpy as np
-
-    e = _profile_entry(worker, n)
-    fn, args = e["pieces"][PROTO + "1-D gathers + materialised geometry"]
-    text = jax.jit(fn).lower(*args).compile().as_text()
-    if dump:
-        Path(dump).write_text(text)
-    sys0 = e["sys0"]
-    out = analyse_hlo(text, 20, sys0.pos.shape[0], sys0.nbrs.idx.shape[1])
-    ref_fn, ref_args = e["pieces"][RSTEP]
-    ref = jax.jit(ref_fn)(*ref_args)
-
-    def mean_fn(s):
-        act = np.asarray(s.contacts.delta) > 0
-        return float(np.sum(np.where(act, np.maximum(np.asarray(s.contacts.normal.f), 0), 0)))
-
-    r_mean = float(np.mean(np.asarray(e["radius"])))
-    agree = {}
-    for name in PROTOS:
-        f, a = e["pieces"][name]
-        got = jax.jit(f)(*a)
-        agree[name] = {
-            "mean_fn": abs(mean_fn(got) / mean_fn(ref) - 1.0),
-            "pos": float(np.max(np.abs(np.asarray(got.pos) - np.asarray(ref.pos)))) / r_mean,
-        }
-    out["agreement"] = agree
-    return out
-
-
 def run_profile(args) -> None:
     load_start = loadavg()
     date = datetime.datetime.now().isoformat(timespec="seconds")
@@ -1277,7 +1075,7 @@ def run_profile(args) -> None:
         for dt in args.dtypes:
             pool.call(dt, {"cmd": "piece", "n": args.profile_n, "name": first, "target_s": 0.05})
         for r in range(args.repeats):
-            for name in PIECE_ORDER + PROTOS:
+            for name in PIECE_ORDER:
                 for dt in args.dtypes:
                     out = pool.call(
                         dt,
@@ -1299,14 +1097,6 @@ def run_profile(args) -> None:
                     "n": args.profile_n,
                     "steps": 50,
                     "dump": args.hlo_dump and f"{args.hlo_dump}.{dt}.hlo",
-                },
-            )
-            hlo[dt]["proto"] = pool.call(
-                dt,
-                {
-                    "cmd": "proto",
-                    "n": args.profile_n,
-                    "dump": args.hlo_dump and f"{args.hlo_dump}.proto.{dt}.hlo",
                 },
             )
     finally:
@@ -1331,47 +1121,29 @@ def run_profile(args) -> None:
     print(f"wrote {path}")
 
 
-PROTO = "prototype (scan of 20) / 20: "
-SCATTER = "half-list estimate: scatter-add of pair force + torque onto partners"
 RSTEP = "whole step in the rollout (scan of 20) / 20"
 TRIAD = "reference: triad 1.5 a + b over 2^23 elements"
 TRIAD_ELEMENTS = 2**23
 PIECE_ORDER = [
     TRIAD,
-    "integrate: kick + drift (+ spin kick)",
-    "maybe_rebuild: displacement check only",
     "maybe_rebuild: check + cond (not taken)",
-    "gathers of neighbour data (pos, vel, spin, radius)",
-    "geometry + minimum image (n, overlap, active)",
-    "relative velocity at the contact point (spin)",
-    "normal creep step (reset, du_n, step, f_applied)",
-    "shear history reset + projection to the plane",
-    "shear creep step (v_t, step)",
-    "Coulomb cap",
-    "state write-back (reset of the new state)",
-    "force + torque reduction over slots",
-    "integrate: final kick",
-    "pair_law as one function (normal..write-back)",
+    "pair geometry (geometry.pair_geometry, stored: n, overlap, v_rel)",
+    "contact reset (contacts.reset)",
+    "normal creep step (contacts.scalar_step)",
+    "shear creep step (contacts.scalar_step, lead 1)",
+    "pair_law as one function (contacts.pair_law)",
+    "particle forces (StepParts.particle_forces: geometry + pair_law + slot sums)",
     "whole step, one call (jit(sim.step))",
-    "whole step in the rollout (scan of 20) / 20",
-    "neighbour rebuild (cell search)",
-    "history re-match (remap_contacts)",
+    RSTEP,
+    "neighbour rebuild (cell search, neighbor_fns.build)",
+    "cell search: cell order stage (neighbors.cell_order)",
+    "cell search: all stages (neighbors.build_cell)",
+    "history re-match (simulate.remap_contacts)",
     "rebuild + re-match (taken branch)",
-    SCATTER,
 ]
-PROTOS = [
-    PROTO + "the engine's step rebuilt from the pieces",
-    PROTO + "1-D slot-major gathers",
-    PROTO + "materialised geometry (n, overlap, active, v_rel, arm)",
-    PROTO + "slot sums written out",
-    PROTO + "1-D gathers + materialised geometry",
-]
-# the pieces that make up one step without a rebuild (summed in the table)
-STEP_PIECES = PIECE_ORDER[1:2] + PIECE_ORDER[3:14]
-
-
-def _agree(ag) -> str:
-    return "" if ag is None else f"{ag['mean_fn']:.0e}; {ag['pos']:.0e}"
+# a step without rebuild: the rebuild check, then the particle forces (the rest of the step is
+# the kicks and the drift)
+STEP_PIECES = [PIECE_ORDER[1], PIECE_ORDER[7]]
 
 
 _SKIP = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
@@ -1399,8 +1171,9 @@ def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
         "",
         f"### Pieces of one step in isolation (n = {args.profile_n}, {p} particles, 8 slots)",
         "",
-        "Each piece jit-compiled on its own and called on precomputed inputs from a live state "
-        "(20 steps into the run);\nms per call: median over rounds of the per-round median "
+        "Each piece is one of the engine's own functions, jit-compiled on its own and called on "
+        "precomputed inputs\nfrom a live state (20 steps into the run); ms per call: median "
+        "over rounds of the per-round median "
         f"(rounds interleaved over pieces and dtypes, {args.repeats} rounds), and the minimum. "
         "`share` is\nthe median over the whole step in the rollout. MB in+out: the piece's "
         "arguments + outputs (`memory_analysis`),\nthe least traffic it can have; GB/s: that "
@@ -1428,7 +1201,11 @@ def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
         sb = sum(best[(k, d)] for k in STEP_PIECES)
         mb = sum(io[(k, d)] for k in STEP_PIECES) / 1e6
         cells.append(f"{s:.3f} | {sb:.3f} | {100 * s / whole[d]:.0f}% | {mb:.2f} | {mb / sb:.1f}")
-    lines.append("| sum of the pieces of a step without rebuild | " + " | ".join(cells) + " |")
+    lines.append(
+        "| maybe_rebuild + particle forces (a step without rebuild, less kicks and drift) | "
+        + " | ".join(cells)
+        + " |"
+    )
     lines += [
         "",
         "### Compiled loop body (XLA:CPU HLO of the rollout, 50 steps)",
@@ -1510,53 +1287,6 @@ def profile_md(res, hlo, args, info, date, load_start, load_end) -> str:
                     + h["branches"][i][bi]["inner"].get("sort", 0),
                 ),
             )
-    lines += [
-        "",
-        "The same counts for the prototype with 1-D gathers + materialised geometry (below; "
-        "its loop of 20 steps): "
-        + "; ".join(
-            f"{d}: {_kernels(hlo[d]['proto'])} kernels, "
-            f"{hlo[d]['proto']['body']['top'].get('fusion', 0)} fusions, "
-            f"{hlo[d]['proto']['body']['inner'].get('transpose', 0)} transposes and "
-            f"{hlo[d]['proto']['body']['inner'].get('gather', 0)} gathers in fusions, "
-            f"{hlo[d]['proto']['body']['fusions_reading_gathered']} fusions reading gathered "
-            f"data, {hlo[d]['proto']['body']['fusions_with_round']} with a minimum image, "
-            f"{_traffic(hlo[d]['proto']) / 1e6:.1f} MB per step"
-            for d in dts
-        )
-        + ".",
-        "",
-        "### Prototypes (measurements of proposals; NOT in the engine)",
-        "",
-        "The step rebuilt from the pieces above (same physics), in a `lax.scan` of 20 steps, "
-        "with one change each\n(and the two that help, together): "
-        "1-D slot-major gathers: `x[:, c].at[j.ravel()].get()` per component instead of the row "
-        "gather `x.T[:, j]`\n(XLA turns that into a particle-major `(P*S, 3)` gather read "
-        "transposed by every consumer);\n"
-        "materialised geometry: `n, overlap, active, v_rel, arm` stored once "
-        "(`fusion.materialize`, a no-op scatter)\ninstead of recomputed in every consumer "
-        "fusion; slot sums written out: `sum(x[:, k] for k in range(S))` instead\nof "
-        "`jnp.sum(x, axis=1)` (a reduction kernel). `agreement` after 20 steps vs the engine's "
-        "rollout: relative\ndifference of the mean applied normal force; max |position "
-        "difference| / R. (Net particle forces are\nsums of six nearly cancelling contact "
-        "forces, so they show rounding differences ~100x amplified.)",
-        "",
-        "| prototype | "
-        + " | ".join(f"{d} ms | {d} min | {d} x engine (median; min) | {d} agreement" for d in dts)
-        + " |",
-        "|---|" + "---:|---:|---:|---:|" * len(dts),
-    ]
-    for name in [RSTEP] + PROTOS:
-        cells = []
-        for d in dts:
-            ag = hlo[d]["proto"]["agreement"].get(name)
-            cells.append(
-                f"{med[(name, d)]:.3f} | {best[(name, d)]:.3f} | "
-                f"{med[(RSTEP, d)] / med[(name, d)]:.2f}; {best[(RSTEP, d)] / best[(name, d)]:.2f}"
-                f" | {_agree(ag)}"
-            )
-        label = "the engine (rollout)" if name == RSTEP else name[len(PROTO) :]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
     for d in dts:
         top_ops = ", ".join(
