@@ -762,13 +762,15 @@ def profile_pieces(setup, sys0, prep) -> dict:
     s, cs = sys0, sys0.contacts
     w_half = s.omega  # the live state's spins and velocities stand in for the half-step ones
 
-    def geometry(j, valid, pos_t, vel_t, spin):
+    lo_t = None if s.pos_lo is None else s.pos_lo.T  # float32: compensated positions
+
+    def geometry(j, valid, pos_t, lo_t, vel_t, spin):
         return pair_geometry(
-            pos_t, j, valid, rad, box, scene.periodic, vel_t=vel_t, spin=spin, store=True
+            pos_t, j, valid, rad, box, scene.periodic, lo_t=lo_t, vel_t=vel_t, spin=spin, store=True
         )
 
-    def particle_forces(c, nbrs, pos, vel, spin):
-        return parts.particle_forces(prep, c, nbrs, pos, None, vel, spin)
+    def particle_forces(c, nbrs, pos, pos_lo, vel, spin):
+        return parts.particle_forces(prep, c, nbrs, pos, pos_lo, vel, spin)
 
     def pair_law(c, n, overlap, v_rel, active):
         return ct.pair_law(prep.normal, prep.shear, c, n, overlap, v_rel, active, dt, prep.mu)
@@ -793,7 +795,7 @@ def profile_pieces(setup, sys0, prep) -> dict:
     # The chain of intermediates, evaluated once (jit'ed) to feed the pieces.
     jj = jax.jit
     j, valid = jj(slot_partners, static_argnums=1)(s.nbrs.idx, p_count)
-    g = jj(geometry)(j, valid, s.pos.T, s.vel.T, w_half)
+    g = jj(geometry)(j, valid, s.pos.T, lo_t, s.vel.T, w_half)
     state = jj(ct.reset)(cs, g.active)
     du_n = jnp.where(g.active, g.overlap - state.delta, 0.0)
     v_t = g.v_rel - ct.dot(g.v_rel, g.normal) * g.normal
@@ -813,7 +815,7 @@ def profile_pieces(setup, sys0, prep) -> dict:
         "maybe_rebuild: check + cond (not taken)": (parts.maybe_rebuild, (s.pos, s.nbrs, cs)),
         "pair geometry (geometry.pair_geometry, stored: n, overlap, v_rel)": (
             geometry,
-            (j, valid, s.pos.T, s.vel.T, w_half),
+            (j, valid, s.pos.T, lo_t, s.vel.T, w_half),
         ),
         "contact reset (contacts.reset)": (ct.reset, (cs, g.active)),
         "normal creep step (contacts.scalar_step)": (normal_step, (state.normal, du_n)),
@@ -824,7 +826,7 @@ def profile_pieces(setup, sys0, prep) -> dict:
         ),
         "particle forces (StepParts.particle_forces: geometry + pair_law + slot sums)": (
             particle_forces,
-            (cs, s.nbrs, s.pos, s.vel, w_half),
+            (cs, s.nbrs, s.pos, s.pos_lo, s.vel, w_half),
         ),
         "whole step, one call (jit(sim.step))": (lambda x: sim.step(prep, x), (s,)),
         RSTEP: (steps20, (setup.material, s)),
