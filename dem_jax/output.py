@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import re
 import sys
@@ -218,3 +219,15 @@ def write_walls(fh: h5py.File, walls: tuple, records: dict) -> None:
         for end in ("a", "b"):
             if i in records.get(end, {}):
                 w.create_dataset(end, data=np.asarray(records[end][i]))
+
+
+def json_safe(obj):
+    """``obj`` (nested lists/dicts/tuples of numbers) with every non-finite float as None: JSON
+    has no NaN or Infinity, and a consumer must see "undefined", not a number."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

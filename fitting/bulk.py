@@ -27,11 +27,11 @@ Method.
   k = 2N + 2 model parameters + 1 variance. The residual sum of squares is floored at a
   relative rms of :data:`RESOLUTION` (1e-9): below that the fit only chases rounding, and the
   criterion then falls back on the penalty (the smaller N).
-* Uncertainty: Gauss--Newton approximation at the optimum. With Jr = d r / d theta
-  (``jax.jacfwd``), s^2 = RSS/(n - p) and cov(theta) = s^2 (Jr^T Jr)^-1; natural parameters
-  by the delta method, se(x) = x se(log x). The correlation matrix is the same in both
-  parametrisations. When Jr^T Jr is singular (an over-parametrised N) the standard errors are
-  ``inf`` and the correlation ``nan``.
+* Uncertainty: Gauss--Newton approximation at the optimum (:mod:`fitting.uncertainty`): with
+  Jr = d r / d theta (``jax.jacfwd``), s^2 = RSS/(n - p) and cov(theta) = s^2 (Jr^T Jr)^-1;
+  natural parameters by the delta method, se(x) = x se(log x). The correlation matrix is the
+  same in both parametrisations. When Jr^T Jr is singular (an over-parametrised N) the
+  standard errors are ``inf`` and the correlation ``nan``.
 
 Precision: the fit runs in float64 inside a ``with jax.enable_x64(True):`` block (in jax 0.10
 the context manager is ``jax.enable_x64``; there is no ``jax.experimental.enable_x64``).
@@ -56,6 +56,7 @@ import numpy as np
 import optax
 
 from dem_jax.creep import CreepParams, history_response, history_response_form
+from fitting.uncertainty import gauss_newton
 
 CRITERIA = ("aicc", "bic", "aic")
 WEIGHTINGS = ("relative", "absolute")
@@ -436,21 +437,9 @@ def _sorted_theta(theta: np.ndarray, n: int) -> np.ndarray:
 def _uncertainty(theta, t, y, w, n, h=()):
     """(se of natural params, correlation, cond) from the Gauss--Newton approximation."""
     mask = jnp.ones(n)
-    jr = np.asarray(jax.jacfwd(_residual)(jnp.asarray(theta), t, y, w, mask, *h))
-    r = np.asarray(_residual(jnp.asarray(theta), t, y, w, mask, *h))
-    p = theta.shape[0]
-    dof = max(r.shape[0] - p, 1)
-    s2 = float(r @ r) / dof
-    jtj = jr.T @ jr
-    lam = np.linalg.eigvalsh(jtj)
-    cond = float(lam[-1] / lam[0]) if lam[0] > 0 else math.inf
-    if not (np.isfinite(cond) and cond < 1e14):
-        return np.full(p, np.inf), np.full((p, p), np.nan), cond
-    cov = s2 * np.linalg.inv(jtj)
-    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(sd, sd)
-    np.fill_diagonal(corr, 1.0)
+    jr = jax.jacfwd(_residual)(jnp.asarray(theta), t, y, w, mask, *h)
+    r = _residual(jnp.asarray(theta), t, y, w, mask, *h)
+    sd, corr, cond = gauss_newton(jr, r)
     return np.exp(theta) * sd, corr, cond
 
 

@@ -65,6 +65,7 @@ from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import bodies, check_dim, material_from_cfg, scene_from_cfg
 from dem_jax.scenes.setup import Setup
 from dem_jax.simulate import check_dt, stable_dt
+from fitting.uncertainty import gauss_newton
 
 NAMES = ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin")
 
@@ -87,9 +88,13 @@ def _theta(p: creep.CreepParams) -> np.ndarray:
     )
 
 
+def _split(x, n: int) -> creep.CreepParams:
+    """A flat vector in theta order as a law's fields (values, or their standard errors)."""
+    return creep.CreepParams(x[0], x[1], x[2 : 2 + n], x[2 + n : 2 + 2 * n])
+
+
 def _params(theta, n: int) -> creep.CreepParams:
-    e = jnp.exp(theta)
-    return creep.CreepParams(e[0], e[1], e[2 : 2 + n], e[2 + n : 2 + 2 * n])
+    return _split(jnp.exp(theta), n)
 
 
 def law_dict(p: creep.CreepParams) -> dict:
@@ -184,10 +189,29 @@ class Problem:
     free: np.ndarray  # bool mask over theta
     theta_fixed: np.ndarray
     simulate: Callable  # theta -> D_sim at the (shifted) data times (history: the strain)
-    loss: Callable  # theta -> scalar, mean squared relative residual
-    residuals: Callable | None = None  # theta -> weighted residual vector (sum of squares = loss)
+    # (theta, d_data) -> weighted residual vector: the data an argument, so that one compiled
+    # program serves every curve on the same scene and data times (:meth:`with_data`)
+    residuals_of: Callable | None = None
     jitted: dict = dataclasses.field(default_factory=dict)  # compiled functions, kept per problem
     stress: np.ndarray | None = None  # the data's stress history (Pa): d_data is then a strain
+
+    def residuals(self, theta):
+        """Weighted residual vector at the data (sum of squares = :meth:`loss`)."""
+        return self.residuals_of(theta, jnp.asarray(self.d_data))
+
+    def loss(self, theta):
+        """Scalar: mean squared relative residual over the points the fit uses."""
+        r = self.residuals(theta)
+        return jnp.sum(r * r)
+
+    def with_data(self, d_data) -> Problem:
+        """The same problem with another curve at the same times (a noise realisation, a
+        repeat test): shares the compiled Levenberg–Marquardt programs. Under a stress
+        history the residual weights stay those of the original data."""
+        d_data = np.asarray(d_data, float)
+        if d_data.shape != self.d_data.shape:
+            raise ValueError(f"with_data: shape {d_data.shape}, expected {self.d_data.shape}")
+        return dataclasses.replace(self, d_data=d_data)
 
     def relative(self, d_sim) -> np.ndarray:
         """Relative residual of a simulated curve at the data times: d_sim / d - 1, or, under a
@@ -310,7 +334,6 @@ def make_problem(
     roll = make_rollout(setup.sim, setup.measure, setup.record_every, n_rec, checkpoint)
     t_query = jnp.asarray(t_data + 0.5 * ramp)
     w = jnp.asarray(mask / max(mask.sum(), 1))
-    dd = jnp.asarray(d_data)
     # under a history: strain = compliance (strain / reference stress) x reference stress
     scale = 1.0 if stress is None else float(np.max(np.abs(stress)))
     problem = Problem(
@@ -322,7 +345,6 @@ def make_problem(
         shear_ratio if has_shear else None,
         free_mask,
         theta0,
-        None,
         None,
         stress=stress,
     )
@@ -340,16 +362,12 @@ def make_problem(
 
         sw = sw * jnp.asarray(residual_weights(d_data, stress, "relative"))
 
-    def residuals(theta):
+    def residuals_of(theta, d):
         if stress is not None:
-            return sw * (simulate(theta) - dd)
-        return sw * (simulate(theta) / dd - 1.0)
+            return sw * (simulate(theta) - d)
+        return sw * (simulate(theta) / d - 1.0)
 
-    def loss(theta):
-        r = residuals(theta)
-        return jnp.sum(r * r)
-
-    problem.simulate, problem.loss, problem.residuals = simulate, loss, residuals
+    problem.simulate, problem.residuals_of = simulate, residuals_of
     problem.check_step(theta0, "the starting contact law")
     return problem
 
@@ -494,6 +512,39 @@ def refine(
     return RefineResult(np.asarray(full(best_z)), losses, gnorms, events, time.perf_counter() - t0)
 
 
+def _residual_jacobian(problem: Problem, free_idx) -> tuple[Callable, Callable]:
+    """Compiled (z, theta, d_data) -> residuals and their forward-mode Jacobian over the free
+    log parameters z = theta[free_idx]; built once per problem (and its :meth:`Problem.with_data`
+    copies) and set of free parameters, so multi-start and :func:`uncertainty` reuse them."""
+    key = ("lm", tuple(int(i) for i in free_idx))
+    if key not in problem.jitted:
+
+        def res_b(z, b, d):
+            return problem.residuals_of(b.at[free_idx].set(z), d)
+
+        problem.jitted[key] = (jax.jit(res_b), jax.jit(jax.jacfwd(res_b)))
+    return problem.jitted[key]
+
+
+def uncertainty(problem: Problem, theta) -> tuple[np.ndarray, np.ndarray, float]:
+    """Gauss–Newton uncertainty of the fitted law (:func:`fitting.uncertainty.gauss_newton`).
+
+    Returns (se_theta (p,): standard errors of the log parameters, 0 for the fixed ones;
+    correlation (f, f) of the f free parameters in theta order; condition number of Jr^T Jr).
+    The residual variance comes from the fit itself (the points the loss uses), so the errors
+    are those of this packing's fit to these data: the sample (packing) error is not in them.
+    """
+    free_idx = np.nonzero(problem.free)[0]
+    res_b, jac_b = _residual_jacobian(problem, free_idx)
+    theta = jnp.asarray(theta)
+    z = theta[free_idx]
+    d = jnp.asarray(problem.d_data)
+    sd, corr, cond = gauss_newton(jac_b(z, theta, d), res_b(z, theta, d), int(problem.mask.sum()))
+    se = np.zeros(theta.shape[0])
+    se[free_idx] = sd
+    return se, corr, cond
+
+
 def levenberg_marquardt(
     problem: Problem,
     theta0,
@@ -522,20 +573,15 @@ def levenberg_marquardt(
     def full(z):
         return base.at[free_idx].set(z)
 
-    key = ("lm", tuple(int(i) for i in free_idx))
-    if key not in problem.jitted:  # compiled once per problem: multi-start reuses them
+    res_b, jac_b = _residual_jacobian(problem, free_idx)
 
-        def res_b(z, b):
-            return problem.residuals(b.at[free_idx].set(z))
-
-        problem.jitted[key] = (jax.jit(res_b), jax.jit(jax.jacfwd(res_b)))
-    res_b, jac_b = problem.jitted[key]
+    d = jnp.asarray(problem.d_data)
 
     def res_fn(z):
-        return res_b(z, base)
+        return res_b(z, base, d)
 
     def jac_fn(z):
-        return jac_b(z, base)
+        return jac_b(z, base, d)
 
     z = jnp.asarray(np.asarray(theta0)[free_idx])
     lo, hi = np.asarray(z) - math.log(bound), np.asarray(z) + math.log(bound)
@@ -699,6 +745,24 @@ class DemFit:
     seconds: float
     starts: list = dataclasses.field(default_factory=list)  # per start: theta0, theta, loss
     best_start: int = 0
+    se_theta: np.ndarray | None = None  # (p,) standard errors of log parameters (0: fixed)
+    correlation: np.ndarray | None = None  # (f, f) over the free parameters, theta order
+    condition: float = math.nan  # of Jr^T Jr at the optimum
+
+    @property
+    def param_names(self) -> list[str]:
+        """Names of the free parameters, the rows of :attr:`correlation`."""
+        n = self.problem.n_kelvin
+        names = ["k_maxwell", "c_maxwell"]
+        names += [f"k_kelvin[{i}]" for i in range(n)] + [f"c_kelvin[{i}]" for i in range(n)]
+        return [nm for nm, f in zip(names, self.problem.free, strict=True) if f]
+
+    @property
+    def normal_se(self) -> creep.CreepParams:
+        """Standard errors of the normal law's parameters (SI, same shape as :attr:`normal`;
+        0 for a parameter held fixed): se(x) = x se(log x)."""
+        se = np.exp(np.asarray(self.refine.theta)) * np.asarray(self.se_theta)
+        return _split(se, self.problem.n_kelvin)
 
     @property
     def normal(self) -> creep.CreepParams:
@@ -791,4 +855,6 @@ def fit_dem(
         for th, r, v in zip(thetas, results, losses, strict=True)
     ]
     d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
-    return DemFit(prob, bulk, guess, rho, res, d_fit, time.perf_counter() - t0, report, best)
+    se, corr, cond = uncertainty(prob, res.theta)
+    seconds = time.perf_counter() - t0
+    return DemFit(prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond)

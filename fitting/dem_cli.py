@@ -20,7 +20,9 @@ scene config it gives (the scene's schema) and the stable explicit step; the ste
 again at every law the fit simulates (docs/stability.md).
 
 Output: one JSON line with ``normal`` and ``shear`` laws (k_maxwell, c_maxwell, k_kelvin,
-c_kelvin, SI), ``rms_residual`` (1/Pa) of the bulk curve, ``dt`` (s) and ``scene_toml``; HDF5
+c_kelvin, SI), ``normal_se`` (their Gauss–Newton standard errors, :func:`fitting.dem.uncertainty`),
+``correlation`` / ``param_names`` (free parameters), ``rms_residual`` (1/Pa) of the bulk curve,
+``dt`` (s) and ``scene_toml``; HDF5
 (layout in :func:`write_dem_h5`); ``OUT.scene.toml``, the scene as the fit ran it with the
 fitted law (``dem-jax run OUT.scene.toml`` re-runs it); a PNG of data vs simulation when
 matplotlib is installed.
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from dem_jax.config import ConfigError, Field, load_toml
+from dem_jax.output import json_safe
 
 DEM_SCHEMA_FIT = {
     "mode": Field(str, "dem", choices=("bulk", "dem")),
@@ -138,6 +141,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     summary = {
         "normal": dem.law_dict(fit.normal),
         "shear": dem.law_dict(fit.shear) if fit.shear is not None else None,
+        "normal_se": json_safe(dem.law_dict(fit.normal_se)),
+        "correlation": json_safe(np.asarray(fit.correlation).tolist()),
+        "param_names": fit.param_names,
         "rms_residual": fit.rms_residual,
         "rms_relative": fit.rms_relative,
         "n_kelvin": prob.n_kelvin,
@@ -208,6 +214,8 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
     starts/ (only with fit.starts > 1): theta0, theta (starts, p) log parameters before and
       after each start's refinement, loss (starts,) final loss (inf: non-finite); attr best
     parameters/normal/, parameters/shear/: k_maxwell, c_maxwell, k_kelvin, c_kelvin (SI)
+    parameters/normal_se/: their standard errors (0: held fixed; NaN: undetermined);
+    parameters/correlation: (f, f) over the free parameters, attr param_names (JSON list)
     sensitivity/: per particle, d loss / d parameter (k_maxwell (P,), c_maxwell (P,),
       k_kelvin (P, N), c_kelvin (P, N)) and *_log (times the parameter: d loss / d log p);
       positions (P, dim) of the particles at t = 0 for mapping
@@ -247,13 +255,15 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
             st["loss"] = np.asarray([s["loss"] for s in info["starts"]])
             st.attrs["best"] = info["best_start"]
         p = fh.create_group("parameters")
-        for name in ("normal", "shear"):
+        for name in ("normal", "shear", "normal_se"):
             law = summary[name]
             if law is None:
                 continue
             gg = p.create_group(name)
             for k, v in law.items():
-                gg[k] = np.asarray(v)
+                gg[k] = np.asarray(v, float)  # a null standard error: NaN
+        corr = p.create_dataset("correlation", data=np.asarray(summary["correlation"], float))
+        corr.attrs["param_names"] = json.dumps(summary["param_names"])
         if sens is not None:
             s = fh.create_group("sensitivity")
             for k, v in sens.items():

@@ -121,8 +121,16 @@ plot = false
     assert out["rms_relative"] < 0.01
     fitted = np.array([out["normal"]["k_maxwell"], *out["normal"]["k_kelvin"]])
     np.testing.assert_allclose(fitted, [1e3, 2e3], rtol=0.02)
+    # uncertainty: same shape as the law, the CLI's numbers are the library's
+    se = out["normal_se"]
+    assert len(se["k_kelvin"]) == len(out["normal"]["k_kelvin"]) == 1
+    assert out["param_names"] == ["k_maxwell", "c_maxwell", "k_kelvin[0]", "c_kelvin[0]"]
+    assert np.shape(out["correlation"]) == (4, 4)
     with h5py.File(tmp_path / "fit.h5") as fh:
         assert fh.attrs["mode"] == "dem"
+        assert float(fh["parameters/normal_se/k_maxwell"][()]) == se["k_maxwell"]
+        np.testing.assert_allclose(fh["parameters/correlation"][()], out["correlation"])
+        assert json.loads(fh["parameters/correlation"].attrs["param_names"]) == out["param_names"]
         assert fh["sensitivity"]["k_maxwell"].shape == (36,)
         assert fh["sensitivity"]["k_kelvin"].shape == (36, 1)
         assert fh["fit"]["compliance_per_Pa"].shape == T_DATA.shape
@@ -191,3 +199,41 @@ def test_dem_fit_of_a_creep_recovery_curve_runs_the_data_history(raw):
     err = np.exp(fit.refine.theta) / np.exp(dem._theta(TRUE)) - 1.0
     assert np.max(np.abs(err)) < 0.02, err
     assert fit.rms_relative < 1e-3
+
+
+# --------------------------------------------------------------------------- uncertainty
+
+
+def _noisy(synthetic, noise: float, seed: int) -> np.ndarray:
+    return synthetic * (1.0 + noise * np.random.default_rng(seed).standard_normal(synthetic.shape))
+
+
+def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
+    """1 % relative noise on the synthetic curve, 8 seeds, LM from the true law over log
+    k_maxwell and log c_kelvin (the other two held at the truth). The reported standard errors
+    agree with the scatter of the fitted values within a factor 1.8 (8 seeds: the sample
+    standard deviation is itself uncertain by ~27 %; measured ratios 0.9-1.3), every fit is
+    within 3 se of the truth, the residual rms is the noise put in, the correlation matrix is
+    a correlation matrix, and a parameter held fixed reports se = 0."""
+    free = ["k_maxwell", "c_kelvin"]
+    prob = dem.make_problem(raw, T_DATA, synthetic, TRUE, None, free=free, overrides=OV)
+    idx = np.nonzero(prob.free)[0]
+    fits, ses = [], []
+    for seed in range(8):
+        p = prob.with_data(_noisy(synthetic, 0.01, seed))  # shares the compiled LM programs
+        res = dem.levenberg_marquardt(p, p.theta_fixed, max_iter=4)
+        se, corr, cond = dem.uncertainty(p, res.theta)
+        assert np.all(se[~prob.free] == 0.0) and np.all(se[idx] > 0) and np.isfinite(cond)
+        assert corr.shape == (2, 2) and abs(corr[0, 1]) <= 1.0
+        np.testing.assert_allclose(corr, corr.T, atol=1e-12)
+        np.testing.assert_allclose(np.diag(corr), 1.0)
+        # 25 points, 2 parameters: an rms of sqrt(23/25) x 1 % expected
+        r = p.relative(np.asarray(jax.jit(p.simulate)(jnp.asarray(res.theta))))
+        assert 0.006 < np.sqrt(np.mean(r**2)) < 0.014
+        fits.append(res.theta)
+        ses.append(se)
+    fits, ses = np.array(fits)[:, idx], np.array(ses)[:, idx]
+    z = (fits - dem._theta(TRUE)[idx]) / ses
+    assert np.all(np.abs(z) < 3.0), z
+    ratio = np.std(fits, axis=0, ddof=1) / np.mean(ses, axis=0)
+    assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
