@@ -212,9 +212,9 @@ def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
     """1 % relative noise on the synthetic curve, 8 seeds, LM from the true law over log
     k_maxwell and log c_kelvin (the other two held at the truth). The reported standard errors
     agree with the scatter of the fitted values within a factor 1.8 (8 seeds: the sample
-    standard deviation is itself uncertain by ~27 %; measured ratios 0.9-1.3), every fit is
-    within 3 se of the truth, the residual rms is the noise put in, the correlation matrix is
-    a correlation matrix, and a parameter held fixed reports se = 0."""
+    standard deviation is itself uncertain by ~27 %; measured ratios 1.28 and 1.22), the fits
+    lie within a few se of the truth, the residual rms is the noise put in, the correlation
+    matrix is a correlation matrix, and a parameter held fixed reports se = 0."""
     free = ["k_maxwell", "c_kelvin"]
     prob = dem.make_problem(raw, T_DATA, synthetic, TRUE, None, free=free, overrides=OV)
     idx = np.nonzero(prob.free)[0]
@@ -234,6 +234,8 @@ def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
         ses.append(se)
     fits, ses = np.array(fits)[:, idx], np.array(ses)[:, idx]
     z = (fits - dem._theta(TRUE)[idx]) / ses
-    assert np.all(np.abs(z) < 3.0), z
+    # 16 z-values, t-distributed with 23 dof: all within 4 and most within 2 (measured: max
+    # 3.15, 14 of 16 within 2); se off by 2x would put ~1/3 of them beyond 2
+    assert np.all(np.abs(z) < 4.0) and np.mean(np.abs(z) < 2.0) >= 0.75, z
     ratio = np.std(fits, axis=0, ddof=1) / np.mean(ses, axis=0)
     assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
