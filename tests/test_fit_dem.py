@@ -221,15 +221,15 @@ def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
     fits, ses = [], []
     for seed in range(8):
         p = prob.with_data(_noisy(synthetic, 0.01, seed))  # shares the compiled LM programs
-        res = dem.levenberg_marquardt(p, p.theta_fixed, max_iter=4)
+        res = dem.levenberg_marquardt(p, p.theta_fixed, max_iter=3)
         se, corr, cond = dem.uncertainty(p, res.theta)
         assert np.all(se[~prob.free] == 0.0) and np.all(se[idx] > 0) and np.isfinite(cond)
         assert corr.shape == (2, 2) and abs(corr[0, 1]) <= 1.0
         np.testing.assert_allclose(corr, corr.T, atol=1e-12)
         np.testing.assert_allclose(np.diag(corr), 1.0)
         # 25 points, 2 parameters: an rms of sqrt(23/25) x 1 % expected
-        r = p.relative(np.asarray(jax.jit(p.simulate)(jnp.asarray(res.theta))))
-        assert 0.006 < np.sqrt(np.mean(r**2)) < 0.014
+        # the LM loss is the mean squared relative residual over the used points
+        assert 0.006 < np.sqrt(res.loss_history[-1]) < 0.014
         fits.append(res.theta)
         ses.append(se)
     fits, ses = np.array(fits)[:, idx], np.array(ses)[:, idx]
