@@ -62,7 +62,9 @@ from dem_jax.load_history import load_factor
 GAP = 1e-6  # contacts within GAP * mean radius of touching count in the Newton operator
 REG = 1e-4  # operator regularisation relative to the mean Jacobi diagonal (module docstring)
 ETA = 1e-3  # Krylov tolerance of a Newton system relative to its right-hand side (inexact)
-LINE_SEARCH = 8  # most halvings of a Newton step
+LINE_SEARCH = 8  # most residual evaluations of a line search (:func:`line_search`)
+MOVE = 0.25  # line search: most distance an unknown moves per Newton iteration, x skin
+SLOPE = 0.1  # line search: stop at |energy slope| <= SLOPE x its value at the Newton iterate
 TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there
 TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
 
@@ -115,6 +117,7 @@ class Problem(NamedTuple):
     contacts: object
     dt: jax.Array
     time: jax.Array
+    evaluate: object = None
 
 
 # --------------------------------------------------------------------------- time grid
@@ -279,10 +282,10 @@ def bicgstab(matvec, b, minv, atol, maxiter):
 # --------------------------------------------------------------------------- the step
 
 
-def line_search(res, z, dz, r2):
+def backtrack(res, z, dz, r2):
     """The step alpha dz, alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH), first to lower |R|_2
-    by the Armijo margin (the last tried otherwise): a Newton step across many contacts that
-    change status (tension rule, slip) can raise the residual."""
+    by the Armijo margin (the last tried otherwise): the fallback of :func:`line_search` when
+    dz is not a descent direction of the step's energy."""
 
     def norm(a):
         r = res(z + a * dz)
@@ -299,6 +302,65 @@ def line_search(res, z, dz, r2):
     one = jnp.ones((), z.dtype)
     a, *_ = jax.lax.while_loop(cond, body, (one, norm(one), jnp.zeros((), jnp.int32)))
     return a * dz
+
+
+def line_search(res, z, dz, r, max_move=jnp.inf):
+    """The step alpha dz along the Newton direction dz from z (residual r = R(z)): a line
+    search on the step's energy E (R = -grad E: module docstring), whose slope along the line
+    is phi'(a) = -R(z + a dz) . dz. The tension rule, contacts that open and contacts that form
+    are kinks of R but E stays convex and C1 across them (each contact's energy is the
+    integral of max(f, 0)), so phi' is continuous and increasing: alpha = 1 when phi'(1) <= 0
+    (the full step does not overshoot the minimum), else the root of phi' in (0, 1) by
+    regula falsi (Illinois), stopped at |phi'| <= SLOPE |phi'(0)| or after LINE_SEARCH
+    evaluations. A search on |R|_2 instead (the earlier rule) stalls where a step crosses a
+    kink: |R|_2 jumps there although E decreases (measured: the 100-sphere compression test
+    with spin, Newton stuck at 1e-5 of the load while the full step changed two contacts).
+    Falls back to :func:`backtrack` when dz is not a descent direction (phi'(0) >= 0: an
+    inexact BiCGStab solve of a non-symmetric tangent).
+
+    ``max_move`` (m): the search runs on [0, a_max], a_max = min(1, max_move / max|dz|), so no
+    unknown moves more than that per Newton iteration. Where a contact is about to form (or
+    every contact of the lattice at t = 0 is touching) the tangent does not see it, and dz moves
+    the free body by load / regularisation, far beyond the contact: the cap keeps such an
+    iterate inside the neighbour list's skin and away from bodies it does not touch."""
+    dtype = z.dtype
+    big = jnp.max(jnp.abs(dz))
+    dz = dz * jnp.minimum(1.0, max_move / jnp.where(big > 0, big, 1.0))
+
+    def slope(a):
+        s = -_dot(res(z + a * dz), dz)
+        return jnp.where(jnp.isfinite(s), s, jnp.inf)  # a non-finite residual: overshoot
+
+    g0 = -_dot(r, dz)
+    one = jnp.ones((), dtype)
+    g1 = slope(one)
+
+    def cond(c):
+        _, _, _, _, _, g, i, _ = c
+        full = (i == 1) & (g <= 0)  # the full step stays short of the minimum: take it
+        return ~full & (jnp.abs(g) > SLOPE * jnp.abs(g0)) & (i < LINE_SEARCH)
+
+    def body(c):
+        lo, g_lo, hi, g_hi, a, g, i, side = c
+        w = hi - lo
+        a = lo - g_lo * w / jnp.where(jnp.isfinite(g_hi), g_hi - g_lo, jnp.inf)
+        a = jnp.where(jnp.isfinite(g_hi), a, 0.5 * (lo + hi))
+        a = jnp.clip(a, lo + 0.01 * w, hi - 0.01 * w)
+        g = slope(a)
+        right = g > 0
+        # Illinois: halve the kept end's slope when the same end moved twice in a row
+        g_lo_n = jnp.where(right & (side > 0), 0.5 * g_lo, g)
+        g_hi_n = jnp.where(~right & (side < 0), 0.5 * g_hi, g)
+        lo, g_lo = jnp.where(right, lo, a), jnp.where(right, g_lo_n, g)
+        hi, g_hi = jnp.where(right, a, hi), jnp.where(right, g, g_hi_n)
+        return lo, g_lo, hi, g_hi, a, g, i + 1, jnp.where(right, 1, -1).astype(jnp.int32)
+
+    zero = jnp.zeros((), dtype)
+    init = (zero, g0, one, g1, one, g1, jnp.ones((), jnp.int32), jnp.zeros((), jnp.int32))
+    _, _, _, _, a, g, _, _ = jax.lax.while_loop(cond, body, init)
+    return jax.lax.cond(
+        g0 < 0, lambda _: a * dz, lambda _: backtrack(res, z, dz, jnp.sqrt(_dot(r, r))), None
+    )
 
 
 def _step_coeffs(scene, prep, dt_n):
@@ -351,19 +413,37 @@ def make_step(scene, parts):
             inc = jnp.where(ctrl_mask, inc.at[ctrl_w, ctrl_c].set(dw), inc)
         return wst._replace(origin=wst.origin + inc, velocity=inc / dt_n)
 
-    def evaluate(prep, sys, nbrs, cs, z, dt_n, t_new):
+    def touching(prep, sys, nbrs, cs, dt_n):
+        """The contacts touching (overlap >= 0) at the start of the step, (S, P) and (W, P):
+        only those get a shear increment in it. A contact that closes a gap within the step
+        starts at rest in shear (its tangential motion before touching is not its own), so its
+        shear force grows from zero with the overlap, as its normal force does: the residual
+        stays continuous where a contact forms (with the whole step's tangential increment it
+        jumped there, and Newton stalled at the jump: the 100-sphere compression test with
+        spin, contacts forming in the ramp). The explicit step's dt makes the difference
+        negligible there; it keeps its rule."""
+        zero = jnp.zeros_like(sys.pos)
+        w0 = None if sys.omega is None else jnp.zeros_like(sys.omega)
+        pf0 = parts.particle_forces(prep, cs, nbrs, sys.pos, None, zero, w0, dt_n)
+        touch_w = None
+        if walls:
+            rad = jnp.asarray(scene.radius, sys.pos.dtype)
+            touch_w = wl.geometry(walls, sys.walls, sys.pos.T, rad)[0] >= 0
+        return pf0.overlap >= 0, touch_w
+
+    def evaluate(prep, sys, nbrs, cs, touch, z, dt_n, t_new):
         """Every force of the state ``z``: (residual R (flat, N), particle forces, wall
         results, walls)."""
         dx, dth, dw = split(z)
         pos = parts.wrap(sys.pos + dx)
         w = None if dth is None else dth / dt_n
-        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n)
+        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0])
         force, torque, wall = pf.force, pf.torque, None
         wst, wf = None, None
         if walls:
             wst = moved_walls(sys.walls, dw, dt_n)
             force, torque, wcs, wst, wf, rw, geo = parts.wall_forces(
-                prep, sys.wall_contacts, wst, pf, dt_n
+                prep, sys.wall_contacts, wst, pf, dt_n, touch[1]
             )
             wall = (wcs, wf, rw, geo)
         f = force.T  # (P, dim)
@@ -388,7 +468,11 @@ def make_step(scene, parts):
 
     def near_contacts(prep, pf, wall):
         """The contacts about to form (overlap in (-GAP r, 0]), as their normal step stiffness
-        (S, P) and (W, P), 0 elsewhere (see :func:`near_operator`). Not the contacts in
+        (S, P) and (W, P), 0 elsewhere: counted in the Jacobi diagonal (preconditioner and the
+        regularisation's scale: at the lattice's first step every contact is touching and the
+        exact diagonal is zero), never in the operator: there their spring held a pair that had
+        to close apart (Newton stalled at 1e-5 of the load, 100 spheres with spin). Not the
+        contacts in
         tension (overlapping, element force < 0, applied force 0): counting those too made
         Newton converge linearly (100 spheres, compression: 20 systems per step instead of
         1-4) where the exact tangent with the line search converges in a few."""
@@ -403,34 +487,6 @@ def make_step(scene, parts):
             kw = creep.step_stiffness(prep.wall_normal)
             near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * kw
         return jax.lax.stop_gradient(near), jax.lax.stop_gradient(near_w)
-
-    def near_operator(pf, wall, near, near_w, v):
-        """-(dR/dz) v of normal springs at the contacts about to form, (flat): added to the
-        Newton operator only (module docstring), it keeps a touching contact from reading as a
-        free direction."""
-        dx = v[:n_x].reshape(p_count, dim).T  # (dim, P)
-        n, j = jax.lax.stop_gradient(pf.normal), pf.partner
-        j = jnp.where(j < p_count, j, 0)
-        dv = dx[:, j] - dx[:, None, :]
-        s = sum(dv[c] * n[c] for c in range(dim)) * near  # (S, P)
-        out_x = jnp.stack([-jnp.sum(s * n[c], 0) for c in range(dim)])
-        out_w = None
-        if walls:
-            nw = jax.lax.stop_gradient(wall[3][1])  # (dim, W, P)
-            dw_full = jnp.zeros((len(walls), dim), v.dtype)
-            if n_w:
-                dw_full = dw_full.at[ctrl_w, ctrl_c].set(v[n_x + n_r :])
-            dvw = dw_full.T[:, :, None] - dx[:, None, :]  # (dim, W, P)
-            sw = sum(dvw[c] * nw[c] for c in range(dim)) * near_w  # (W, P)
-            out_x = out_x - jnp.stack([jnp.sum(sw * nw[c], 0) for c in range(dim)])
-            if n_w:
-                out_w = jnp.stack([jnp.sum(sw[w] * nw[c, w]) for w, c in ctrl])
-        pieces = [out_x.T.reshape(-1)]
-        if n_r:
-            pieces.append(jnp.zeros((n_r,), v.dtype))
-        if n_w:
-            pieces.append(out_w)
-        return jnp.concatenate(pieces)
 
     def jacobi(prep, pf, wall, near, near_w, dt_n):
         """Diagonal (flat, N/m) of -J from the contacts' step stiffnesses and normals (the
@@ -506,32 +562,35 @@ def make_step(scene, parts):
         z0 = st.increment * (dt_n / st.dt)  # warm start: the last increment, rescaled
         pos_pred = parts.wrap(sys.pos + split(z0)[0])
         nbrs, cs = parts.maybe_rebuild(pos_pred, sys.nbrs, sys.contacts)
+        touch = touching(prep_n, sys, nbrs, cs, dt_n)
 
         def residual(z):
-            return evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)[0]
+            return evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)[0]
 
         def operator_at(z, lin):
             """(Newton operator, inverse Jacobi diagonal, reg) at the iterate z with the
-            linearised residual ``lin``: reg v - J v plus the normal springs of the contacts
-            about to form (:func:`near_contacts`; never in the residual, so never in the
-            solution)."""
-            _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
-            near, near_w = near_contacts(prep_n, pf, wall)
+            linearised residual ``lin``: reg v - J v; the contacts about to form
+            (:func:`near_contacts`) enter the preconditioner only."""
+            _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
+            near, near_w = near_contacts(prep_n, pf, wall)  # preconditioner only
             diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n)
 
             def op(v):
-                return reg * v - lin(v) + near_operator(pf, wall, near, near_w, v)
+                return reg * v - lin(v)
 
             return op, 1.0 / diag, reg
 
-        return Problem(residual, operator_at, z0, prep_n, nbrs, cs, dt_n, t_new)
+        def evaluate_at(z):
+            return evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
+
+        return Problem(residual, operator_at, z0, prep_n, nbrs, cs, dt_n, t_new, evaluate_at)
 
     def step(prep, sys):
         st = sys.solver
         dtype = sys.pos.dtype
         pb = problem(prep, sys)
         residual, operator_at, z0 = pb.residual, pb.operator_at, pb.z0
-        prep_n, nbrs, cs, dt_n, t_new = pb.prep, pb.nbrs, pb.contacts, pb.dt, pb.time
+        nbrs, dt_n, t_new = pb.nbrs, pb.dt, pb.time
 
         def newton(res, z_init):
             def cond(c):
@@ -549,7 +608,7 @@ def make_step(scene, parts):
                     atol = jnp.maximum(ETA * r2, 0.5 * tol_abs)  # inexact Newton
                     op, minv, _ = operator_at(z, lin)
                     dz, k, _ = krylov(op, r, minv, atol, scene.max_krylov)
-                    return z + line_search(res, z, dz, r2), k
+                    return z + line_search(res, z, dz, r, MOVE * scene.skin), k
 
                 keep = (z, jnp.zeros((), jnp.int32))
                 z, k = jax.lax.cond(conv | last, lambda _: keep, solve, None)
@@ -582,7 +641,7 @@ def make_step(scene, parts):
         aux, rn = jax.lax.stop_gradient(aux), jax.lax.stop_gradient(rn)
         newton_n, kry = aux[0].astype(jnp.int32), aux[1].astype(jnp.int32)
         conv = aux[2] > 0.5
-        _, pf, f, torque, wall, wst, pos = evaluate(prep_n, sys, nbrs, cs, z, dt_n, t_new)
+        _, pf, f, torque, wall, wst, pos = pb.evaluate(z)
 
         dx, dth, _ = split(z)
         d = parts.disp(nbrs.ref_pos, pos)

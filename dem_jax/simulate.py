@@ -511,10 +511,13 @@ def make_simulation(scene: Scene) -> Simulation:
             comps.append(dc)
         return comps
 
-    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt):
+    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt, sheared=None):
         """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
         (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
-        (sums over slots, the contacts' new state and the geometry the wall contacts reuse)."""
+        (sums over slots, the contacts' new state and the geometry the wall contacts reuse).
+        ``sheared`` (the quasi-static step; bool (S, P)): the contacts that get a shear increment
+        in the step, the others start at rest in shear (:func:`dem_jax.quasistatic.make_step`).
+        None (the explicit step): all."""
         dtype = pos.dtype
         rad = radius.astype(dtype)
         # structure of arrays: components first, slots before particles
@@ -551,6 +554,8 @@ def make_simulation(scene: Scene) -> Simulation:
             arm_j = (r_j - 0.5 * overlap) * n
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
         v_rel = materialize(v_rel)  # arm_i is not stored: recomputed from the stored n, overlap
+        if sheared is not None:
+            v_rel = jnp.where(sheared, v_rel, 0.0)
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j, dt)
             ctt = slot_coeffs(prep.shear, j, dt) if scene.shear else None
@@ -567,7 +572,7 @@ def make_simulation(scene: Scene) -> Simulation:
             force, torque, res, pos_t, vel_t, lo_t, w_i, n, overlap, active, j, cn, ctt
         )
 
-    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt):
+    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None):
         """Particle-wall contacts with the walls in state ``wst`` (at the end of a step of
         ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
         walls with their recorded torque, wall force (W, dim), wall
@@ -579,6 +584,8 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.rotation:
             arm_w = (rad[None, :] - 0.5 * ov) * nw
             v_rel_w = v_rel_w - ct.spin_cross(pf.w_i, arm_w)
+        if sheared is not None:  # (W, P), as in particle_forces
+            v_rel_w = jnp.where(sheared, v_rel_w, 0.0)
         rw = ct.pair_law(
             prep.wall_normal,
             prep.wall_shear,

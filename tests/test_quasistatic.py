@@ -328,3 +328,38 @@ def test_lattice_creep_then_recovery_follows_the_superposed_closed_form():
         assert err < 1e-3, err
     assert e[-1] < 0.2 * np.max(e)  # it recovers
     np.testing.assert_allclose(c["stress"][t >= 0.12], hold, rtol=1e-12)
+
+
+def test_line_search_stops_at_the_energy_minimum_across_a_contact_that_forms():
+    # A body pushed by F towards a contact a gap g away, the contact not yet in the tangent
+    # (the Newton operator is the regularisation alone, so dz = F / reg overshoots by 1e4):
+    # R(z) = F - k max(z - g, 0) is -dE/dz of a convex C1 energy. The search (capped at
+    # max_move) lands at the minimum z* = g + F / k to its slope tolerance, where a search on
+    # |R| (the old rule) took 2^-8 of the capped step, stopping short of the contact.
+    f, k, g = 1.0, 1e3, 1e-4
+    res = lambda z: f - k * jnp.maximum(z - g, 0.0)  # noqa: E731
+    z0 = jnp.zeros(1)
+    dz = res(z0) / (1e-4 * k)
+    step = quasistatic.line_search(res, z0, dz, res(z0), max_move=1e-2)
+    z_star = g + f / k
+    assert abs(float(step[0]) - z_star) <= quasistatic.SLOPE * f / k
+    assert abs(float(res(z0 + step)[0])) <= quasistatic.SLOPE * f
+
+
+def test_compression_creep_with_spin_converges_through_the_load_ramp():
+    # 40 spheres, compression, spin and time.inertia (rolling particles have no static
+    # equilibrium: docs/quasistatic.md), 1 ms steps through the first 20 ms of the 0.05 s
+    # ramp: contacts form, open and go into tension. At a7c9b36 (residual-norm line search,
+    # the whole step's shear increment on a contact that forms in it, springs of the contacts
+    # about to form in the Newton operator) Newton stalls at step 16 (7e-4 of the load after
+    # 20 systems); now every step converges to the tolerance.
+    cfg = scenes.load_config(
+        "configs/creep_test.toml",
+        QS
+        + ["load.mode=compression", "packing.n_particles=40", "contact.rotation=true"]
+        + ["time.inertia=true", "time.dt=1e-3", "time.duration=0.02", "time.record_every=1"],
+    )
+    setup = scenes.build(cfg)
+    _, c = run_creep(setup)
+    assert np.all(c["residual"] <= cfg["time"]["tolerance"])
+    assert np.mean(c["newton_iterations"]) < 4
