@@ -69,7 +69,9 @@ TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_RE
 TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
 
 FAILURES = {
-    1: "the Newton iteration did not reach the tolerance within time.max_newton systems",
+    1: "the Newton iteration did not reach the tolerance within time.max_newton systems "
+    "(with particle spin, set time.inertia = true: a rolling particle has no static "
+    "equilibrium, docs/quasistatic.md)",
     2: "the residual is not finite",
     3: "the solution left the neighbour list's skin (raise neighbors.skin or lower time.dt)",
 }

@@ -266,7 +266,7 @@ def test_geometric_time_grid_follows_the_closed_form():
 
 @pytest.mark.parametrize("mode", ["compression", "shear"])
 def test_creep_test_follows_the_correspondence_principle(mode):
-    # The 60-disc 2D creep test without spin (with spin the Newton stalls in the ramp:
+    # The 60-disc 2D creep test without spin (spin needs time.inertia:
     # docs/quasistatic.md), quasi-statically at 1 ms (125x the shipped explicit step). Every
     # contact has the same law shape, so J_creep(t) / J_elastic = k_M U(t) (linear
     # viscoelastic correspondence, U the one-contact response to the ramp), as the explicit
