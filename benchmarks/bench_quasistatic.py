@@ -6,7 +6,7 @@ J(t) relative rms difference over t >= 2 ramps, the rollout times (first call: c
 included; second call: compile excluded), their ratio, and the quasi-static solver's mean
 Krylov iterations and Newton systems per step (or the error that stopped it). One JSON line per
 (N, integrator) on stdout. Both runs without particle spin unless ``--rotation`` (with spin the
-quasi-static Newton stalls in the load ramp: docs/quasistatic.md, limitations):
+quasi-static run needs ``--inertia``: docs/quasistatic.md, limitations):
 
     python benchmarks/bench_quasistatic.py --n 100 400 [--tolerance 1e-6] [--duration 0.3]
 """
@@ -74,7 +74,7 @@ def main(argv=None):
     ap.add_argument(
         "--rotation",
         action="store_true",
-        help="particle spin in both runs (default off: the quasi-static Newton stalls with spin)",
+        help="particle spin in both runs (the quasi-static one then needs --inertia)",
     )
     ap.add_argument("--inertia", action="store_true", help="quasi-static: time.inertia = true")
     args = ap.parse_args(argv)
