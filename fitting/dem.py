@@ -216,8 +216,11 @@ class Problem:
     def step_limit(self, theta) -> float:
         """Stable explicit step (s) of the scene with the law of ``theta``
         (:func:`dem_jax.simulate.stable_dt`, the bound every scene build enforces); +inf when
-        the scene config sets ``time.allow_unstable_dt``."""
+        the scene config sets ``time.allow_unstable_dt`` or steps quasi-statically (no inertia:
+        dt is set by accuracy, docs/quasistatic.md)."""
         if self.setup.cfg["time"]["allow_unstable_dt"]:
+            return math.inf
+        if self.setup.sim.scene.integrator == "quasistatic":
             return math.inf
         return stable_dt(self.setup.sim.scene, self.material(jnp.asarray(theta)))
 
