@@ -23,6 +23,10 @@ Solve: semi-smooth Newton on R with the matrix-free tangent J = dR/dz of the act
 BiCGStab (shear: the turning of the shear history makes J slightly non-symmetric). The Jacobi
 diagonal is built from the contacts' step stiffnesses (:func:`dem_jax.creep.step_stiffness`)
 and normals. Warm start: the previous step's increment scaled by the ratio of the steps.
+Each Newton step is damped by a line search on the step's energy (:func:`line_search`: the
+kinks of the contact rules keep it convex and C1; |R| is not monotone across them), and a
+contact that closes a gap within the step starts at rest in shear (``touching`` in
+:func:`make_step`), which keeps R continuous where it forms.
 Convergence: max |R| <= ``tolerance`` * the largest prescribed load (torques / r counted as
 forces); at most ``max_newton`` Newton systems per step, ``max_krylov`` Krylov iterations each.
 
