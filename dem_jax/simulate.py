@@ -501,10 +501,13 @@ def make_simulation(scene: Scene) -> Simulation:
         s, e = two_sum(hi, -shift)
         return wrapped, lo + ((s - wrapped) + e)
 
-    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt):
+    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt, sheared=None):
         """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
         (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
-        (sums over slots, the contacts' new state and the geometry the wall contacts reuse)."""
+        (sums over slots, the contacts' new state and the geometry the wall contacts reuse).
+        ``sheared`` (the quasi-static step; bool (S, P)): the contacts that get a shear increment
+        in the step, the others start at rest in shear (:func:`dem_jax.quasistatic.make_step`).
+        None (the explicit step): all."""
         dtype = pos.dtype
         rad = radius.astype(dtype)
         # structure of arrays: components first, slots before particles
@@ -516,6 +519,8 @@ def make_simulation(scene: Scene) -> Simulation:
             pos_t, j, valid, rad, box, scene.periodic, lo_t=lo_t, vel_t=vel_t, spin=spin, store=True
         )
         n, overlap, active, v_rel, arm_i = g.normal, g.overlap, g.active, g.v_rel, g.arm_i
+        if sheared is not None:
+            v_rel = jnp.where(sheared, v_rel, 0.0)
         if scene.heterogeneous:
             cn = slot_coeffs(prep.normal, j, dt)
             ctt = slot_coeffs(prep.shear, j, dt) if scene.shear else None
@@ -532,7 +537,7 @@ def make_simulation(scene: Scene) -> Simulation:
             force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt
         )
 
-    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt):
+    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None):
         """Particle-wall contacts with the walls in state ``wst`` (at the end of a step of
         ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
         walls with their recorded torque, wall force (W, dim), wall
@@ -542,6 +547,8 @@ def make_simulation(scene: Scene) -> Simulation:
         ov, nw, arm_w, v_rel_w = wall_geometry(
             walls, wst, pf.pos_t, pf.vel_t, rad, lo_t=pf.lo_t, spin=pf.w_i
         )
+        if sheared is not None:  # (W, P), as in particle_forces
+            v_rel_w = jnp.where(sheared, v_rel_w, 0.0)
         rw = ct.pair_law(
             prep.wall_normal,
             prep.wall_shear,
