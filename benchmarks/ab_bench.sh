@@ -13,7 +13,12 @@ for r in $(seq "$rounds"); do
   for t in "$a" "$b"; do
     printf '%s ' "$t"
     (cd /tmp && DEM_JAX_CACHE_DIR=off PYTHONPATH="$t" python -c \
-      "import sys; from dem_jax.cli import main; sys.exit(main(['bench', 'lattice'] + sys.argv[1:]))" "$@") |
+      "import sys
+try:
+    from dem_jax_cli import main
+except ImportError:  # a tree from before the command line moved to dem_jax_cli (issue 12)
+    from dem_jax.cli import main
+sys.exit(main(['bench', 'lattice'] + sys.argv[1:]))" "$@") |
       python -c "import json, sys; d = json.loads(sys.stdin.read()); print(d['seconds'], d['particle_steps_per_s'], d['mean_normal_force_final'])"
   done
 done

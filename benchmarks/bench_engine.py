@@ -163,13 +163,10 @@ def command_line() -> str:
 
 def _worker_config(spec: dict) -> dict:
     """The bench lattice config of a run spec (``bench_config`` plus the variants)."""
-    import tomllib
-
     from dem_jax import scenes
-    from dem_jax.bench import BENCH_TOML
-    from dem_jax.config import apply_overrides
+    from dem_jax.config import apply_overrides, shipped
 
-    raw = tomllib.loads(BENCH_TOML)
+    raw = shipped("lattice_bench")
     raw["lattice"]["n"] = spec["n"]
     raw["time"]["steps"] = spec["steps"]
     raw["time"]["record_every"] = spec["steps"]

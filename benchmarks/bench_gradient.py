@@ -110,7 +110,7 @@ _pin_engine_and_reexec()
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)  # as the DEM fit (fitting/dem_cli.py)
+jax.config.update("jax_enable_x64", True)  # as the DEM fit (fitting/dem_mode.py)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

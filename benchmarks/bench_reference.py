@@ -208,7 +208,7 @@ def jax_command(n: int, steps: int, dtype: str, one_core: bool = False) -> list[
     base = (
         [exe]
         if exe
-        else [sys.executable, "-c", "import sys; from dem_jax.cli import main; sys.exit(main())"]
+        else [sys.executable, "-c", "import sys; from dem_jax_cli import main; sys.exit(main())"]
     )
     pin = ["taskset", "-c", "0"] if one_core else []
     return pin + base + ["bench", "lattice", "--n", str(n), "--steps", str(steps), "--dtype", dtype]

@@ -13,7 +13,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -26,10 +25,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dem_jax import scenes
-    from dem_jax.bench import BENCH_TOML
+    from dem_jax.config import shipped
     from dem_jax.simulate import prepare
 
-    raw = tomllib.loads(BENCH_TOML)
+    raw = shipped("lattice_bench")
     raw["lattice"]["n"] = args.n
     raw["time"]["steps"] = raw["time"]["record_every"] = 10
     setup = scenes.build(scenes.resolve_config(raw), dtype=np.float64)

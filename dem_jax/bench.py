@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import tomllib
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,50 +12,14 @@ import numpy as np
 from dem_jax import cache, scenes
 from dem_jax.rollout import make_rollout
 
-# The benchmark scene of issue 3 (also shipped as configs/lattice_bench.toml; a test checks
-# that the two agree).
-BENCH_TOML = """
-[scene]
-kind = "lattice_bench"
-dim = 3
-seed = 0
-[particles]
-radius = 1e-3
-density = 1000.0
-[lattice]
-n = 20
-spacing = 0.99
-velocity = 1e-3
-[time]
-dt = 1e-5
-steps = 1000
-record_every = 100
-[contact]
-scheme = "trapezoid"
-rotation = true
-friction = 0.5
-[contact.normal]
-k_maxwell = 1e3
-c_maxwell = 1e3
-k_kelvin = [2e3, 5e3]
-c_kelvin = [20.0, 500.0]
-[contact.shear]
-k_maxwell = 5e2
-c_maxwell = 5e2
-k_kelvin = [1e3, 2.5e3]
-c_kelvin = [10.0, 250.0]
-[neighbors]
-capacity = 8
-skin = 0.1
-[output]
-frames = false
-"""
-
 
 def bench_config(n=20, steps=1000, scheme="trapezoid", overrides=None) -> dict:
-    from dem_jax.config import apply_overrides
+    """The resolved benchmark scene of issue 3: the shipped ``configs/lattice_bench.toml`` with
+    ``n`` x ``n`` x ``n`` spheres, ``steps`` steps (one record) and ``scheme``, then
+    ``overrides`` (``--set`` items)."""
+    from dem_jax.config import apply_overrides, shipped
 
-    raw = tomllib.loads(BENCH_TOML)
+    raw = shipped("lattice_bench")
     raw["lattice"]["n"] = n
     raw["time"]["steps"] = steps
     raw["time"]["record_every"] = steps
@@ -175,7 +137,3 @@ def run_grad_bench(
         "grad_fd_rel_err": abs(ad - fd) / max(abs(fd), 1e-300),
         "backend": jax.default_backend(),
     }
-
-
-def config_path() -> Path:
-    return Path(__file__).resolve().parent.parent / "configs" / "lattice_bench.toml"

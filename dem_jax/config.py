@@ -55,6 +55,28 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {e}") from None
 
 
+def shipped(name: str) -> dict:
+    """A shipped config, ``configs/NAME.toml`` (``NAME`` with or without ``.toml``), read from
+    the installed package (package data ``dem_jax.configs``: the files of the source tree's
+    ``configs/``, mapped in pyproject.toml). Raises :class:`ConfigError` for an unknown name."""
+    import importlib.resources
+
+    stem = name.removesuffix(".toml")
+    res = importlib.resources.files("dem_jax.configs") / f"{stem}.toml"
+    if not res.is_file():
+        known = sorted(p.name[:-5] for p in shipped_files())
+        raise ConfigError(f"no shipped config {stem!r}; shipped: {', '.join(known)}")
+    return tomllib.loads(res.read_text(encoding="utf-8"))
+
+
+def shipped_files() -> list:
+    """The shipped configs (``importlib.resources`` entries of ``dem_jax.configs``), sorted."""
+    import importlib.resources
+
+    files = importlib.resources.files("dem_jax.configs").iterdir()
+    return sorted((p for p in files if p.name.endswith(".toml")), key=lambda p: p.name)
+
+
 def parse_override(item: str) -> tuple[list[str], Any]:
     """``"a.b.c=VALUE"`` -> (["a", "b", "c"], value); TOML syntax, bare words as strings."""
     if "=" not in item:
@@ -183,7 +205,9 @@ def _toml_key(k: str) -> str:
     return k if k and all(c.isalnum() or c in "_-" for c in k) else json.dumps(k)
 
 
-def _toml_value(v, key: str) -> str:
+def toml_value(v, key: str = "value") -> str:
+    """A value as TOML text (what ``--set`` / ``--sweep`` / the ensemble CSV read back);
+    ``key`` names it in the error for a type TOML cannot hold."""
     import json
 
     if isinstance(v, bool):
@@ -195,7 +219,7 @@ def _toml_value(v, key: str) -> str:
     if isinstance(v, str):
         return json.dumps(v)  # JSON string escapes are TOML basic-string escapes
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x, key) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x, key) for x in v) + "]"
     raise TypeError(f"{key}: a {type(v).__name__} cannot be written to TOML")
 
 
@@ -209,7 +233,7 @@ def dumps_toml(cfg: dict) -> str:
         subs = [(k, v) for k, v in d.items() if isinstance(v, dict)]
         if prefix and (items or not subs):
             lines.append(f"[{prefix}]")
-        lines.extend(f"{_toml_key(k)} = {_toml_value(v, prefix + '.' + k)}" for k, v in items)
+        lines.extend(f"{_toml_key(k)} = {toml_value(v, prefix + '.' + k)}" for k, v in items)
         if items:
             lines.append("")
         for k, v in subs:

@@ -9,6 +9,11 @@ compiled chunks, overflow growth, optional sharding); :func:`run_ensemble` is th
 ``dem-jax run CONFIG --sweep key=v1,v2,... | --ensemble FILE.csv`` entry point (one HDF5 with a
 leading ensemble axis). User guide: ``docs/ensembles.md``.
 
+The pieces live in their own modules and are importable from here: :mod:`dem_jax.batching`
+(PyTree batching, the vmapped rollout, sharding), :mod:`dem_jax.sweeps` (``--sweep`` and CSV
+members, their configs and batched material), :mod:`dem_jax.batch_plan` (which members share
+a program); this module is the driver. The command line: :mod:`dem_jax_cli.commands`.
+
 Members
 -------
 ``--sweep contact.normal.k_maxwell=1e3,2e3`` (repeatable; several sweeps make their Cartesian
@@ -55,51 +60,78 @@ process 0 writes the HDF5. Tested on the CPU with 4 forced host devices
 from __future__ import annotations
 
 import functools
-import itertools
 import warnings
 from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
 from dem_jax import cache, scenes
-from dem_jax.config import ConfigError, parse_override
-from dem_jax.rollout import CapacityError, Progress, grow, make_rollout
-from dem_jax.scenes.common import apply_field, material_from_cfg
-from dem_jax.simulate import (
-    Material,
-    Simulation,
-    System,
-    check_dt,
-    check_material,
-    make_simulation,
+from dem_jax.batch_plan import Batch, check_same_records, plan_batches, same_scene
+from dem_jax.batching import (
+    AXIS,
+    MEMBER_AXIS,
+    batched,
+    broadcast,
+    ensemble_mesh,
+    ensemble_rollout,
+    member,
+    shard,
+    stack,
+    to_host,
+)
+from dem_jax.config import ConfigError
+from dem_jax.rollout import CapacityError, Progress, grow
+from dem_jax.simulate import Material, Simulation, System
+from dem_jax.sweeps import (
+    MATERIAL_KEYS,
+    MATERIAL_PREFIXES,
+    SEED_KEYS,
+    configs_from_rows,
+    is_material_key,
+    is_seed_key,
+    member_configs,
+    member_materials,
+    parse_sweep,
+    read_ensemble_csv,
+    sweep_points,
 )
 
-AXIS = "ensemble"  # the device-mesh axis
-MEMBER_AXIS = "members"  # the vmap axis (Scene.ensemble_axis)
-MATERIAL_PREFIXES = ("contact.normal.", "contact.shear.", "contact.wall.")
-MATERIAL_KEYS = ("contact.friction",)
-SEED_KEYS = ("packing.seed", "scene.seed")
+__all__ = [  # the ensemble API in one namespace (its homes: batching, sweeps, batch_plan)
+    "AXIS",
+    "MATERIAL_KEYS",
+    "MATERIAL_PREFIXES",
+    "MEMBER_AXIS",
+    "SEED_KEYS",
+    "Batch",
+    "batched",
+    "broadcast",
+    "check_same_records",
+    "configs_from_rows",
+    "ensemble_mesh",
+    "ensemble_rollout",
+    "is_material_key",
+    "is_seed_key",
+    "member",
+    "member_configs",
+    "member_materials",
+    "parse_sweep",
+    "plan_batches",
+    "read_ensemble_csv",
+    "run_batch",
+    "run_ensemble",
+    "same_scene",
+    "shard",
+    "stack",
+    "sweep_points",
+    "to_host",
+    "write_member_particles",
+]
 
 
-# --------------------------------------------------------------------------- pytree helpers
-
-
-def stack(trees: Sequence) -> object:
-    """Stack PyTrees of identical structure on a new leading axis."""
-    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *trees)
-
-
-def member(tree, i: int):
-    """Member ``i`` of a batched PyTree."""
-    return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
-def broadcast(tree, b: int):
-    """A shared PyTree repeated ``b`` times on a new leading axis."""
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), tree)
+# --------------------------------------------------------------------------- the driver
 
 
 def _pad(tree, n: int):
@@ -111,83 +143,11 @@ def _pad(tree, n: int):
     )
 
 
-# --------------------------------------------------------------------------- the program
-
-
-@functools.lru_cache(maxsize=16)
-def batched(sim: Simulation) -> Simulation:
-    """``sim`` rebuilt with ``Scene.ensemble_axis = MEMBER_AXIS``: inside the member ``vmap``
-    the neighbour-rebuild predicate is reduced over the batch (all members rebuild together
-    when any needs it), so the rebuild stays a ``lax.cond`` branch instead of a per-member
-    ``select`` evaluated every step. Cached per simulation (one compile per scene)."""
-    if sim.scene.ensemble_axis is not None:
-        return sim
-    return make_simulation(sim.scene.replace(ensemble_axis=MEMBER_AXIS))
-
-
-def ensemble_rollout(
-    sim: Simulation,
-    measure: Callable,
-    record_every: int,
-    n_records: int,
-    system_axis: int | None = None,
-    checkpoint: bool = False,
-    sync_rebuild: bool = True,
-):
-    """``rollout(materials, system) -> (systems, records)``, both with a leading ensemble axis.
-
-    ``materials``: a :class:`Material` whose leaves carry a leading axis (B, ...) (see
-    :func:`stack`). ``system``: shared by every member (``system_axis=None``) or batched
-    (``system_axis=0``). The member function is :func:`dem_jax.rollout.make_rollout`; records
-    are (B, n_records, ...). ``sync_rebuild`` (default): the members rebuild their neighbour
-    lists together (:func:`batched`); False keeps the per-member predicate (a ``select``: every
-    member evaluates the rebuild every step; kept for the benchmark's before/after). Not jitted:
-    wrap in ``jax.jit`` (or use :func:`run_batch`).
-    """
-    sim = batched(sim) if sync_rebuild else sim
-    one = make_rollout(sim, measure, record_every, n_records, checkpoint)
-    axis = sim.scene.ensemble_axis or MEMBER_AXIS
-    return jax.vmap(one, in_axes=(0, system_axis), axis_name=axis)
-
-
 @functools.lru_cache(maxsize=16)
 def _jitted(sim: Simulation, measure: Callable, record_every: int, length: int, sync: bool):
     return jax.jit(
         ensemble_rollout(sim, measure, record_every, length, system_axis=0, sync_rebuild=sync)
     )
-
-
-def ensemble_mesh(devices=None) -> Mesh:
-    """A 1-D mesh named ``"ensemble"`` over ``devices`` (default: all of ``jax.devices()``)."""
-    devs = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devs), (AXIS,))
-
-
-def shard(tree, mesh: Mesh):
-    """Place a batched PyTree with its leading axis split over ``mesh``'s ensemble axis.
-
-    One process: ``jax.device_put``. Several processes (``jax.distributed``): every process
-    holds the same host values and builds its own shards (``jax.make_array_from_callback``).
-    """
-    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
-    if jax.process_count() == 1:
-        return jax.device_put(tree, sharding)
-
-    def place(x):
-        x = np.asarray(x)
-        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-    return jax.tree_util.tree_map(place, tree)
-
-
-def to_host(x) -> np.ndarray:
-    """A (possibly globally sharded) array as one NumPy array on every process: shards on
-    other hosts are gathered first (``multihost_utils.process_allgather``)."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
 
 
 def _grow_batched(sim: Simulation, systems: System, b: int, capacity: int, cell_capacity: int):
@@ -289,345 +249,7 @@ def run_batch(
     return systems, records, sim, info
 
 
-# --------------------------------------------------------------------------- sweeps
-
-
-def _split_top(raw: str) -> list[str]:
-    """Split at commas outside brackets / quotes."""
-    parts, depth, cur, quote = [], 0, [], None
-    for ch in raw:
-        if quote:
-            quote = None if ch == quote else quote
-        elif ch in "\"'":
-            quote = ch
-        elif ch in "[{":
-            depth += 1
-        elif ch in "]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            parts.append("".join(cur))
-            cur = []
-            continue
-        cur.append(ch)
-    parts.append("".join(cur))
-    return [p.strip() for p in parts]
-
-
-def is_material_key(key: str) -> bool:
-    return key in MATERIAL_KEYS or key.startswith(MATERIAL_PREFIXES)
-
-
-def is_seed_key(key: str) -> bool:
-    """Keys that change only the initial state (the packing / initial velocities)."""
-    return key in SEED_KEYS
-
-
-def parse_sweep(items: Sequence[str]) -> list[tuple[str, list]]:
-    """``["key=v1,v2", ...]`` -> [(key, [v1, v2]), ...] (TOML values); material and seed keys
-    only."""
-    out = []
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--sweep expects key.path=v1,v2,..., got {item!r}")
-        key, raw = item.split("=", 1)
-        key = key.strip()
-        if not (is_material_key(key) or is_seed_key(key)):
-            raise ConfigError(
-                f"--sweep {key}: only contact parameters "
-                f"({', '.join(p + '*' for p in MATERIAL_PREFIXES)}, {', '.join(MATERIAL_KEYS)}) "
-                f"and seeds ({', '.join(SEED_KEYS)}) can be swept; {key} changes the compiled "
-                "scene (give the members in an --ensemble CSV, which runs such members as "
-                "separate batches, or run separate configs)"
-            )
-        if key in [k for k, _ in out]:
-            raise ConfigError(f"--sweep {key} is given twice")
-        parts = _split_top(raw)
-        if not parts or any(not p for p in parts):
-            raise ConfigError(f"--sweep {key}: empty value in {raw!r}")
-        values = [parse_override(f"{key}={p}")[1] for p in parts]
-        out.append((key, values))
-    if not out:
-        raise ConfigError("--sweep: no sweep given")
-    return out
-
-
-def sweep_points(sweeps: list[tuple[str, list]]) -> list[tuple]:
-    """The Cartesian product of the sweeps' values (first sweep slowest)."""
-    return list(itertools.product(*[v for _, v in sweeps]))
-
-
-def _toml(v) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    if isinstance(v, str):
-        return '"' + v.replace('"', '\\"') + '"'
-    return repr(v)
-
-
-def member_configs(raw: dict, sweeps: list[tuple[str, list]]) -> list[dict]:
-    """Resolved configs of every member: ``raw`` (an unresolved config dict, overrides already
-    applied) with each sweep point set."""
-    from dem_jax.config import apply_overrides
-
-    keys = [k for k, _ in sweeps]
-    return [
-        scenes.resolve_config(
-            apply_overrides(raw, [f"{k}={_toml(v)}" for k, v in zip(keys, point, strict=True)])
-        )
-        for point in sweep_points(sweeps)
-    ]
-
-
-def member_materials(cfgs: list[dict], sim: Simulation, index: Sequence[int] | None = None):
-    """The batched material of ``cfgs`` for the (shared) scene of ``sim``: same structure for
-    every member, each checked against the scene (parameters, dt stability). ``index``: the
-    members' numbers in the ensemble, for the error messages (default 0, 1, ...)."""
-    scene = sim.scene
-    index = list(range(len(cfgs))) if index is None else list(index)
-    mats = []
-    for i, cfg in zip(index, cfgs, strict=True):
-        m, _ = apply_field(material_from_cfg(cfg, walls=bool(scene.walls)), cfg, scene.n)
-        try:
-            check_material(scene, m)
-            check_dt(scene, m, cfg["time"]["allow_unstable_dt"])
-        except (ValueError, TypeError) as e:
-            raise ConfigError(f"ensemble member {i}: {e}") from None
-        mats.append(jax.tree_util.tree_map(lambda x: np.asarray(x, float), m))
-    ref = jax.tree_util.tree_structure(mats[0])
-    shapes0 = [np.shape(x) for x in jax.tree_util.tree_leaves(mats[0])]
-    for i, m in zip(index[1:], mats[1:], strict=True):
-        same = jax.tree_util.tree_structure(m) == ref and shapes0 == [
-            np.shape(x) for x in jax.tree_util.tree_leaves(m)
-        ]
-        if not same:
-            raise ConfigError(
-                f"ensemble member {i} has a different contact law structure from member "
-                f"{index[0]} "
-                "(number of Kelvin units, or friction set in one but not the other); every "
-                "member of one batch must have the same"
-            )
-    return stack(mats)
-
-
-def _lattice_analytic(cfg: dict, material: Material, t) -> dict:
-    """/creep/analytic_strain and analytic_compliance of a lattice_creep member (its own
-    contact parameters and load history)."""
-    from dem_jax import load_history as ld
-    from dem_jax.scenes import lattice
-
-    dim, r = cfg["scene"]["dim"], cfg["particles"]["radius"]
-    a = 2.0 * r * (1.0 + cfg["lattice"]["gap"])
-    n_z = cfg["lattice"]["counts"][-1]
-    thick = cfg["particles"]["thickness"] or 2.0 * r
-    area_col = a ** (dim - 1) if dim == 3 else a * thick
-    history = ld.from_cfg(cfg["load"], can_pull=False)
-    return lattice.closed_form(material, n_z, area_col, 2.0 * r * n_z, t, history)
-
-
-# --------------------------------------------------------------------------- CSV ensembles
-
-
-def read_ensemble_csv(path) -> tuple[list[str], list[list]]:
-    """``--ensemble FILE.csv`` -> (keys, rows of values).
-
-    The header names config keys (dotted paths, e.g. ``contact.normal.k_maxwell``,
-    ``packing.seed``); each further row is one member, its cells TOML values (quote a cell
-    that holds a list: ``"[2e3, 5e3]"``; a bare word is a string). Lines starting with ``#``
-    and blank lines are skipped. Errors (ConfigError) name the file, row and key.
-    """
-    import csv
-    from pathlib import Path
-
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"--ensemble {str(path)!r}: cannot read it ({e.strerror})") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    rows = list(csv.reader(lines, skipinitialspace=True))
-    if not rows:
-        raise ConfigError(f"--ensemble {path}: no header row (config keys) found")
-    keys = [k.strip() for k in rows[0]]
-    where = f"--ensemble {path}"
-    for k in keys:
-        if not k or any(not part for part in k.split(".")):
-            raise ConfigError(f"{where}: header entry {k!r} is not a dotted config key")
-    dup = sorted({k for k in keys if keys.count(k) > 1})
-    if dup:
-        raise ConfigError(f"{where}: key(s) {dup} given twice in the header")
-    if len(rows) < 2:
-        raise ConfigError(f"{where}: no member rows after the header")
-    out = []
-    for r, row in enumerate(rows[1:], 2):
-        if len(row) != len(keys):
-            raise ConfigError(
-                f"{where} row {r}: {len(row)} values for the {len(keys)} keys of the header"
-            )
-        vals = []
-        for k, cell in zip(keys, row, strict=True):
-            if not cell.strip():
-                raise ConfigError(f"{where} row {r}: empty value for {k}")
-            try:
-                vals.append(parse_override(f"{k}={cell.strip()}")[1])
-            except ConfigError as e:
-                raise ConfigError(f"{where} row {r}: {e}") from None
-        out.append(vals)
-    return keys, out
-
-
-def configs_from_rows(raw: dict, keys: Sequence[str], rows: Sequence, where: str = "") -> list:
-    """Resolved configs of members given as rows of values for ``keys`` (errors name the row:
-    unknown keys, wrong types and bad values come from the scene's schema)."""
-    from dem_jax.config import apply_overrides
-
-    cfgs = []
-    for r, vals in enumerate(rows):
-        sets = [f"{k}={_toml(v)}" for k, v in zip(keys, vals, strict=True)]
-        try:
-            cfgs.append(scenes.resolve_config(apply_overrides(raw, sets)))
-        except ConfigError as e:
-            raise ConfigError(f"{where or 'ensemble'} member {r}: {e}") from None
-    return cfgs
-
-
-# --------------------------------------------------------------------------- batches
-
-
-def same_scene(a, b) -> bool:
-    """Two :class:`Scene` objects describe the same compiled program (field by field, arrays
-    by value)."""
-    import dataclasses
-
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if np.shape(x) != np.shape(y) or not np.array_equal(x, y):
-                return False
-        elif x != y:
-            return False
-    return True
-
-
-class Batch:
-    """Members that share one compiled program: ``members`` (ensemble indices), ``setups``
-    (each member's built scene; members differing only in material share one object)."""
-
-    def __init__(self, members, setups):
-        self.members, self.setups = members, setups
-
-    @property
-    def shared_system(self) -> bool:
-        return all(s is self.setups[0] for s in self.setups)
-
-
-def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
-    """Group members into batches that can run as one vmapped program.
-
-    ``keys``: the keys that vary. Members whose non-material values are equal share one built
-    scene and initial system. Members that differ in seeds (:data:`SEED_KEYS`) only are built
-    each with its own system and share a batch when their scenes are the same
-    (:func:`same_scene`; e.g. ``scene.seed`` of ``lattice_bench``: initial velocities); a seed
-    that changes the scene (``packing.seed`` of a polydisperse ``creep_test``: radii, plate gap,
-    capacity) and any other non-material key (particle count, dt, load) make separate batches.
-    """
-    other = [k for k in keys if not is_material_key(k)]
-    import json
-
-    built: dict = {}
-    setups = []
-    for cfg in cfgs:
-        sig = json.dumps([_value(cfg, k) for k in other])
-        if sig not in built:
-            built[sig] = scenes.build(cfg)
-        setups.append(built[sig])
-    batches: list[tuple[str, Batch]] = []
-    for i, (cfg, st) in enumerate(zip(cfgs, setups, strict=True)):
-        fixed = json.dumps([_value(cfg, k) for k in other if not is_seed_key(k)])
-        for sig, bt in batches:
-            if sig == fixed and (
-                st is bt.setups[0] or same_scene(st.sim.scene, bt.setups[0].sim.scene)
-            ):
-                bt.members.append(i)
-                bt.setups.append(st)
-                break
-        else:
-            batches.append((fixed, Batch([i], [st])))
-    return [bt for _, bt in batches]
-
-
-def check_same_records(plan: list[Batch], cfgs: list[dict], keys: Sequence[str], frames: bool):
-    """Refuse, before any run, members whose records cannot share the file's member axis: a
-    different number of records (time.dt, time.steps, time.duration or time.record_every
-    differ) or, with output.frames, a different particle count. The ConfigError names the
-    members and the varied keys that cause it."""
-    shapes = {}
-    for bt in plan:
-        for i, st in zip(bt.members, bt.setups, strict=True):
-            shapes[i] = (st.steps // st.record_every, st.sim.scene.n if frames else None)
-    first = shapes[min(shapes)]
-    odd = sorted(i for i, v in shapes.items() if v != first)
-    if not odd:
-        return
-    j = odd[0]
-    rec0, rec_j = first[0], shapes[j][0]
-    if rec0 != rec_j:
-        varied = [k for k in keys if k.startswith("time.")] or ["time.dt"]
-        what = f"{rec0} vs {rec_j} records"
-        fix = (
-            "give every member the same number of records (time.steps / time.record_every "
-            "equal for all), or run them as separate configs"
-        )
-    else:
-        varied = [k for k in keys if not is_material_key(k)]
-        what = f"{first[1]} vs {shapes[j][1]} particles in /frames"
-        fix = "set output.frames = false, or run them as separate configs"
-    vals = ", ".join(
-        f"{k} = {_toml(_value(cfgs[0], k))} / {_toml(_value(cfgs[j], k))}" for k in varied
-    )
-    raise ConfigError(
-        f"ensemble members 0 and {j} cannot share the ensemble file's member axis: {what} "
-        f"({vals}; members {odd} differ from member 0); {fix}"
-    )
-
-
-def _value(cfg: dict, key: str):
-    v = cfg
-    for part in key.split("."):
-        v = v[part]
-    return v
-
-
-# --------------------------------------------------------------------------- CLI entry point
-
-
-def add_run_arguments(parser) -> None:
-    """``--sweep``, ``--ensemble`` and ``--shard`` for the ``dem-jax run`` parser."""
-    parser.add_argument(
-        "--sweep",
-        action="append",
-        default=[],
-        metavar="KEY.PATH=V1,V2,...",
-        help="run an ensemble over contact parameters or seeds (repeatable: Cartesian "
-        "product); one HDF5 with a leading ensemble axis",
-    )
-    parser.add_argument(
-        "--ensemble",
-        default=None,
-        metavar="FILE.csv",
-        help="run an ensemble given as a CSV: a header of config keys, one row per member",
-    )
-    parser.add_argument(
-        "--shard",
-        action="store_true",
-        help="with --sweep / --ensemble: shard the ensemble axis over all JAX devices",
-    )
-    parser.add_argument(
-        "--distributed",
-        action="store_true",
-        help="with --sweep / --ensemble: call jax.distributed.initialize() first (several "
-        "processes / hosts; settings from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
-        "JAX_PROCESS_ID or detected under SLURM / Open MPI); process 0 writes the output",
-    )
+# --------------------------------------------------------------------------- the ensemble file
 
 
 def _dataset(values: list) -> np.ndarray:
@@ -741,10 +363,7 @@ def run_ensemble(
     wall = time.perf_counter() - t0
     per_member = []
     for i, (r_i, m_i, st) in enumerate(rec_m):
-        g = st.post(r_i)
-        if cfgs[i]["scene"]["kind"] == "lattice_creep" and "creep" in g:
-            g["creep"].update(_lattice_analytic(cfgs[i], m_i, g["creep"]["time"]))
-        per_member.append(g)
+        per_member.append(scenes.member_groups(cfgs[i], m_i, st.post(r_i)))
 
     def stack_np(arrays):  # equal shapes: check_same_records ran before the work
         return np.stack([np.asarray(a) for a in arrays])
@@ -789,49 +408,3 @@ def run_ensemble(
         "seconds": wall,
         "info": info,
     }
-
-
-def run_from_args(args) -> int:
-    """``dem-jax run CONFIG --sweep ... | --ensemble FILE.csv``: run the ensemble, print a JSON
-    summary line (process 0 only). ``args``: the ``run`` namespace (config, set, out, sweep,
-    ensemble, shard; dtype already applied). ConfigError: message on stderr, exit status 2.
-    """
-    import json
-    import sys
-    from pathlib import Path
-
-    from dem_jax.config import apply_overrides, load_toml
-
-    if getattr(args, "distributed", False):
-        jax.distributed.initialize()  # before any computation; arguments from the environment
-    try:
-        raw = apply_overrides(load_toml(args.config), args.set)
-        out = args.out or Path(args.config).with_suffix(".h5").name
-        res = run_ensemble(
-            raw,
-            args.sweep,
-            out=out,
-            shard_over=bool(args.shard),
-            ensemble_csv=getattr(args, "ensemble", None),
-        )
-    except ConfigError as e:
-        print(f"dem-jax run: error: {e}", file=sys.stderr)
-        return 2
-    summary = {
-        "config": args.config,
-        "out": str(out),
-        "ensemble_size": len(res["configs"]),
-        "batches": len(res["info"]["batches"]),
-        "devices": jax.device_count() if args.shard else 1,
-        "processes": jax.process_count(),
-        "seconds": res["seconds"],
-        "overflows": res["info"]["overflows"],
-    }
-    if res["info"].get("xdmf"):
-        summary["xdmf"] = res["info"]["xdmf"]
-    creep = res["groups"].get("creep")
-    if creep is not None:
-        summary["compliance_final_per_Pa"] = [float(x) for x in creep["compliance"][:, -1]]
-    if jax.process_index() == 0:
-        print(json.dumps(summary))
-    return 0

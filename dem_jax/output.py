@@ -20,7 +20,7 @@ from dem_jax import __version__
 
 
 class Interrupted(BaseException):
-    """SIGINT / SIGTERM arrived (raised by the handlers of :func:`dem_jax.cli.main`). A
+    """SIGINT / SIGTERM arrived (raised by the handlers of :func:`dem_jax_cli.main.main`). A
     BaseException, like KeyboardInterrupt, so that ``except Exception`` does not catch it."""
 
     def __init__(self, signum: int):
@@ -28,8 +28,8 @@ class Interrupted(BaseException):
         self.signum = signum
 
 
-# Process-wide state the CLI's signal handling reads (dem_jax.cli): the signal received (a
-# handler's exception can be swallowed when it fires inside a finalizer, e.g. h5py's
+# Process-wide state the CLI's signal handling reads (dem_jax_cli.interrupts): the signal
+# received (a handler's exception can be swallowed when it fires inside a finalizer, e.g. h5py's
 # WeakValueDictionary callbacks, so atomic_path checks this flag before it renames), the
 # temporary files open now (removed by the CLI's exit path when the main thread is stuck in C++),
 # the output path the command checked and the paths renamed into place.

@@ -25,6 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from dem_jax.config import ConfigError
 from dem_jax.output import atomic_path
 
 UNITS = {
@@ -45,13 +46,13 @@ WALL_COLOR = "0.35"
 def _frames(fh: h5py.File):
     g = fh.get("frames")
     if g is None or "positions" not in g or "time" not in g:
-        raise ValueError(
+        raise ConfigError(
             f"{fh.filename}: no /frames/positions (and /frames/time) to draw; run with "
             "--set output.frames=true"
         )
     pos = g["positions"]
     if pos.ndim != 3 or pos.shape[2] not in (2, 3):
-        raise ValueError(
+        raise ConfigError(
             f"{fh.filename}: /frames/positions has shape {pos.shape}, expected (records, "
             "particles, 2 or 3) (an ensemble file has a leading member axis: not supported)"
         )
@@ -98,19 +99,19 @@ def record_indices(spec, n_records: int) -> list[int]:
         try:
             spec = [int(s) for s in spec.split(",") if s.strip()]
         except ValueError:
-            raise ValueError(
+            raise ConfigError(
                 f"--frames must be 'all' or integers like 0,-1; got {spec!r}"
             ) from None
     out = []
     for i in spec:
         if not -n_records <= int(i) < n_records:
-            raise ValueError(
+            raise ConfigError(
                 f"--frames: record {i} out of range; the file has {n_records} records "
                 f"(0..{n_records - 1}, or -1 for the last)"
             )
         out.append(int(i) % n_records)
     if not out:
-        raise ValueError("--frames: no record selected")
+        raise ConfigError("--frames: no record selected")
     return sorted(set(out))
 
 
@@ -246,20 +247,20 @@ def render(
         g, (n_rec, n_p, dim) = _frames(fh)
         names = quantities(fh)
         if color not in names:
-            raise ValueError(
+            raise ConfigError(
                 f"--color {color!r} is not a per-particle quantity of {h5_path.name}; "
                 f"available: {', '.join(names) or 'none'}"
             )
         if "particles" not in fh or "radius" not in fh["particles"]:
-            raise ValueError(
+            raise ConfigError(
                 f"{h5_path.name} has no /particles/radius (written by dem-jax run since the "
                 "pictures were added): rerun the config"
             )
         radius = np.asarray(fh["particles/radius"][()], float)
         if dim == 3 and axis not in (0, 1, 2):
-            raise ValueError(f"slab axis must be 0, 1 or 2 (x, y, z), got {axis}")
+            raise ConfigError(f"slab axis must be 0, 1 or 2 (x, y, z), got {axis}")
         if slab is not None and not slab > 0:
-            raise ValueError(f"--slab must be a width > 0 in m, got {slab}")
+            raise ConfigError(f"--slab must be a width > 0 in m, got {slab}")
         width = 2.0 * float(np.mean(radius)) if slab is None else float(slab)
         view = (0, 1) if dim == 2 else tuple(c for c in range(3) if c != axis)
         recs = record_indices(frames, n_rec)

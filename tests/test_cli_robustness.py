@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from dem_jax import output
-from dem_jax.cli import main
 from dem_jax.config import ConfigError
+from dem_jax_cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 LATTICE = str(ROOT / "configs/lattice_creep.toml")
@@ -31,15 +31,15 @@ def _no_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("the computation started before the output path was checked")
 
-    import fitting.cli
+    import fitting.modes
     from dem_jax import driver, ensemble, scenes
 
     monkeypatch.setattr(scenes, "build", boom)
     monkeypatch.setattr(driver, "run_config", boom)
     monkeypatch.setattr(ensemble, "run_ensemble", boom)
-    for mode in fitting.cli.MODES:
-        monkeypatch.setitem(fitting.cli.MODES, mode, fitting.cli.MODES[mode]._replace(run=boom))
-    monkeypatch.setattr(fitting.cli, "run_bulk_many", boom)
+    for mode in fitting.modes.MODES:
+        monkeypatch.setitem(fitting.modes.MODES, mode, fitting.modes.MODES[mode]._replace(run=boom))
+    monkeypatch.setattr(fitting.modes, "run_bulk_many", boom)
 
 
 def _bad_outputs(tmp_path):
@@ -141,7 +141,7 @@ if sys.argv[1] == "write":
         time.sleep(60)
 
     dr.write_config = write_config
-from dem_jax.cli import main
+from dem_jax_cli import main
 from dem_jax.config import ConfigError
 
 sys.exit(main(sys.argv[2:]))
@@ -206,12 +206,65 @@ def test_run_short_option_and_tty_progress(tmp_path, capsys, monkeypatch):
         assert fh["frames/time"].shape == (2,)
 
 
+# --------------------------------------------------------------------------- bugs vs bad input
+
+
+def _engine_bug(exc):
+    def bug(*a, **k):
+        raise exc("an engine bug, not the user's config")
+
+    return bug
+
+
+@pytest.mark.parametrize("command", ["run", "bench", "render"])
+def test_an_engine_type_error_keeps_its_traceback(command, tmp_path, monkeypatch):
+    # a7c9b36 turned any TypeError of run / bench / render into "config error", exit 2
+    import dem_jax.render
+    from dem_jax.scenes import lattice
+
+    monkeypatch.setattr(lattice, "check_dt", _engine_bug(TypeError))  # inside scenes.build
+    monkeypatch.setattr(dem_jax.render, "render", _engine_bug(TypeError))
+    argv = {
+        "run": ["run", LATTICE, "-o", str(tmp_path / "x.h5")] + _sets(TINY),
+        "bench": ["bench", "lattice", "--n", "3", "--steps", "10"],
+        "render": ["render", str(tmp_path / "x.h5"), "-o", str(tmp_path)],
+    }[command]
+    with pytest.raises(TypeError, match="an engine bug"):
+        main(argv)
+
+
+def test_an_engine_value_error_after_the_build_keeps_its_traceback(tmp_path, monkeypatch):
+    # only the config layer's errors are the user's: a ValueError of the run itself is a bug
+    from dem_jax import rollout
+
+    monkeypatch.setattr(rollout, "run", _engine_bug(ValueError))
+    with pytest.raises(ValueError, match="an engine bug"):
+        main(["run", LATTICE, "-o", str(tmp_path / "x.h5")] + _sets(TINY))
+    assert not (tmp_path / "x.h5").exists()
+
+
+@pytest.mark.parametrize(
+    "item, words",
+    [
+        ('time.dt="abc"', "time.dt must be a number, got 'abc'"),
+        ("contact.normal.k_maxwell=[1e3, 2e3]", "contact.normal.k_maxwell must be a number"),
+        ("time.dt=1e-3", "time.dt = 0.001 s is above the stable explicit step"),  # check_dt
+    ],
+)
+def test_a_wrong_config_value_is_one_line_exit_2(item, words, tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    assert main(["run", LATTICE, "-o", str(out), "--set", item] + _sets(TINY)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dem-jax run: error: ") and words in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_config_headers_use_only_existing_options():
     # every `dem-jax run|fit|render ... -o X` in the shipped configs and docs parses
     import re
     import shlex
 
-    from dem_jax.cli import build_parser
+    from dem_jax_cli.main import build_parser
 
     ap = build_parser()
     found = 0

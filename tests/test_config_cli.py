@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from dem_jax import scenes
-from dem_jax.cli import main
 from dem_jax.config import ConfigError
 from dem_jax.output import atomic_h5
+from dem_jax_cli import main
 
 LATTICE = "configs/lattice_creep.toml"
 SMALL = ["lattice.counts=[3, 3, 3]", "time.duration=0.01", "time.record_every=50"]
@@ -97,16 +97,6 @@ def test_interrupted_write_leaves_no_file(tmp_path):
             raise KeyboardInterrupt
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
-
-
-def test_bench_scene_config_matches_the_shipped_toml():
-    import tomllib
-
-    from dem_jax.bench import BENCH_TOML
-
-    with open("configs/lattice_bench.toml", "rb") as fh:
-        shipped = tomllib.load(fh)
-    assert scenes.resolve_config(shipped) == scenes.resolve_config(tomllib.loads(BENCH_TOML))
 
 
 def test_bench_prints_the_issue_keys(capsys):

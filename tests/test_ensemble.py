@@ -257,14 +257,17 @@ def test_run_ensemble_writes_one_hdf5_with_an_ensemble_axis(tmp_path, member_2e3
 
 def test_cli_hook_arguments_and_run(tmp_path, capsys):
     """The ``dem-jax run`` hook for ``--sweep`` / ``--ensemble``: the parsed arguments, a CSV run
-    through ``dem_jax.cli.main``, errors as exit status 2 on stderr."""
+    through ``dem_jax_cli.main``, errors as exit status 2 on stderr."""
     import argparse
+
+    from dem_jax_cli import main
+    from dem_jax_cli.commands import add_ensemble_arguments
 
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
     ap.add_argument("--out")
     ap.add_argument("--set", action="append", default=[])
-    ensemble.add_run_arguments(ap)
+    add_ensemble_arguments(ap)
     sets = sum((["--set", s] for s in SMALL), [])
     args = ap.parse_args([CONFIG, "--sweep", "contact.normal.c_maxwell=1e3,2e3"] + sets)
     assert args.sweep == ["contact.normal.c_maxwell=1e3,2e3"] and not args.shard
@@ -272,9 +275,7 @@ def test_cli_hook_arguments_and_run(tmp_path, capsys):
     out = tmp_path / "cli.h5"
     csv = _csv(tmp_path, "contact.normal.c_maxwell\n1e3\n2e3\n")
     # the CSV run through the real command line: `dem-jax run CONFIG --ensemble FILE.csv`
-    from dem_jax import cli
-
-    assert cli.main(["run", CONFIG, "--out", str(out), "--ensemble", csv] + sets) == 0
+    assert main(["run", CONFIG, "--out", str(out), "--ensemble", csv] + sets) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["ensemble_size"] == 2 and len(summary["compliance_final_per_Pa"]) == 2
     assert summary["batches"] == 1 and summary["processes"] == 1
@@ -282,7 +283,7 @@ def test_cli_hook_arguments_and_run(tmp_path, capsys):
         assert fh["creep/compliance"].shape[0] == 2
     bad = _csv(tmp_path, "contact.normal.c_maxwel\n1e3\n", "bad.csv")
     for extra in (["--ensemble", bad], ["--ensemble", csv, "--sweep", "contact.friction=0.1"]):
-        assert ensemble.run_from_args(ap.parse_args([CONFIG] + extra + sets)) == 2
+        assert main(["run", CONFIG, "--out", str(out)] + extra + sets) == 2
     err = capsys.readouterr().err
     assert "unknown config key 'contact.normal.c_maxwel'" in err
     assert "either --sweep or --ensemble" in err

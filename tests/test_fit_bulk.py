@@ -1,4 +1,4 @@
-"""Closed-form bulk fit (fitting/bulk.py) and the ``dem-jax fit`` command (fitting/cli.py).
+"""Closed-form bulk fit (fitting/bulk.py) and ``dem-jax fit`` (fitting/modes.py, dem_jax_cli).
 
 Synthetic curves are sampled like the shipped PEG curve (t = 0 and 60 log-spaced times on
 0.5-3000 s). Fits of equal shape share one compilation, so the file stays well under a minute.
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from dem_jax import creep
-from dem_jax.cli import main
-from dem_jax.config import ConfigError
+from dem_jax.config import ConfigError, shipped
+from dem_jax_cli import main
 from fitting import bulk
-from fitting.cli import DEFAULT_CONFIG_TOML, plot_bulk, resolve_config
 from fitting.data import CreepCurve, builtin_path, load_curve, save_curve
+from fitting.modes import plot_bulk, resolve_config
 
 T = np.concatenate([[0.0], np.geomspace(0.5, 3000.0, 60)])
 PEG = dict(J0=1.82e-5, J=(2.90e-5, 1.64e-5), tau=(441.70, 58.62), eta_N=2.17e8)
@@ -147,7 +147,7 @@ def test_fit_errors():
 def test_import_keeps_x64_off():
     code = (
         "import jax\n"
-        "import fitting.bulk, fitting.cli, fitting.data, dem_jax.cli\n"
+        "import fitting.bulk, fitting.modes, fitting.data, dem_jax_cli\n"
         "assert not jax.config.jax_enable_x64\n"
     )
     r = subprocess.run(
@@ -174,9 +174,10 @@ def test_fit_runs_in_float64_with_x64_off():
 # --------------------------------------------------------------------------- command line
 
 
-def test_default_config_file_matches_embedded():
+def test_default_config_is_the_shipped_file():
+    # plain `dem-jax fit` reads configs/fit_bulk_peg1500.toml through the package data
     text = (REPO / "configs" / "fit_bulk_peg1500.toml").read_text()
-    assert text == DEFAULT_CONFIG_TOML
+    assert shipped("fit_bulk_peg1500") == tomllib.loads(text)
     cfg = resolve_config(tomllib.loads(text))
     assert cfg["fit"]["mode"] == "bulk" and cfg["fit"]["data"] == "builtin:peg1500"
     assert cfg["fit"]["n_kelvin"] == "auto"
@@ -268,7 +269,7 @@ def test_cli_config_errors(tmp_path, capsys, monkeypatch, sets, match):
 
 def test_dem_mode_has_its_own_schema():
     """The bulk keys do not belong to a DEM fit; a DEM fit needs its scene."""
-    raw = tomllib.loads(DEFAULT_CONFIG_TOML)
+    raw = shipped("fit_bulk_peg1500")
     raw["fit"]["mode"] = "dem"
     with pytest.raises(ConfigError, match="unknown config key 'fit.adam_steps'"):
         resolve_config(raw)

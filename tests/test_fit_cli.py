@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from dem_jax.cli import main
+from dem_jax_cli import main
 from fitting.data import CreepCurve, save_curve
 
 # A tiny DEM fit: a lattice of 3 x 3 columns of 3 spheres (configs/lattice_creep.toml), 1 ms ramp,

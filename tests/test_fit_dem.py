@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dem_jax import creep, scenes
-from dem_jax.cli import main
+from dem_jax_cli import main
 from fitting import dem
 from fitting.data import CreepCurve, save_curve
 

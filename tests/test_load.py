@@ -7,9 +7,9 @@ import pytest
 
 from dem_jax import creep, scenes
 from dem_jax import load_history as ld
-from dem_jax.cli import main
 from dem_jax.config import ConfigError
 from dem_jax.driver import run_config
+from dem_jax_cli import main
 
 LATTICE = "configs/lattice_creep.toml"
 LAW = creep.CreepParams(1e3, 1e3, [2e3, 5e3], [20.0, 500.0])

@@ -222,8 +222,8 @@ def test_slab_of_a_3d_frame(tmp_path):
 
 def test_render_unknown_colour_lists_the_available_ones(tmp_path):
     pytest.importorskip("matplotlib")
-    from dem_jax.cli import main
     from dem_jax.render import render
+    from dem_jax_cli import main
 
     synthetic(tmp_path / "run.h5", 2)
     msg = "available: speed, pressure, strain, velocities"

@@ -26,7 +26,6 @@ import pytest
 
 from dem_jax import creep, scenes
 from dem_jax import walls as wl
-from dem_jax.cli import main
 from dem_jax.rollout import make_rollout
 from dem_jax.simulate import (
     Material,
@@ -37,6 +36,7 @@ from dem_jax.simulate import (
     make_simulation,
     stable_dt,
 )
+from dem_jax_cli import main
 
 # --------------------------------------------------------------------------- 1. the dt limit
 

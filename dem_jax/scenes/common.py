@@ -403,7 +403,7 @@ def integrator_from_cfg(cfg: dict) -> dict:
 
 def laws_from_fit(path: str, key: str = "contact.from_fit") -> dict:
     """The contact laws written by a DEM fit (``dem-jax fit`` with ``mode = "dem"``,
-    :func:`fitting.dem_cli.write_dem_h5`): ``{"normal": table, "shear": table or None}``, each
+    :func:`fitting.dem_mode.write_dem_h5`): ``{"normal": table, "shear": table or None}``, each
     table a ``[contact.*]``-style dict (k_maxwell, c_maxwell N/m, N s/m; k_kelvin, c_kelvin
     lists). Raises ConfigError naming ``key`` when the file is missing, is not HDF5, is a bulk
     fit, or lacks ``/parameters/normal``."""

@@ -197,6 +197,23 @@ def build_creep(cfg: dict) -> Setup:
     )
 
 
+def member_groups(cfg: dict, material, groups: dict) -> dict:
+    """The registry's ``member_groups`` hook (:class:`dem_jax.scenes.Kind`): the closed-form
+    ``/creep/analytic_strain`` and ``analytic_compliance`` of an ensemble member computed with
+    its own contact law and load history (the shared built scene's ``post`` used its own)."""
+    if "creep" not in groups:
+        return groups
+    dim, r = cfg["scene"]["dim"], cfg["particles"]["radius"]
+    a = 2.0 * r * (1.0 + cfg["lattice"]["gap"])
+    n_z = cfg["lattice"]["counts"][-1]
+    thick = cfg["particles"]["thickness"] or 2.0 * r
+    area_col = a ** (dim - 1) if dim == 3 else a * thick
+    history = ld.from_cfg(cfg["load"], can_pull=False)
+    creep = groups["creep"]
+    exact = closed_form(material, n_z, area_col, 2.0 * r * n_z, creep["time"], history)
+    return {**groups, "creep": {**creep, **exact}}
+
+
 def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     if cfg["scene"]["dim"] != 3:
         raise ConfigError("lattice_bench is a 3D scene (scene.dim = 3)")

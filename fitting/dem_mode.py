@@ -1,4 +1,4 @@
-"""``dem-jax fit`` in ``mode = "dem"``: contact parameters through DEM creep simulations.
+"""Fit ``mode = "dem"``: contact parameters through DEM creep simulations (``dem-jax fit``).
 
 Config (TOML, see configs/fit_dem_peg1500.toml):
 
@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from dem_jax.config import ConfigError, Field, load_toml
+from fitting.modes import write_data
 
 DEM_SCHEMA_FIT = {
     "mode": Field(str, "dem", choices=("bulk", "dem")),
@@ -220,15 +221,8 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
         fh.attrs["scene_config"] = json.dumps(scene_cfg, sort_keys=True)
         fh.attrs["summary"] = json.dumps(summary, sort_keys=True)
         fh.attrs["info"] = json.dumps(info, sort_keys=True)
-        d = fh.create_group("data")
-        d["time_s"] = curve.time
         history = prob.stress is not None
-        if history:
-            d["strain"], d["stress_Pa"] = curve.strain, curve.stress
-        else:
-            d["compliance_per_Pa"] = curve.compliance
-        d.attrs["kind"] = curve.kind
-        d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+        write_data(fh, curve, history)
         g = fh.create_group("fit")
         if history:
             g["strain"], g["residual_strain"] = d_fit, d_fit - curve.strain

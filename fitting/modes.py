@@ -1,67 +1,32 @@
-"""``dem-jax fit``: fit creep-element parameters to a creep curve, from a TOML config.
+"""Fit modes: a fit config (TOML dict) resolved for its ``[fit] mode`` and run on its curves.
 
-    dem-jax fit [CONFIG.toml] [--data CURVE.csv] [--out FILE.h5] [--set key=value ...]
-    dem-jax fit [CONFIG.toml] --data A.csv --data B.csv | --data FOLDER/   (bulk: many curves)
+The library side of ``dem-jax fit`` (the command line: :mod:`dem_jax_cli.fit`).
+:func:`prepare_fit` resolves a raw config and finds its curves, :func:`run_fit` runs it and
+writes the HDF5 file (+ PNG). The config is dispatched on ``[fit] mode``: ``"bulk"``
+(closed-form fit of J(t), :mod:`fitting.bulk`) and ``"dem"`` (contact parameters through DEM
+simulations of a creep scene, :mod:`fitting.dem_mode`). A new mode registers a :class:`Mode`
+(its schema and its runner) in :data:`MODES`. The shipped default is
+``configs/fit_bulk_peg1500.toml`` (package data, :func:`dem_jax.config.shipped`).
 
-Without CONFIG the embedded default (:data:`DEFAULT_CONFIG_TOML`, the same text as
-``configs/fit_bulk_peg1500.toml``) fits the shipped PEG 1500 curve. The config is dispatched
-on ``[fit] mode``: ``"bulk"`` (closed-form fit of J(t), :mod:`fitting.bulk`) and ``"dem"``
-(contact parameters through DEM simulations of a creep scene, :mod:`fitting.dem_cli`).
-A new mode registers a :class:`Mode` (its schema and its runner) in :data:`MODES`.
-
-Paths: ``fit.data`` relative to the config file's folder (to the working directory for the
-embedded default), or ``builtin:NAME`` for a shipped curve; ``--data`` relative to the working
-directory; the HDF5 file (``--out`` or ``output.path``) relative to the working directory, the
-PNG plot next to it (same name, ``.png``).
-
-Output: one JSON line on stdout (J0, J, tau, eta_N, rms_residual, n_kelvin, ...); progress on
-stderr only when stderr is a terminal; errors as ``dem-jax fit: error: ...`` on stderr, exit 2.
+Paths: ``fit.data`` relative to the config's folder (``base_dir``), or ``builtin:NAME`` for a
+shipped curve; ``data`` entries (``--data``) relative to the working directory, a folder
+meaning its ``*.csv``; the HDF5 file relative to the working directory, the PNG plot next to it
+(same name, ``.png``). Bad input raises :class:`dem_jax.config.ConfigError`,
+:class:`fitting.data.CurveError` or :class:`fitting.bulk.FitError`, naming the key or file.
 """
 
 from __future__ import annotations
 
 import json
 import sys
-import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from dem_jax.config import ConfigError, Field, apply_overrides, load_toml, resolve
-from dem_jax.output import check_output_path
+from dem_jax.config import ConfigError, Field, resolve
 from fitting import progress
-
-DEFAULT_CONFIG_TOML = """\
-# dem-jax fit: closed-form ("bulk") fit of a creep compliance curve by N Kelvin units + one
-# Maxwell unit, J(t) = J0 + t/eta_N + sum_i J_i (1 - exp(-t/tau_i)).
-# Data: the six-element model curve of PEG 1500 (Purwar, Padhye & Lim 1984, J. Soc. Cosmet.
-# Chem. 35:115-129, Table II) shipped with the package -- a model curve from published fitted
-# parameters, not raw instrument data (fitting/data/README.md).
-# Run: dem-jax fit configs/fit_bulk_peg1500.toml   (the same as plain `dem-jax fit`)
-
-[fit]
-mode = "bulk"                # "bulk" (closed form); "dem": see configs/fit_dem_peg1500.toml
-data = "builtin:peg1500"     # CSV path (relative to this file) or builtin:NAME
-kind = ""                    # "shear" | "compression"; "" = from the file's "# kind:" line
-n_kelvin = "auto"            # "auto" (chosen by `criterion`) or 1..4
-n_max = 4                    # largest N tried by "auto"
-criterion = "aicc"           # "aicc" | "bic" | "aic"
-weighting = "relative"       # "relative" (every time counts) | "absolute"
-starts = 4                   # starts per N (start 0 deterministic, others jittered by seed)
-seed = 0
-adam_steps = 50              # Adam warm-up in log-parameter space (0: none) ...
-learning_rate = 0.05         # ... with this step size
-max_iter = 500               # then L-BFGS (zoom line search) for at most this many iterations
-ftol = 1e-10                 # stop when no start improves its loss by more than this (relative)
-
-[output]
-path = "fit_bulk.h5"         # relative to the working directory; --out overrides
-plot = true                  # PNG next to the HDF5 file (needs matplotlib, extra "plot")
-plot_log_time = true         # log time axis (the t = 0 point is then left out of the plot)
-"""
 
 BUILTIN_PREFIX = "builtin:"
 
@@ -247,15 +212,8 @@ def _write_bulk(fh, res, curve) -> None:
     fh.attrs["converged"] = res.converged
     fh.attrs["kind"] = curve.kind
     fh.attrs["data_path"] = str(curve.path) if curve.path else ""
-    d = fh.create_group("data")
-    d["time_s"] = curve.time
     history = res.stress is not None  # a strain curve under a stress history
-    if history:
-        d["strain"], d["stress_Pa"] = curve.strain, curve.stress
-    else:
-        d["compliance_per_Pa"] = curve.compliance
-    d.attrs["kind"] = curve.kind
-    d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+    d = write_data(fh, curve, history)
     d.attrs["notes"] = json.dumps(list(curve.notes))
     g = fh.create_group("fit")
     if history:
@@ -291,6 +249,21 @@ def _write_bulk(fh, res, curve) -> None:
     e.attrs["doc"] = "bulk element: k_M = 1/J0, c_M = eta_N, k_i = 1/J_i, c_i = tau_i/J_i"
     for name in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
         e[name] = np.asarray(getattr(el, name))
+
+
+def write_data(fh, curve, history: bool):
+    """The group ``data/`` of a fit's HDF5 file (both modes): ``time_s`` and the measured
+    ``compliance_per_Pa``, or under a stress history ``strain`` and ``stress_Pa``; attrs
+    ``kind`` and ``metadata`` (JSON). Returns the group."""
+    d = fh.create_group("data")
+    d["time_s"] = curve.time
+    if history:
+        d["strain"], d["stress_Pa"] = curve.strain, curve.stress
+    else:
+        d["compliance_per_Pa"] = curve.compliance
+    d.attrs["kind"] = curve.kind
+    d.attrs["metadata"] = json.dumps(curve.metadata, sort_keys=True)
+    return d
 
 
 def _history_grid(t, points: int = 400):
@@ -350,13 +323,13 @@ def plot_bulk(png: Path, res, curve, log_time: bool = True) -> bool:
 
 
 def _run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
-    from fitting.dem_cli import run_dem
+    from fitting.dem_mode import run_dem
 
     return run_dem(cfg, data, out, progress)
 
 
 def _dem_schema():
-    from fitting.dem_cli import DEM_SCHEMA
+    from fitting.dem_mode import DEM_SCHEMA
 
     return DEM_SCHEMA
 
@@ -367,54 +340,47 @@ MODES: dict[str, Mode] = {
 }
 
 
-# --------------------------------------------------------------------------- command line
+# --------------------------------------------------------------------------- one fit
 
 
-def _fit_main(args) -> int:
-    from fitting.bulk import FitError
-    from fitting.data import CurveError
+def prepare_fit(raw: dict, base_dir: Path, data=()) -> tuple[dict, Path | list[Path]]:
+    """A raw fit config (overrides applied) -> (resolved config, curves).
 
-    t0 = time.perf_counter()
-    try:
-        if args.config:
-            cfg_path = Path(args.config)
-            raw = load_toml(cfg_path)
-            base = cfg_path.resolve().parent
-        else:
-            raw = tomllib.loads(DEFAULT_CONFIG_TOML)
-            base = Path.cwd()
-        raw = apply_overrides(raw, args.set)
-        if args.data:
-            fit = raw.setdefault("fit", {})
-            if not isinstance(fit, dict):
-                raise ConfigError("fit must be a table")
-            fit["data"] = str(Path(args.data[0]).expanduser().resolve())
-        cfg = resolve_config(raw)
-        cfg["_base_dir"] = str(base)
-        data = data_path(cfg["fit"]["data"], base)
-        paths = _curve_paths([data] if len(args.data or []) <= 1 else args.data)
-        out = Path(args.out) if args.out else Path(cfg["output"]["path"])
-        check_output_path(out, "--out" if args.out else "output.path")  # before any work
-        mode = MODES[cfg["fit"]["mode"]]
-        show = progress.for_terminal(mode.printer)
-        if len(paths) == 1 and not data.is_dir():
-            summary = mode.run(cfg, paths[0], out, show)
-        elif cfg["fit"]["mode"] != "bulk":
-            raise ConfigError(
-                f"{len(paths)} curves given (several --data or a folder): only fit.mode = "
-                "'bulk' fits several curves at once; the DEM fit takes one curve"
-            )
-        else:
-            summary = run_bulk_many(cfg, paths, out, show)
-    except (ConfigError, CurveError, FitError) as e:
-        print(f"dem-jax fit: error: {e}", file=sys.stderr)
-        return 2
-    summary["wall_s"] = round(time.perf_counter() - t0, 3)
-    print(json.dumps(summary))
-    return 0
+    ``data``: curve CSVs or folders (``--data``) that replace ``fit.data``. ``curves``: one
+    path, or a list of paths for a batch (several ``data`` entries or a folder; bulk mode
+    only). ``cfg["_base_dir"]`` records ``base_dir`` (the DEM mode reads its scene file
+    relative to it).
+    """
+    raw = dict(raw)
+    if data:
+        fit = raw.get("fit", {})
+        if not isinstance(fit, dict):
+            raise ConfigError("fit must be a table")
+        raw["fit"] = dict(fit, data=str(Path(data[0]).expanduser().resolve()))
+    cfg = resolve_config(raw)
+    cfg["_base_dir"] = str(base_dir)
+    first = data_path(cfg["fit"]["data"], base_dir)
+    paths = curve_paths([first] if len(data) <= 1 else data)
+    if len(paths) == 1 and not first.is_dir():
+        return cfg, paths[0]
+    if cfg["fit"]["mode"] != "bulk":
+        raise ConfigError(
+            f"{len(paths)} curves given (several --data or a folder): only fit.mode = "
+            "'bulk' fits several curves at once; the DEM fit takes one curve"
+        )
+    return cfg, paths
 
 
-def _curve_paths(specs) -> list[Path]:
+def run_fit(cfg: dict, curves: Path | list[Path], out: Path, progress=None) -> dict:
+    """Run a resolved fit config on its curves (both from :func:`prepare_fit`), write ``out``
+    (HDF5, a PNG beside it); return the summary. One curve: its mode's runner; a list:
+    :func:`run_bulk_many`. ``progress``: the optimiser's callback (None: silent)."""
+    if isinstance(curves, list):
+        return run_bulk_many(cfg, curves, out, progress)
+    return MODES[cfg["fit"]["mode"]].run(cfg, curves, out, progress)
+
+
+def curve_paths(specs) -> list[Path]:
     """Curve files from ``--data`` entries: a file, or a folder (its ``*.csv``, sorted)."""
     out = []
     for spec in specs:
@@ -427,33 +393,3 @@ def _curve_paths(specs) -> list[Path]:
         else:
             out.append(p)
     return out
-
-
-def add_parser(subparsers) -> None:
-    """Register ``fit`` on an ``argparse`` sub-parser collection (``dem_jax.cli``)."""
-    p = subparsers.add_parser(
-        "fit",
-        help="fit creep-element parameters to a creep curve (default: shipped PEG 1500 curve)",
-        description=(
-            "Fit creep-element parameters to a creep curve from a TOML config (default: the "
-            "closed-form bulk fit of the shipped PEG 1500 curve). Prints one JSON line; writes "
-            "HDF5 and a PNG plot."
-        ),
-    )
-    p.add_argument("config", nargs="?", help="fit config TOML (default: the embedded PEG fit)")
-    p.add_argument(
-        "--data",
-        action="append",
-        default=[],
-        help="creep curve CSV (overrides fit.data; relative to the cwd), or a folder of CSVs; "
-        "repeatable: several curves are fitted as one batch (mode bulk)",
-    )
-    p.add_argument("-o", "--out", help="HDF5 output file (overrides output.path)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value, e.g. --set fit.n_kelvin=2 (repeatable)",
-    )
-    p.set_defaults(func=_fit_main)
