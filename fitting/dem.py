@@ -298,7 +298,7 @@ def make_problem(
     unchecked = dict(cfg, time=dict(cfg["time"], allow_unstable_dt=True))
     setup = scenes.build(unchecked)._replace(cfg=cfg)
     if setup.compliance is None:
-        raise ValueError(f"scene kind {cfg['scene']['kind']!r} records no creep compliance")
+        raise ConfigError(f"scene kind {cfg['scene']['kind']!r} records no creep compliance")
     has_shear = "shear" in raw.get("contact", {})
     n = guess.n_kelvin
     names = np.array(["k_maxwell", "c_maxwell"] + ["k_kelvin"] * n + ["c_kelvin"] * n)
@@ -443,7 +443,7 @@ def refine(
     elif optimizer == "adam":
         opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
     else:
-        raise ValueError(f"fit.optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+        raise ConfigError(f"fit.optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
     z = jnp.asarray(theta0)
     state = opt.init(z)
 
@@ -757,7 +757,7 @@ def fit_dem(
     t0 = time.perf_counter()
     t_data, d_data = np.asarray(t_data, float), np.asarray(d_data, float)
     if not (isinstance(starts, int) and starts >= 1):
-        raise ValueError(f"fit.starts must be an integer >= 1, got {starts!r}")
+        raise ConfigError(f"fit.starts must be an integer >= 1, got {starts!r}")
     # the preflight's softest-law bound wants a compliance: under a history, strain / peak stress
     d_check = d_data if stress is None else d_data / np.max(np.abs(np.asarray(stress, float)))
     cfg = preflight(scene_raw, t_data, d_check, n_kelvin, shear_ratio, free, overrides)
