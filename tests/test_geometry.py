@@ -170,3 +170,65 @@ def test_contacts_at_rest_leave_no_force_on_the_first_step():
     )
     assert bool(jnp.all(pf.result.state.delta == sys.contacts.delta))
     assert float(jnp.max(jnp.abs(pf.force))) == 0.0
+
+
+def _ring_list(n, slots=3):
+    """A symmetric list: each particle's two ring neighbours, then an empty slot (sentinel n);
+    and the same list with one half-pair dropped (not symmetric)."""
+    idx = np.full((n, slots), n)
+    idx[:, 0], idx[:, 1] = (np.arange(n) + 1) % n, (np.arange(n) - 1) % n
+    broken = idx.copy()
+    broken[0, 1] = n
+    return idx, broken
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_gather_partners_has_the_plain_gathers_derivatives(symmetric):
+    """gather_partners is x[..., j] in value, and its reverse mode (a gather through the list's
+    symmetry, or the scatter-add for a list that is not symmetric), forward mode and second
+    derivatives are those of the plain gather, to round-off (a few ulp of O(1) sums of <= 3
+    terms: 1e-14). Empty slots (j = 0) send their cotangent to particle 0, as the plain one."""
+    import jax
+
+    from dem_jax.geometry import gather_partners
+
+    n = 7
+    idx = _ring_list(n)[0 if symmetric else 1]
+    j, valid = slot_partners(jnp.asarray(idx), n)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.random((3, n)))
+    w = jnp.asarray(rng.random((3,) + j.shape))
+
+    def ours(x):
+        return jnp.sum(w * jnp.sin(gather_partners(x, j, valid)))
+
+    def plain(x):
+        return jnp.sum(w * jnp.sin(x[..., j]))
+
+    assert np.array_equal(gather_partners(x, j, valid), x[..., j])
+    for d in (jax.grad, jax.jacfwd, jax.hessian):
+        np.testing.assert_allclose(jax.jit(d(ours))(x), d(plain)(x), rtol=0, atol=1e-14)
+
+
+def test_gather_partners_under_vmap_of_an_ensemble_of_lists():
+    """A batched list (an ensemble of members, each with its own list) gathers and transposes
+    per member, as a vmap of the plain gather does (round-off: 1e-14)."""
+    import jax
+
+    from dem_jax.geometry import gather_partners
+
+    n = 6
+    lists = [slot_partners(jnp.asarray(i), n) for i in _ring_list(n)]
+    j, valid = (jnp.stack(a) for a in zip(*lists, strict=True))
+    x = jnp.asarray(np.random.default_rng(1).random((2, 3, n)))
+
+    def ours(x, j, v):
+        return jnp.sum(jnp.cos(gather_partners(x, j, v)) * jnp.arange(j.shape[0])[:, None])
+
+    def plain(x, j, v):
+        return jnp.sum(jnp.cos(x[..., j]) * jnp.arange(j.shape[0])[:, None])
+
+    for f in (lambda g: g, jax.grad):
+        np.testing.assert_allclose(
+            jax.vmap(f(ours))(x, j, valid), jax.vmap(f(plain))(x, j, valid), rtol=0, atol=1e-14
+        )
