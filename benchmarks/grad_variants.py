@@ -32,13 +32,10 @@ def counts(compiled) -> dict:
 
 
 def _patch(variant: str):
-    """Code variants (probes, not the engine): the plain gather in the pair geometry; the
-    stored intermediates (:func:`dem_jax.fusion.materialize`) with an identity derivative."""
+    """A code probe (not the engine): the stored intermediates
+    (:func:`dem_jax.fusion.materialize`) with an identity derivative (no scatter transposes)."""
     from dem_jax import contacts, fusion, geometry
 
-    geometry.gather_partners = (
-        (lambda x, j, valid: x[..., j]) if "plain gather" in variant else _GATHER
-    )
     store = fusion.materialize
     if "identity store" in variant:
 
@@ -87,9 +84,6 @@ def build(variant: str, n: int, steps: int):
     return theta, fwd.lower(theta).compile(), grad.lower(theta).compile()
 
 
-_GATHER = None
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10)
@@ -102,10 +96,6 @@ def main(argv=None):
     )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    global _GATHER
-    from dem_jax import geometry
-
-    _GATHER = geometry.gather_partners
     names = args.variants.split(",")
     progs = {v: build(v, args.n, args.steps) for v in names}
     best = {v: [np.inf, np.inf] for v in names}

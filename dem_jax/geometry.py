@@ -26,9 +26,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import core
-from jax.extend.core import Primitive
-from jax.interpreters import ad, batching, mlir
 
 from dem_jax import contacts as ct
 from dem_jax import walls as wl
@@ -83,107 +80,6 @@ def slot_partners(idx: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
     return jnp.where(valid, jt, 0), valid
 
 
-def _reverse_slots(j, valid):
-    """For every slot ``(s, i)`` with partner ``k = j[s, i]``: the slot ``r`` of ``i`` in ``k``'s
-    list (``j[r, k] == i``), (S, P) int32, and whether every filled slot has one (the list is
-    symmetric, as the step's full neighbour lists are: scalar bool)."""
-    p = j.shape[-1]
-    jv = jnp.where(valid, j, -1)
-    eq = (jv[:, j] == jnp.arange(p, dtype=j.dtype)) & valid  # (S_r, S, P)
-    rev = jnp.argmax(eq, axis=0).astype(jnp.int32)
-    return rev, jnp.all(jnp.any(eq, axis=0) | ~valid)
-
-
-def _partner_sum(ct, j, valid):
-    """The transpose of :func:`gather_partners`: ``ct`` (..., S, P) summed onto the partners,
-    (..., P). With a symmetric list the slots naming ``k`` as partner are ``(rev[s, k],
-    j[s, k])`` over ``k``'s own filled slots (:func:`_reverse_slots`), so the sum is a gather;
-    empty slots (``j = 0``) add their cotangent to particle 0, as the plain transpose does. A
-    list that is not symmetric (none the engine builds) takes the scatter-add."""
-    rev, symmetric = _reverse_slots(j, valid)
-    p = j.shape[-1]
-
-    def by_gather(ct):
-        flat = ct.reshape(ct.shape[:-2] + (-1,))
-        mine = jnp.where(valid, flat[..., rev * p + j], 0.0)
-        empty = jnp.sum(jnp.where(valid, 0.0, ct), axis=(-2, -1))
-        return jnp.sum(mine, axis=-2).at[..., 0].add(empty)
-
-    def by_scatter(ct):
-        return jnp.zeros(ct.shape[:-2] + (p,), ct.dtype).at[..., j].add(ct)
-
-    return jax.lax.cond(symmetric, by_gather, by_scatter, ct)
-
-
-_gather_p = Primitive("gather_partners")
-_gather_p.def_impl(lambda x, j, valid: x[..., j])
-_gather_p.def_abstract_eval(lambda x, j, valid: core.ShapedArray(x.shape[:-1] + j.shape, x.dtype))
-mlir.register_lowering(
-    _gather_p, mlir.lower_fun(lambda x, j, valid: x[..., j], multiple_results=False)
-)
-
-
-def _gather_jvp(primals, tangents):
-    x, j, valid = primals
-    dx = tangents[0]
-    out = _gather_p.bind(x, j, valid)
-    if type(dx) is ad.Zero:
-        return out, ad.Zero.from_primal_value(out)
-    return out, _gather_p.bind(dx, j, valid)
-
-
-def _gather_transpose(ct, x, j, valid):
-    if type(ct) is ad.Zero:
-        return [ad.Zero(x.aval), None, None]
-    return [_partner_sum(ct, j, valid), None, None]
-
-
-def _gather_batch(args, dims):
-    """vmap: a batched ``x`` over shared slots gathers as is (the batch axis leads); a batched
-    list (an ensemble) is one list over the members' particles side by side."""
-    x, j, valid = args
-    dx, dj, dv = dims
-    if dj is None and dv is None:
-        x = jnp.moveaxis(x, dx, 0)
-        return _gather_p.bind(x, j, valid), 0
-    size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
-
-    def lead(a, d):
-        return (
-            jnp.broadcast_to(a, (size,) + a.shape)
-            if d is None
-            else (jnp.moveaxis(a, d, 0))
-        )
-
-    x, j, valid = lead(x, dx), lead(j, dj), lead(valid, dv)
-    b, p = size, j.shape[-1]
-    off = (jnp.arange(b, dtype=j.dtype) * p)[:, None, None]
-    jf = jnp.moveaxis(j + off, 0, 1).reshape(j.shape[1], b * p)  # (S, B P)
-    vf = jnp.moveaxis(valid, 0, 1).reshape(jf.shape)
-    xf = jnp.moveaxis(x, 0, -2).reshape(x.shape[1:-1] + (b * p,))
-    out = _gather_p.bind(xf, jf, vf).reshape(x.shape[1:-1] + jf.shape[:1] + (b, p))
-    return jnp.moveaxis(out, -2, 0), 0
-
-
-ad.primitive_jvps[_gather_p] = _gather_jvp
-ad.primitive_transposes[_gather_p] = _gather_transpose
-batching.primitive_batchers[_gather_p] = _gather_batch
-
-
-def gather_partners(x, j, valid):
-    """``x[..., j]``: per-particle data ``x`` (..., P) at the partners of the slots, (..., S, P).
-
-    The same values and program as the plain gather, and the same derivative up to the order
-    of its sums, but a cheaper reverse mode: the plain gather transposes to a scatter-add over
-    every slot, a serial loop on XLA:CPU that cost most of the backward pass of the step
-    (benchmarks/results/gradient_bench_lattice.md); this one transposes to a gather through
-    the list's symmetry (:func:`_partner_sum`). A primitive with its own transpose rule (not
-    a ``custom_vjp``) so that forward mode (``jacfwd``, ``linearize``) still works. ``j`` and
-    ``valid`` (:func:`slot_partners`) carry no derivative.
-    """
-    return _gather_p.bind(x, j, valid)
-
-
 def pair_geometry(
     pos_t,
     j,
@@ -220,10 +116,10 @@ def pair_geometry(
     dim = len(periodic)
     box = np.asarray(box, float)
     inv = np.where(np.asarray(periodic), 1.0 / box, 0.0)
-    d = gather_partners(pos_t, j, valid) - pos_t[:, None, :]
+    d = pos_t[:, j] - pos_t[:, None, :]
     d = [min_image(d[c], box[c], inv[c]) if periodic[c] else d[c] for c in range(dim)]
     if lo_t is not None:  # the image of the high difference (nearly exact), plus the low one
-        d_lo = gather_partners(lo_t, j, valid) - lo_t[:, None, :]  # all components at once
+        d_lo = lo_t[:, j] - lo_t[:, None, :]  # one gather of all components
         d = [dc + d_lo[c] for c, dc in enumerate(d)]
     dist2 = sum(dc * dc for dc in d)
     ok = valid & (dist2 > 0)
@@ -238,10 +134,10 @@ def pair_geometry(
         n, overlap, active = _store(n, overlap, active)
     arm_i = arm_j = w_i = v_rel = None
     if vel_t is not None:
-        v_rel = gather_partners(vel_t, j, valid) - vel_t[:, None, :]
+        v_rel = vel_t[:, j] - vel_t[:, None, :]
     if spin is not None:
         spin = spin.T if dim == 3 else spin  # (3, P) or (P,)
-        w_j = gather_partners(spin, j, valid)
+        w_j = spin[:, j] if dim == 3 else spin[j]
         w_i = spin[:, None, :] if dim == 3 else spin[None, :]
         arm_i = (r_i - 0.5 * overlap) * n
         arm_j = (r_j - 0.5 * overlap) * n
