@@ -34,7 +34,12 @@ def make_rollout(
     measure(material, system) -> PyTree of arrays, evaluated after every ``record_every`` steps;
     records stack them on a leading axis (n_records, ...). With ``checkpoint`` each block of
     ``record_every`` steps is rematerialised in the backward pass (``jax.checkpoint``): reverse-
-    mode memory then holds one system per record plus one block, instead of one per step.
+    mode memory then holds one system per record plus one block, instead of one per step. Each
+    step of a block is checkpointed too (nested remat): the block's backward recomputes one step
+    at a time from the systems of the block, so only one step's residuals are live. One more
+    forward step per step, but cheaper than re-reading a block's stored residuals, which fall out
+    of cache: 7.8x the forward instead of 10.9x at 1000 spheres
+    (benchmarks/results/gradient_bench_lattice.md).
     """
 
     def rollout(material: Material, system: System):
@@ -42,6 +47,9 @@ def make_rollout(
 
         def inner(s, _):
             return sim.step(prep, s), None
+
+        if checkpoint:
+            inner = jax.checkpoint(inner)
 
         def block(s, _):
             s, _ = jax.lax.scan(inner, s, None, length=record_every)
