@@ -47,14 +47,14 @@ def _patch(variant: str):
     contacts.materialize = geometry._store = store
 
 
-def _remat_steps(sim, measure, record_every, n_records):
+def _remat_steps(sim, measure, record_every, n_records, prevent_cse=True):
     """:func:`dem_jax.rollout.make_rollout` with checkpoint, and each step of a block
     checkpointed as well (nested remat: a block's backward recomputes one step at a time)."""
     from dem_jax.simulate import prepare
 
     def rollout(material, system):
         prep = prepare(sim.scene, material)
-        inner = jax.checkpoint(lambda s, _: (sim.step(prep, s), None))
+        inner = jax.checkpoint(lambda s, _: (sim.step(prep, s), None), prevent_cse=prevent_cse)
 
         def block(s, _):
             s, _ = jax.lax.scan(inner, s, None, length=record_every)
@@ -97,8 +97,9 @@ def build(variant: str, n: int, steps: int):
     theta = jax.tree.map(lambda x: jnp.log(jnp.asarray(x, np.float64)), mat.normal)
     ckpt = variant != "no checkpoint"
     roll = make_rollout(setup.sim, setup.measure, block, steps // block, checkpoint=ckpt)
-    if variant == "remat each step":  # also each step of a block: its own residuals only
-        roll = _remat_steps(setup.sim, setup.measure, block, steps // block)
+    if variant.startswith("remat each step"):  # remat each step of a block inside the block's
+        cse = "prevent_cse=False" not in variant
+        roll = _remat_steps(setup.sim, setup.measure, block, steps // block, cse)
     fwd = jax.jit(scalar(make_rollout(setup.sim, setup.measure, steps, 1)))
     grad = jax.jit(jax.value_and_grad(scalar(roll)))
     return theta, fwd.lower(theta).compile(), grad.lower(theta).compile()
