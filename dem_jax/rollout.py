@@ -38,8 +38,7 @@ def make_rollout(
     step of a block is checkpointed too (nested remat): the block's backward recomputes one step
     at a time from the systems of the block, so only one step's residuals are live. One more
     forward step per step, but cheaper than re-reading a block's stored residuals, which fall out
-    of cache: 7.8x the forward instead of 10.9x at 1000 spheres
-    (benchmarks/results/gradient_bench_lattice.md).
+    of cache (measured: benchmarks/results/gradient_bench_lattice.md).
     """
 
     def rollout(material: Material, system: System):

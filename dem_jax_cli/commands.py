@@ -5,7 +5,6 @@ user-error types, which :func:`dem_jax_cli.main.main` reports in one line, exit 
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -67,7 +66,7 @@ def add_ensemble_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from dem_jax.output import check_output_path
+    from dem_jax.output import check_output_path, json_safe
 
     args.out = args.out or Path(args.config).with_suffix(".h5").name
     check_output_path(args.out)
@@ -87,8 +86,7 @@ def run(args) -> int:
     if creep is not None:
         # a compliance is undefined off the holds of a load history (NaN): null in the JSON
         def final(name):
-            v = float(creep[name][-1])
-            return v if math.isfinite(v) else None
+            return json_safe(float(creep[name][-1]))
 
         summary["compliance_final_per_Pa"] = final("compliance")
         summary["strain_final"] = final("strain")

@@ -156,7 +156,7 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "starts": len(fit.starts),
         "best_start": fit.best_start,
         # null for a start that ended non-finite or was skipped (JSON has no Infinity)
-        "start_losses": [s["loss"] if np.isfinite(s["loss"]) else None for s in fit.starts],
+        "start_losses": json_safe([float(s["loss"]) for s in fit.starts]),
         "material": curve.label,
         "out": str(out),
         "scene_toml": str(scene_toml_path(out)),
