@@ -104,6 +104,7 @@ def run_ensemble(args) -> int:
 
     from dem_jax.config import apply_overrides, load_toml
     from dem_jax.ensemble import run_ensemble as run_members
+    from dem_jax.output import json_safe
 
     if args.distributed:
         jax.distributed.initialize()  # before any computation; arguments from the environment
@@ -125,7 +126,9 @@ def run_ensemble(args) -> int:
         summary["xdmf"] = res["info"]["xdmf"]
     creep = res["groups"].get("creep")
     if creep is not None:
-        summary["compliance_final_per_Pa"] = [float(x) for x in creep["compliance"][:, -1]]
+        # NaN off the holds of a load history: null, as in the single run's summary
+        finals = [float(x) for x in creep["compliance"][:, -1]]
+        summary["compliance_final_per_Pa"] = json_safe(finals)
     if jax.process_index() == 0:
         print(json.dumps(summary))
     return 0

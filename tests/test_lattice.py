@@ -61,22 +61,26 @@ def test_gradient_of_creep_curve_loss_matches_finite_differences():
         return {"h": s.walls.origin[1, -1] - s.walls.origin[0, -1]}
 
     roll = make_rollout(setup.sim, measure, setup.record_every, setup.steps // setup.record_every)
-    target = 1.1 * np.asarray(jax.jit(roll)(setup.material, setup.system)[1]["h"])
+    # the same leaf types (NumPy float64, not weak-typed scalars) in every call, and the finite
+    # differences through the forward rollout itself: one forward and one gradient compile
+    leaves, treedef = jax.tree_util.tree_flatten(setup.material)
+    leaves = [np.asarray(lf, float) for lf in leaves]
+    mat = treedef.unflatten(leaves)
+    rollj = jax.jit(roll)
+    target = 1.1 * np.asarray(rollj(mat, setup.system)[1]["h"])
 
-    def loss(mat):
-        _, rec = roll(mat, setup.system)
-        d = (height0 - rec["h"]) / height0 / sigma
+    def loss_of(h):
+        d = (height0 - h) / height0 / sigma
         dt_ = (height0 - target) / height0 / sigma
         return jnp.mean((d / dt_ - 1.0) ** 2)
 
-    mat = setup.material
-    g = jax.jit(jax.grad(loss))(mat)
-    lossj = jax.jit(loss)
-    leaves, treedef = jax.tree_util.tree_flatten(mat)
+    def lossj(m):
+        return float(loss_of(rollj(m, setup.system)[1]["h"]))
+
+    g = jax.jit(jax.grad(lambda m: loss_of(roll(m, setup.system)[1]["h"])))(mat)
     gleaves = jax.tree_util.tree_leaves(g)
     checked = 0
     for li, (leaf, gl) in enumerate(zip(leaves, gleaves, strict=True)):
-        leaf = np.asarray(leaf, float)
         for k in range(leaf.size):
             h = 1e-4 * leaf.flat[k]
             plus, minus = leaf.copy(), leaf.copy()
