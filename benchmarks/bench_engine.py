@@ -767,7 +767,7 @@ def profile_pieces(setup, sys0, prep) -> dict:
         )
 
     def particle_forces(c, nbrs, pos, pos_lo, vel, spin):
-        return parts.particle_forces(prep, c, nbrs, pos, pos_lo, vel, spin)
+        return parts.particle_forces(prep, c, nbrs, rad, pos, pos_lo, vel, spin)
 
     def pair_law(c, n, overlap, v_rel, active):
         return ct.pair_law(prep.normal, prep.shear, c, n, overlap, v_rel, active, dt, prep.mu)
@@ -809,7 +809,10 @@ def profile_pieces(setup, sys0, prep) -> dict:
     tri_b = jnp.full(TRIAD_ELEMENTS, 0.5, dtype)
     return {
         TRIAD: (lambda a, b: 1.5 * a + b, (tri_a, tri_b)),
-        "maybe_rebuild: check + cond (not taken)": (parts.maybe_rebuild, (s.pos, s.nbrs, cs)),
+        "maybe_rebuild: check + cond (not taken)": (
+            parts.maybe_rebuild,
+            (s.pos, s.nbrs, cs, rad),
+        ),
         "pair geometry (geometry.pair_geometry, stored: n, overlap, v_rel)": (
             geometry,
             (j, valid, s.pos.T, lo_t, s.vel.T, w_half),

@@ -1,6 +1,13 @@
 """Batch planning of an ensemble: which members share one compiled program (one vmapped
 batch), and the check, before any run, that every member's records fit the file's member axis
-(the overview: :mod:`dem_jax.ensemble`)."""
+(the overview: :mod:`dem_jax.ensemble`).
+
+Per-particle radius, mass and inertia are state leaves (``System.particles``), so scenes that
+differ only in them (and in the neighbour sizes below) share one program: the batch's scenes
+are made equal in those sizes (:func:`merge_scenes`: capacity and cell capacity the largest,
+the grid radius the largest, the skin the smallest of the members), each member's system is
+moved onto the merged neighbour buffers (history kept), and every member keeps its own
+particles in its state."""
 
 from __future__ import annotations
 
@@ -14,18 +21,55 @@ from dem_jax import scenes
 from dem_jax.config import ConfigError, toml_value
 from dem_jax.sweeps import is_material_key, is_seed_key
 
+# Scene fields that are state leaves (System.particles): a program depends on their shapes only
+PARTICLE_FIELDS = ("radius", "mass", "inertia")
+# neighbour sizes a batch makes equal (merge_scenes): the program depends on them, the
+# results do not (a larger buffer, grid or an earlier rebuild finds the same contacts)
+MERGED_FIELDS = ("capacity", "cell_capacity", "skin", "r_max")
+
 
 def same_scene(a, b) -> bool:
-    """Two :class:`Scene` objects describe the same compiled program (field by field, arrays
-    by value)."""
+    """Two :class:`Scene` objects describe the same compiled program: every field equal (arrays
+    by value), except the particles' radius, mass and inertia, state leaves that must only have
+    the same shape."""
+    return _equal(a, b, skip=())
+
+
+def batchable(a, b) -> bool:
+    """Two scenes can run in one batch: :func:`same_scene` up to the neighbour sizes
+    :func:`merge_scenes` makes equal."""
+    return _equal(a, b, skip=MERGED_FIELDS)
+
+
+def _equal(a, b, skip) -> bool:
     for f in dataclasses.fields(a):
+        if f.name in skip:
+            continue
         x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+        if f.name in PARTICLE_FIELDS:
+            if np.shape(x) != np.shape(y):
+                return False
+        elif isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
             if np.shape(x) != np.shape(y) or not np.array_equal(x, y):
                 return False
         elif x != y:
             return False
     return True
+
+
+def merge_scenes(members) -> list:
+    """The scenes of one batch (:func:`batchable`) with equal neighbour sizes: capacity and
+    cell capacity the largest of the members (None if any leaves it to the allocation), grid
+    radius the largest, skin the smallest (a member's rebuild rule stays valid with a smaller
+    skin). Each scene keeps its own particles (what ``init`` and the host checks read)."""
+    caps = [s.cell_capacity for s in members]
+    common = {
+        "capacity": max(s.capacity for s in members),
+        "cell_capacity": None if None in caps else max(caps),
+        "skin": min(s.skin for s in members),
+        "r_max": max(s.grid_radius for s in members),
+    }
+    return [s.replace(**common) for s in members]
 
 
 class Batch:
@@ -45,10 +89,13 @@ def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
 
     ``keys``: the keys that vary. Members whose non-material values are equal share one built
     scene and initial system. Members that differ in seeds (:data:`SEED_KEYS`) only are built
-    each with its own system and share a batch when their scenes are the same
-    (:func:`same_scene`; e.g. ``scene.seed`` of ``lattice_bench``: initial velocities); a seed
-    that changes the scene (``packing.seed`` of a polydisperse ``creep_test``: radii, plate gap,
-    capacity) and any other non-material key (particle count, dt, load) make separate batches.
+    each with its own system and share a batch when their scenes are :func:`batchable` (e.g.
+    ``scene.seed`` of ``lattice_bench``: initial velocities; packings that differ in radii,
+    mass, inertia and neighbour sizes only); the batch's scenes are then merged
+    (:func:`merge_scenes`) and every member's system moved onto the common neighbour buffers. A
+    seed that changes the scene's box or walls (``packing.seed`` of a polydisperse
+    ``creep_test``: the periodic cell and the plate gap follow the packing) and any other
+    non-material key (particle count, dt, load) make separate batches.
     """
     other = [k for k in keys if not is_material_key(k)]
     built: dict = {}
@@ -63,14 +110,32 @@ def plan_batches(cfgs: list[dict], keys: Sequence[str]) -> list[Batch]:
         fixed = json.dumps([_value(cfg, k) for k in other if not is_seed_key(k)])
         for sig, bt in batches:
             if sig == fixed and (
-                st is bt.setups[0] or same_scene(st.sim.scene, bt.setups[0].sim.scene)
+                st is bt.setups[0] or batchable(st.sim.scene, bt.setups[0].sim.scene)
             ):
                 bt.members.append(i)
                 bt.setups.append(st)
                 break
         else:
             batches.append((fixed, Batch([i], [st])))
-    return [bt for _, bt in batches]
+    return [_merged(bt) for _, bt in batches]
+
+
+def _merged(bt: Batch) -> Batch:
+    """``bt`` with its members' scenes merged (:func:`merge_scenes`) and their systems moved
+    onto one neighbour buffer shape; a batch of one built scene is returned as it is."""
+    if bt.shared_system:
+        return bt
+    from dem_jax.rollout import move_to
+    from dem_jax.simulate import make_simulation
+
+    uniq = list({id(s): s for s in bt.setups}.values())
+    if all(same_scene(s.sim.scene, uniq[0].sim.scene) for s in uniq):
+        return bt
+    new = {}
+    for st, sc in zip(uniq, merge_scenes([s.sim.scene for s in uniq]), strict=True):
+        sim = make_simulation(sc)
+        new[id(st)] = st._replace(sim=sim, system=move_to(sim, st.system))
+    return Batch(bt.members, [new[id(s)] for s in bt.setups])
 
 
 def check_same_records(plan: list[Batch], cfgs: list[dict], keys: Sequence[str], frames: bool):

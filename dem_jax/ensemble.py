@@ -24,8 +24,9 @@ material keys (``contact.normal.*``, ``contact.shear.*``, ``contact.wall.*``,
 them. ``--ensemble FILE.csv`` (:func:`read_ensemble_csv`): a header of config keys, one row per
 member, any key. :func:`plan_batches` groups the members: material-only differences share one
 built scene and initial system; seed differences give each member its own system and share a
-batch when the scenes are identical (:func:`same_scene`); anything else runs as a separate
-batch. Every member of a batch must have the same material structure (number of Kelvin units,
+batch when the scenes are equal up to the particles' radius, mass and inertia (state leaves,
+``System.particles``) and the neighbour sizes, which the batch makes equal
+(:func:`dem_jax.batch_plan.merge_scenes`); anything else runs as a separate batch. Every member of a batch must have the same material structure (number of Kelvin units,
 friction present in all or none) and pass the scene's dt stability check.
 
 Neighbour rebuilds and overflow under vmap
@@ -333,7 +334,12 @@ def run_ensemble(
     t0 = time.perf_counter()
     for bt in plan:
         st0 = bt.setups[0]
-        mats = member_materials([cfgs[i] for i in bt.members], st0.sim, bt.members)
+        mats = member_materials(
+            [cfgs[i] for i in bt.members],
+            st0.sim,
+            bt.members,
+            [s.sim.scene for s in bt.setups],
+        )
         system = st0.system if bt.shared_system else stack([s.system for s in bt.setups])
         systems, rec, sim, inf = run_batch(
             st0.sim,

@@ -259,9 +259,8 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
     )
     material = Material(normal=law, wall_normal=law)
     scene = scene.replace(dt=0.8 * stable_dt(scene, material))
-    rad_j = jnp.asarray(radius, dtype)
-
     def measure(mat, s):
+        rad_j = s.particles.radius
         e = energies(scene, mat, s)
         # largest relative pair overlap (r_i + r_j - d) / (r_i + r_j) over the listed pairs
         j, valid = slot_partners(s.nbrs.idx, scene.n)

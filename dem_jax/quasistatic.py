@@ -397,6 +397,8 @@ def make_step(scene, parts):
     ctrl_w = np.asarray([w for w, _ in ctrl], int)
     ctrl_c = np.asarray([c for _, c in ctrl], int)
     ctrl_mask = np.asarray([w.controlled for w in walls], bool) if walls else None
+    # a length scale of the rotation unknowns and of the gap of contacts about to form: static
+    # (the scene's mean radius; in a batch of packings, the first member's), not the state's
     r_ref = float(np.mean(scene.radius))
     f_ref = reference_load(scene)
     tol_abs = scene.tolerance * f_ref
@@ -430,10 +432,10 @@ def make_step(scene, parts):
         negligible there; it keeps its rule."""
         zero = jnp.zeros_like(sys.pos)
         w0 = None if sys.omega is None else jnp.zeros_like(sys.omega)
-        pf0 = parts.particle_forces(prep, cs, nbrs, sys.pos, None, zero, w0, dt_n)
+        rad = sys.particles.radius
+        pf0 = parts.particle_forces(prep, cs, nbrs, rad, sys.pos, None, zero, w0, dt_n)
         touch_w = None
         if walls:
-            rad = jnp.asarray(scene.radius, sys.pos.dtype)
             touch_w = wl.geometry(walls, sys.walls, sys.pos.T, rad)[0] >= 0
         return pf0.overlap >= 0, touch_w
 
@@ -443,7 +445,10 @@ def make_step(scene, parts):
         dx, dth, dw = split(z)
         pos = parts.wrap(sys.pos + dx)
         w = None if dth is None else dth / dt_n
-        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0])
+        bodies = sys.particles
+        pf = parts.particle_forces(
+            prep, cs, nbrs, bodies.radius, pos, None, dx / dt_n, w, dt_n, touch[0]
+        )
         force, torque, wall = pf.force, pf.torque, None
         wst, wf = None, None
         if walls:
@@ -453,7 +458,7 @@ def make_step(scene, parts):
             )
             wall = (wcs, wf, rw, geo)
         f = force.T  # (P, dim)
-        mass = jnp.asarray(scene.mass, f.dtype)[:, None]
+        mass = bodies.mass[:, None]
         if gravity is not None:
             f = f + mass * jnp.asarray(gravity, f.dtype)
         if scene.qs_inertia:  # backward Euler: m (v' - v) / dt with v' = dx / dt
@@ -462,7 +467,7 @@ def make_step(scene, parts):
         if n_r:
             tq = torque.T if dim == 3 else torque
             if scene.qs_inertia:
-                inertia = jnp.asarray(scene.inertia, f.dtype)
+                inertia = bodies.inertia
                 inertia = inertia[:, None] if dim == 3 else inertia
                 tq = tq - inertia * (dth / dt_n - sys.omega) / dt_n
             parts_r.append(tq.reshape(-1) / r_ref)
@@ -494,9 +499,10 @@ def make_step(scene, parts):
             near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * kw
         return jax.lax.stop_gradient(near), jax.lax.stop_gradient(near_w)
 
-    def jacobi(prep, pf, wall, near, near_w, dt_n):
+    def jacobi(prep, pf, wall, near, near_w, dt_n, bodies):
         """Diagonal (flat, N/m) of -J from the contacts' step stiffnesses and normals (the
-        contacts about to form counted with their normal stiffness)."""
+        contacts about to form counted with their normal stiffness); ``bodies``: the state's
+        :class:`dem_jax.simulate.Particles` (the inertia terms)."""
         dtype = pf.force.dtype
         kn = creep.step_stiffness(pf.coeffs_n)
         kt = creep.step_stiffness(pf.coeffs_t) if scene.shear else 0.0
@@ -510,8 +516,7 @@ def make_step(scene, parts):
         )
         d_r = None
         if n_r:
-            rad = jnp.asarray(scene.radius, dtype)
-            arm2 = (rad / r_ref) ** 2
+            arm2 = (pf.radius / r_ref) ** 2
             if dim == 3:
                 d_r = jnp.stack([jnp.sum(act * kt * (1 - n[c] ** 2), 0) * arm2 for c in range(3)])
             else:
@@ -530,7 +535,7 @@ def make_step(scene, parts):
             ]
             d_x = d_x + jnp.stack([jnp.sum(p, 0) for p in per])
             if n_r:
-                arm2 = (jnp.asarray(scene.radius, dtype) / r_ref) ** 2
+                arm2 = (pf.radius / r_ref) ** 2
                 if dim == 3:
                     d_r = (
                         d_r
@@ -544,9 +549,9 @@ def make_step(scene, parts):
             if n_w:
                 d_w = jnp.stack([jnp.sum(per[c][w]) for w, c in ctrl])
         if scene.qs_inertia:
-            d_x = d_x + jnp.asarray(scene.mass, dtype)[None, :] / dt_n**2
+            d_x = d_x + bodies.mass[None, :] / dt_n**2
             if n_r:
-                d_r = d_r + jnp.asarray(scene.inertia, dtype) / (r_ref * dt_n) ** 2
+                d_r = d_r + bodies.inertia / (r_ref * dt_n) ** 2
         pieces = [d_x.T.reshape(-1)]
         if n_r:
             pieces.append((d_r.T if dim == 3 else d_r).reshape(-1))
@@ -567,7 +572,7 @@ def make_step(scene, parts):
         t_new = sys.time + dt_n
         z0 = st.increment * (dt_n / st.dt)  # warm start: the last increment, rescaled
         pos_pred = parts.wrap(sys.pos + split(z0)[0])
-        nbrs, cs = parts.maybe_rebuild(pos_pred, sys.nbrs, sys.contacts)
+        nbrs, cs = parts.maybe_rebuild(pos_pred, sys.nbrs, sys.contacts, sys.particles.radius)
         touch = touching(prep_n, sys, nbrs, cs, dt_n)
 
         def residual(z):
@@ -579,7 +584,7 @@ def make_step(scene, parts):
             (:func:`near_contacts`) enter the preconditioner only."""
             _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
             near, near_w = near_contacts(prep_n, pf, wall)  # preconditioner only
-            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles)
 
             def op(v):
                 return reg * v - lin(v)

@@ -69,10 +69,15 @@ def grow(
     if cell_capacity is not None:
         scene = scene.replace(cell_capacity=cell_capacity)
     new_sim = make_simulation(scene)
-    rad = jnp.asarray(sim.scene.radius, system.pos.dtype)
-    nbrs = new_sim.neighbor_fns.allocate(system.pos, rad)
+    return new_sim, move_to(new_sim, system)
+
+
+def move_to(sim: Simulation, system: System) -> System:
+    """``system`` moved onto the neighbour buffers of ``sim`` (a fresh allocation at its
+    positions), every contact's history carried to the slot of its partner."""
+    nbrs = sim.neighbor_fns.allocate(system.pos, system.particles.radius)
     cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, sim.scene.n)
-    return new_sim, system._replace(nbrs=nbrs, contacts=cs)
+    return system._replace(nbrs=nbrs, contacts=cs)
 
 
 @functools.lru_cache(maxsize=16)

@@ -3,7 +3,9 @@
 :class:`Scene` is the static description (shapes, features, geometry, dt): what it says fixes the
 compiled program, so a feature a scene does not use allocates no array and does no work.
 :class:`Material` holds the contact parameters as array leaves: they are differentiated and
-changed without recompiling. :class:`System` is the dynamic state (a PyTree).
+changed without recompiling. :class:`System` is the dynamic state (a PyTree); it carries the
+per-particle radius, mass and moment of inertia (:class:`Particles`), so packings of one particle
+count and different radii (seeds of a polydisperse packing) share one compiled program.
 
 Time integration is velocity Verlet in kick-drift-kick form, for translation and rotation:
 v^{n+1/2} = v^n + dt/2 a^n; x^{n+1} = x^n + dt v^{n+1/2}; forces at (x^{n+1}, v^{n+1/2});
@@ -67,7 +69,11 @@ class Scene:
     """Static scene description. Arrays are NumPy (host) values, shapes with P particles.
 
     dim: 2 or 3. box: (dim,) m, the periodic cell / neighbour grid extent.
-    periodic: per axis. radius, mass: (P,) m, kg (mass already scaled). inertia: (P,) kg m^2.
+    periodic: per axis. radius, mass: (P,) m, kg (mass already scaled). inertia: (P,) kg m^2:
+    the particles ``init`` puts into the state (:class:`Particles`, ``System.particles``) and
+    that host-side checks read (:func:`stable_dt`); the compiled step reads the state's, never
+    these, so they fix only the particle count P. r_max: m, the largest radius the neighbour
+    grid is sized for (None: ``max(radius)``; a batch of packings sets the largest of all).
     dt: s. scheme: "trapezoid" | "exponential" | "linear". rotation, shear: features.
     friction: a Coulomb cap on particle contacts (mu in :class:`Material`).
     wall_friction: likewise for wall contacts.
@@ -116,6 +122,7 @@ class Scene:
     load_history: object = None
     capacity: int = 8
     skin: float = 0.0
+    r_max: float | None = None
     heterogeneous: bool = False
     neighbor_method: str = "cell"
     cell_capacity: int | None = None
@@ -134,8 +141,28 @@ class Scene:
     def n(self) -> int:
         return int(len(self.radius))
 
+    @property
+    def grid_radius(self) -> float:
+        """The largest radius the neighbour grid handles, m (``r_max`` or ``max(radius)``)."""
+        return float(np.max(self.radius)) if self.r_max is None else float(self.r_max)
+
     def replace(self, **kw) -> Scene:
         return dataclasses.replace(self, **kw)
+
+
+class Particles(NamedTuple):
+    """Per-particle properties, array leaves of the state (``System.particles``): radius (P,)
+    m, mass (P,) kg (scaled), inertia (P,) kg m^2. Dynamic, like the positions: a batch of
+    packings with different radii runs as one program (:mod:`dem_jax.batch_plan`)."""
+
+    radius: jax.Array
+    mass: jax.Array
+    inertia: jax.Array
+
+
+def particles_of(scene: Scene, dtype) -> Particles:
+    """The scene's particles (its host arrays) as state leaves of ``dtype``."""
+    return Particles(*(jnp.asarray(a, dtype) for a in (scene.radius, scene.mass, scene.inertia)))
 
 
 class System(NamedTuple):
@@ -145,7 +172,8 @@ class System(NamedTuple):
     walls); walls: :class:`walls.WallState`; wall_force (W, dim) N, the particles' push.
     pos_lo (P, dim): the low part of the positions (true position pos + pos_lo) when the scene
     is ``compensated``, else None (:func:`positions` gives the sum). solver: the quasi-static
-    integrator's state (:class:`dem_jax.quasistatic.SolverState`), None for the explicit one."""
+    integrator's state (:class:`dem_jax.quasistatic.SolverState`), None for the explicit one.
+    particles: :class:`Particles` (radius, mass, inertia), what the step reads."""
 
     pos: jax.Array
     vel: jax.Array
@@ -160,6 +188,7 @@ class System(NamedTuple):
     time: jax.Array
     pos_lo: jax.Array | None = None
     solver: object = None
+    particles: Particles | None = None
 
 
 def positions(sys: System) -> jax.Array:
@@ -369,8 +398,8 @@ class ParticleForces(NamedTuple):
     or (P,), None without rotation) summed over each particle's slots; ``result`` the slots'
     :class:`contacts.PairResult`; the transposed positions, velocities and low parts, the
     particles' spin as broadcast in the slots, the contact normals (dim, S, P), overlaps and
-    ``active`` (S, P), the partner index of every slot (S, P) and the slots' step coefficients
-    (normal, shear)."""
+    ``active`` (S, P), the partner index of every slot (S, P), the slots' step coefficients
+    (normal, shear) and the radii (P,) the contacts were computed with."""
 
     force: jax.Array
     torque: jax.Array | None
@@ -385,12 +414,14 @@ class ParticleForces(NamedTuple):
     partner: jax.Array
     coeffs_n: object
     coeffs_t: object
+    radius: jax.Array
 
 
 class StepParts(NamedTuple):
     """The pieces of the step another integrator reuses (:mod:`dem_jax.quasistatic`):
-    ``maybe_rebuild(pos, nbrs, contacts)``, ``particle_forces(prep, contacts, nbrs, pos, pos_lo,
-    vel, spin, dt)``, ``wall_forces(prep, wall_contacts, walls, particle_forces, dt)``,
+    ``maybe_rebuild(pos, nbrs, contacts, radius)``, ``particle_forces(prep, contacts, nbrs,
+    radius, pos, pos_lo, vel, spin, dt)``, ``wall_forces(prep, wall_contacts, walls,
+    particle_forces, dt)``,
     ``wrap(pos)``, ``disp(a, b)`` (minimum-image b - a)."""
 
     maybe_rebuild: object
@@ -418,10 +449,9 @@ def make_simulation(scene: Scene) -> Simulation:
     """Build the pure step of ``scene`` (a factory: everything static is closed over)."""
     dim, dt, p_count = scene.dim, scene.dt, scene.n
     comp = scene.compensated
-    radius = jnp.asarray(scene.radius)
     disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
     wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
-    r_max = float(np.max(scene.radius))
+    r_max = scene.grid_radius
     nfns = neighbor_list(
         jnp.asarray(scene.box),
         scene.periodic,
@@ -434,12 +464,15 @@ def make_simulation(scene: Scene) -> Simulation:
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity)
     walls = scene.walls
 
-    def init(pos, vel, material: Material, omega=None) -> System:
-        """System at rest contact-wise: every contact present at t = 0 starts from zero."""
+    def init(pos, vel, material: Material, omega=None, particles=None) -> System:
+        """System at rest contact-wise: every contact present at t = 0 starts from zero.
+        ``particles``: :class:`Particles` (default: the scene's, :func:`particles_of`)."""
         dtype = jnp.asarray(pos).dtype
         pos = wrap(jnp.asarray(pos, dtype))
         vel = jnp.asarray(vel, dtype)
-        nbrs = nfns.allocate(pos, radius.astype(dtype))
+        bodies = particles_of(scene, dtype) if particles is None else particles
+        bodies = Particles(*(jnp.asarray(a, dtype) for a in bodies))
+        nbrs = nfns.allocate(pos, bodies.radius)
         n_t = _n_units(material.shear) if scene.shear else None
         cs = ct.init_contacts((scene.capacity, p_count), _n_units(material.normal), n_t, dim, dtype)
         omega_v, torque = None, None
@@ -463,10 +496,23 @@ def make_simulation(scene: Scene) -> Simulation:
 
             solver = quasistatic.init_solver(scene, pos, dtype)
         return System(
-            pos, vel, jnp.zeros_like(pos), omega_v, torque, cs, wcs, wst, wf, nbrs, zero, lo, solver
+            pos,
+            vel,
+            jnp.zeros_like(pos),
+            omega_v,
+            torque,
+            cs,
+            wcs,
+            wst,
+            wf,
+            nbrs,
+            zero,
+            lo,
+            solver,
+            bodies,
         )
 
-    def maybe_rebuild(pos, nbrs, cs):
+    def maybe_rebuild(pos, nbrs, cs, radius):
         d = disp(nbrs.ref_pos, pos)
         moved = jnp.max(jnp.sum(d * d, axis=-1))
         need = moved > (0.5 * scene.skin) ** 2
@@ -475,7 +521,7 @@ def make_simulation(scene: Scene) -> Simulation:
 
         def rebuild(args):
             nb, c = args
-            new = nfns.build(pos, radius.astype(pos.dtype), nb)
+            new = nfns.build(pos, radius, nb)
             return new, remap_contacts(nb.idx, new.idx, c, p_count)
 
         return jax.lax.cond(need, rebuild, lambda a: a, (nbrs, cs))
@@ -501,15 +547,16 @@ def make_simulation(scene: Scene) -> Simulation:
         s, e = two_sum(hi, -shift)
         return wrapped, lo + ((s - wrapped) + e)
 
-    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt, sheared=None):
-        """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
-        (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
+    def particle_forces(
+        prep: Prepared, cs, nbrs, rad, pos, pos_lo, v_half, w_half, dt=dt, sheared=None
+    ):
+        """Particle-particle contacts of particles of radii ``rad`` (P,) at positions ``pos``
+        (+ ``pos_lo``) moving at ``v_half`` (spin ``w_half``) over one step of ``dt`` (default
+        the scene's): :class:`ParticleForces`
         (sums over slots, the contacts' new state and the geometry the wall contacts reuse).
         ``sheared`` (the quasi-static step; bool (S, P)): the contacts that get a shear increment
         in the step, the others start at rest in shear (:func:`dem_jax.quasistatic.make_step`).
         None (the explicit step): all."""
-        dtype = pos.dtype
-        rad = radius.astype(dtype)
         # structure of arrays: components first, slots before particles
         j, valid = slot_partners(nbrs.idx, p_count)  # (S, P)
         pos_t, vel_t = pos.T, v_half.T  # (dim, P)
@@ -534,7 +581,7 @@ def make_simulation(scene: Scene) -> Simulation:
         if scene.rotation:
             torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
         return ParticleForces(
-            force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt
+            force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt, rad
         )
 
     def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None):
@@ -542,7 +589,7 @@ def make_simulation(scene: Scene) -> Simulation:
         ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
         walls with their recorded torque, wall force (W, dim), wall
         :class:`contacts.PairResult`, the wall geometry (overlap (W, P), normal (dim, W, P)))."""
-        rad = radius.astype(pf.pos_t.dtype)
+        rad = pf.radius
         force, torque = pf.force, pf.torque
         ov, nw, arm_w, v_rel_w = wall_geometry(
             walls, wst, pf.pos_t, pf.vel_t, rad, lo_t=pf.lo_t, spin=pf.w_i
@@ -569,8 +616,8 @@ def make_simulation(scene: Scene) -> Simulation:
 
     def step(prep: Prepared, sys: System) -> System:
         dtype = sys.pos.dtype
-        mass = jnp.asarray(scene.mass, dtype)
-        inv_m = 1.0 / mass[:, None]
+        bodies = sys.particles
+        inv_m = 1.0 / bodies.mass[:, None]
         g = 0.0 if gravity is None else gravity.astype(dtype)
         keep = 1.0 - 0.5 * dt * scene.damping  # trapezoidal drag: first half of the kick
         v_half = (keep * sys.vel if scene.damping else sys.vel) + 0.5 * dt * (sys.force * inv_m + g)
@@ -580,14 +627,14 @@ def make_simulation(scene: Scene) -> Simulation:
             pos, pos_lo = wrap(sys.pos + dt * v_half), None
         w_half = None
         if scene.rotation:
-            inv_i = 1.0 / jnp.asarray(scene.inertia, dtype)
+            inv_i = 1.0 / bodies.inertia
             inv_i = inv_i[:, None] if dim == 3 else inv_i
             w_old = keep * sys.omega if scene.damping else sys.omega
             w_half = w_old + 0.5 * dt * sys.torque * inv_i
         t_new = sys.time + dt
 
-        nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts)
-        pf = particle_forces(prep, cs, nbrs, pos, pos_lo, v_half, w_half)
+        nbrs, cs = maybe_rebuild(pos, sys.nbrs, sys.contacts, bodies.radius)
+        pf = particle_forces(prep, cs, nbrs, bodies.radius, pos, pos_lo, v_half, w_half)
         force, torque = pf.force, pf.torque
         wcs, wst, wf = None, None, None
         if walls:
@@ -613,7 +660,20 @@ def make_simulation(scene: Scene) -> Simulation:
             vel = vel / (1.0 + 0.5 * dt * scene.damping)
             omega = None if omega is None else omega / (1.0 + 0.5 * dt * scene.damping)
         return System(
-            pos, vel, force, omega, torque, pf.result.state, wcs, wst, wf, nbrs, t_new, pos_lo
+            pos,
+            vel,
+            force,
+            omega,
+            torque,
+            pf.result.state,
+            wcs,
+            wst,
+            wf,
+            nbrs,
+            t_new,
+            pos_lo,
+            None,
+            bodies,
         )
 
     parts = StepParts(maybe_rebuild, particle_forces, wall_forces, wrap, disp)
@@ -644,10 +704,10 @@ def energies(scene: Scene, material: Material, sys: System) -> dict:
     """Kinetic (translation + rotation) and elastic (spring) energy, J. Particle pairs are stored
     from both sides, so their spring energy is halved. Per-particle fields are mixed per slot
     as in the step (empty slots hold zero state, so their mixed values do not matter)."""
-    mass = jnp.asarray(scene.mass, sys.pos.dtype)
+    mass = sys.particles.mass
     ke = 0.5 * jnp.sum(mass[:, None] * sys.vel**2)
     if scene.rotation:
-        inertia = jnp.asarray(scene.inertia, sys.pos.dtype)
+        inertia = sys.particles.inertia
         w2 = jnp.sum(sys.omega**2, axis=-1) if scene.dim == 3 else sys.omega**2
         ke = ke + 0.5 * jnp.sum(inertia * w2)
     normal, shear = material.normal, material.shear

@@ -100,14 +100,18 @@ def member_configs(raw: dict, sweeps: list[tuple[str, list]]) -> list[dict]:
     ]
 
 
-def member_materials(cfgs: list[dict], sim: Simulation, index: Sequence[int] | None = None):
+def member_materials(
+    cfgs: list[dict], sim: Simulation, index: Sequence[int] | None = None, member_scenes=None
+):
     """The batched material of ``cfgs`` for the (shared) scene of ``sim``: same structure for
     every member, each checked against the scene (parameters, dt stability). ``index``: the
-    members' numbers in the ensemble, for the error messages (default 0, 1, ...)."""
-    scene = sim.scene
+    members' numbers in the ensemble, for the error messages (default 0, 1, ...).
+    ``member_scenes``: each member's own scene to check it against (a batch of packings: each
+    has its own masses, which bound the stable dt); default ``sim.scene`` for all."""
     index = list(range(len(cfgs))) if index is None else list(index)
+    member_scenes = [sim.scene] * len(cfgs) if member_scenes is None else list(member_scenes)
     mats = []
-    for i, cfg in zip(index, cfgs, strict=True):
+    for i, cfg, scene in zip(index, cfgs, member_scenes, strict=True):
         m, _ = apply_field(material_from_cfg(cfg, walls=bool(scene.walls)), cfg, scene.n)
         try:
             check_material(scene, m)

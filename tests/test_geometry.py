@@ -166,7 +166,14 @@ def test_contacts_at_rest_leave_no_force_on_the_first_step():
     sys = contacts_at_rest(sim, mat, sim.init(jnp.asarray(pos), jnp.zeros((n, 2)), mat))
     assert int(jnp.sum(sys.contacts.delta > 0)) >= 4
     pf = sim.parts.particle_forces(
-        prepare(scene, mat), sys.contacts, sys.nbrs, sys.pos, None, sys.vel, sys.omega
+        prepare(scene, mat),
+        sys.contacts,
+        sys.nbrs,
+        sys.particles.radius,
+        sys.pos,
+        None,
+        sys.vel,
+        sys.omega,
     )
     assert bool(jnp.all(pf.result.state.delta == sys.contacts.delta))
     assert float(jnp.max(jnp.abs(pf.force))) == 0.0

@@ -172,7 +172,7 @@ def contacts_at_rest(sim, material, system: System) -> System:
     del material  # the geometry does not depend on it
     scene = sim.scene
     dtype = system.pos.dtype
-    rad = jnp.asarray(scene.radius, dtype)
+    rad = system.particles.radius
     pos_t = system.pos.T
     lo_t = None if system.pos_lo is None else system.pos_lo.T
     j, valid = slot_partners(system.nbrs.idx, scene.n)
@@ -254,9 +254,9 @@ def make_measure(scene: Scene, mode: str, h0: float):
     """``measure(material, system)``: time, plate displacement and forces, energies, overlap."""
     axis = 0 if mode == "shear" else scene.dim - 1
     m_w = scene.walls[1].mass
-    r_mean = float(np.mean(scene.radius))
 
     def measure(mat, s):
+        r_mean = jnp.mean(s.particles.radius)
         e = energies(scene, mat, s)
         ke_plate = 0.5 * m_w * jnp.sum(s.walls.velocity[1] ** 2)
         o, lo = s.walls.origin, s.walls.origin_lo

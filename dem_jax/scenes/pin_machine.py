@@ -407,7 +407,7 @@ def _contact_geometry(scene: Scene, s):
     positions, as the step measures it), unit normal, distance (S, P), partner index (S, P),
     the filled-slot mask and the partners' centre-velocity difference v_j - v_i (d, S, P)."""
     j, valid = slot_partners(s.nbrs.idx, scene.n)
-    rad = jnp.asarray(scene.radius, s.pos.dtype)
+    rad = s.particles.radius
     lo_t = None if s.pos_lo is None else s.pos_lo.T
     g = pair_geometry(s.pos.T, j, valid, rad, scene.box, scene.periodic, lo_t=lo_t, vel_t=s.vel.T)
     return jnp.stack(g.d), g.normal, g.distance, j, g.ok, g.v_rel
@@ -416,7 +416,7 @@ def _contact_geometry(scene: Scene, s):
 def _forces(scene: Scene, walls, s):
     """Arms (d, S + W, P) m, forces on the particles (d, S + W, P) N, contact mask (S + W, P),
     and the particle contacts' applied normal force (S, P) N with its mask."""
-    rad = jnp.asarray(scene.radius, s.pos.dtype)
+    rad = s.particles.radius
     dx, n, dist, j, ok, dv = _contact_geometry(scene, s)
     cs = s.contacts
     act = ok & (cs.delta > 0)
@@ -500,11 +500,10 @@ def make_measure(scene: Scene, machine: Machine, cfg: dict, tags, volume):
     tags = jnp.asarray(tags)
     volume = jnp.asarray(volume)
     skin = scene.skin
-    r_np = jnp.asarray(scene.radius)
 
     def measure(mat, s):
         dtype = s.pos.dtype
-        rad = r_np.astype(dtype)
+        rad = s.particles.radius
         arms, forces, mask, fn, act, (dx, dist, j, ok, dv) = _forces(scene, walls, s)
         sigma = kn.particle_stress(arms, forces, mask, volume.astype(dtype))
         pressure, von_mises = kn.stress_invariants(sigma)
