@@ -3,7 +3,8 @@
 The scene (:class:`dem_jax.simulate.Scene`: shapes, capacity, dt, features) is static and
 shared within a batch; the members differ in their :class:`dem_jax.simulate.Material`, whose
 array leaves get a leading ensemble axis (B, ...), and (seed ensembles) in their initial
-:class:`dem_jax.simulate.System`. :func:`ensemble_rollout` is ``jax.vmap`` of
+:class:`dem_jax.simulate.System` (positions, velocities and the particles' radius, mass and
+inertia, ``System.particles``). :func:`ensemble_rollout` is ``jax.vmap`` of
 :func:`dem_jax.rollout.make_rollout` over that axis; :func:`run_batch` is the host driver (jit-
 compiled chunks, overflow growth, optional sharding); :func:`run_ensemble` is the
 ``dem-jax run CONFIG --sweep key=v1,v2,... | --ensemble FILE.csv`` entry point (one HDF5 with a
@@ -26,8 +27,9 @@ member, any key. :func:`plan_batches` groups the members: material-only differen
 built scene and initial system; seed differences give each member its own system and share a
 batch when the scenes are equal up to the particles' radius, mass and inertia (state leaves,
 ``System.particles``) and the neighbour sizes, which the batch makes equal
-(:func:`dem_jax.batch_plan.merge_scenes`); anything else runs as a separate batch. Every member of a batch must have the same material structure (number of Kelvin units,
-friction present in all or none) and pass the scene's dt stability check.
+(:func:`dem_jax.batch_plan.merge_scenes`); anything else runs as a separate batch. Every
+member of a batch must have the same material structure (number of Kelvin units, friction
+present in all or none) and pass its own scene's dt stability check.
 
 Neighbour rebuilds and overflow under vmap
 ------------------------------------------

@@ -259,6 +259,7 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
     )
     material = Material(normal=law, wall_normal=law)
     scene = scene.replace(dt=0.8 * stable_dt(scene, material))
+
     def measure(mat, s):
         rad_j = s.particles.radius
         e = energies(scene, mat, s)

@@ -171,7 +171,6 @@ def contacts_at_rest(sim, material, system: System) -> System:
     """
     del material  # the geometry does not depend on it
     scene = sim.scene
-    dtype = system.pos.dtype
     rad = system.particles.radius
     pos_t = system.pos.T
     lo_t = None if system.pos_lo is None else system.pos_lo.T
