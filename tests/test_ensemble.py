@@ -16,7 +16,7 @@ import pytest
 from dem_jax import creep, ensemble, scenes
 from dem_jax.config import ConfigError, apply_overrides, load_toml
 from dem_jax.driver import run_config
-from dem_jax.rollout import CapacityError, run
+from dem_jax.rollout import CapacityError, make_rollout, run
 from dem_jax.simulate import Material, Scene, make_simulation
 
 CONFIG = "configs/lattice_creep.toml"
@@ -436,3 +436,84 @@ def test_two_processes_jax_distributed_shard_and_write_once(tmp_path, member_2e3
         np.testing.assert_allclose(
             fh["creep/compliance"][1], one["groups"]["creep"]["compliance"], rtol=1e-10
         )
+
+
+def _disc_packing(seed, capacity, skin_factor):
+    """16 polydisperse discs (radii 1 mm +- 15 %, drawn from ``seed``) on a 4 x 4 grid of a
+    periodic square, touching and overlapping their neighbours, with random velocities:
+    a scene whose radii, masses and inertia depend on the seed, box and law do not."""
+    rng = np.random.default_rng(seed)
+    r0, n = 1e-3, 4
+    rad = r0 * (1.0 + 0.3 * (rng.random(n * n) - 0.5))
+    spacing = 2.0 * r0
+    g = (np.arange(n) + 0.5) * spacing
+    pos = np.stack([x.ravel() for x in np.meshgrid(g, g, indexing="ij")], axis=-1)
+    vel = rng.uniform(-0.02, 0.02, pos.shape)
+    m = 1000.0 * np.pi * rad**2 * 1e-3
+    scene = Scene(
+        dim=2, box=(n * spacing,) * 2, periodic=(True, True), radius=rad, mass=m,
+        inertia=0.5 * m * rad**2, dt=2e-6, capacity=capacity, skin=skin_factor * r0,
+        friction=True,
+    )  # fmt: skip
+    return pos, vel, scene
+
+
+DISC_LAW = creep.CreepParams(2e3, 5.0, [4e3], [2.0])
+DISC_MAT = Material(DISC_LAW, jax.tree_util.tree_map(lambda x: 0.5 * x, DISC_LAW), mu=0.4)
+
+
+def _disc_setups(seeds):
+    from dem_jax.scenes.setup import Setup
+
+    def measure(m, s):
+        return {"ke": 0.5 * jnp.sum(s.particles.mass[:, None] * s.vel**2), "pos": s.pos}
+
+    out = []
+    for k, seed in enumerate(seeds):  # capacity and skin differ per member: merged
+        pos, vel, scene = _disc_packing(seed, capacity=6 + 2 * (k % 2), skin_factor=0.2 + 0.1 * k)
+        sim = make_simulation(scene)
+        out.append(Setup(sim, DISC_MAT, sim.init(pos, vel, DISC_MAT), 600, 50, measure, None, {}))
+    return out
+
+
+def test_packings_of_different_radii_run_as_one_program_equal_to_one_by_one():
+    """Per-particle radius, mass and inertia are state leaves: packings that differ in them
+    (and in capacity and skin) make one batch (batch_plan), whose curves equal each member run
+    by itself on its own scene; the program does not depend on the radii, and a 4-member batch
+    lowers to a program of the same size as a 2-member one (nothing per member in it)."""
+    from dem_jax import batch_plan
+
+    setups = _disc_setups([0, 1, 2, 3])
+    assert not batch_plan.same_scene(setups[0].sim.scene, setups[1].sim.scene)
+    assert batch_plan.batchable(setups[0].sim.scene, setups[1].sim.scene)
+    bt = batch_plan._merged(batch_plan.Batch([0, 1, 2, 3], setups))
+    sim = bt.setups[0].sim
+    assert all(batch_plan.same_scene(s.sim.scene, sim.scene) for s in bt.setups)
+    assert sim.scene.capacity == 8 and sim.scene.skin == 0.2e-3
+    st0 = setups[0]
+    mats = ensemble.broadcast(DISC_MAT, 4)
+    systems = ensemble.stack([s.system for s in bt.setups])
+    _, rec, _, info = ensemble.run_batch(
+        sim, mats, systems, st0.steps, st0.record_every, st0.measure, system_batched=True
+    )
+    assert info["overflows"] == []
+    for i, st in enumerate(setups):
+        _, ref, _ = run(st.sim, DISC_MAT, st.system, st.steps, st.record_every, st.measure)
+        for k in ref:  # round-off only: slot order after the joint rebuilds
+            np.testing.assert_allclose(rec[k][i], ref[k], rtol=1e-10, atol=1e-16, err_msg=k)
+    assert np.ptp(rec["ke"][:, -1]) > 0.05 * np.mean(rec["ke"][:, -1])  # the members differ
+
+    def text(b):
+        fn = ensemble.ensemble_rollout(sim, st0.measure, 10, 1, system_axis=0)
+        return jax.jit(fn).lower(ensemble.broadcast(DISC_MAT, b), stack(b)).as_text()
+
+    def stack(b):
+        return ensemble.stack([s.system for s in bt.setups[:b]])
+
+    assert len(text(2)) == len(text(4))
+    # one member's program is the same text whatever its radii (none is a constant in it)
+    one = [
+        jax.jit(make_rollout(s.sim, st0.measure, 10, 1)).lower(DISC_MAT, s.system).as_text()
+        for s in bt.setups[:2]
+    ]
+    assert one[0] == one[1]
