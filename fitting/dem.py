@@ -375,6 +375,76 @@ def make_problem(
     return problem
 
 
+@dataclasses.dataclass
+class JointProblem(Problem):
+    """Several packings (one :class:`Problem` each, ``members``, same data times and law) with
+    one contact law: the residual vectors stacked, each divided by sqrt(K) so that the loss is
+    the mean over the K packings of each packing's loss. ``d_data``, ``mask`` (and ``stress``)
+    are the members' stacked (K n,); ``simulate`` gives the K curves stacked. The stable step
+    is the smallest of the members' (each has its own masses)."""
+
+    members: list = dataclasses.field(default_factory=list)
+    seeds: list = dataclasses.field(default_factory=list)
+
+    def step_limit(self, theta) -> float:
+        return min(m.step_limit(theta) for m in self.members)
+
+    def curves(self, d_stacked) -> np.ndarray:
+        """A stacked (K n,) vector as (K, n): one row per packing."""
+        return np.asarray(d_stacked).reshape(len(self.members), -1)
+
+
+def make_joint_problem(problems: list, seeds: list) -> JointProblem:
+    """The :class:`JointProblem` of per-packing ``problems`` (from :func:`make_problem` with
+    the packings' seeds ``seeds``). Each packing runs its own compiled rollout: a polydisperse
+    creep test sizes its periodic cell and plate gap from its packing, which are static in the
+    scene (docs/ensembles.md), so its packings cannot share one vmapped program yet."""
+    k = len(problems)
+    p0 = problems[0]
+    n = p0.d_data.size
+    w = 1.0 / math.sqrt(k)
+
+    def residuals_of(theta, d):
+        return w * jnp.concatenate(
+            [m.residuals_of(theta, d[i * n : (i + 1) * n]) for i, m in enumerate(problems)]
+        )
+
+    def simulate(theta):
+        return jnp.concatenate([m.simulate(theta) for m in problems])
+
+    fields = {f.name: getattr(p0, f.name) for f in dataclasses.fields(Problem)}
+    fields.update(
+        d_data=np.concatenate([m.d_data for m in problems]),
+        mask=np.concatenate([m.mask for m in problems]),
+        simulate=simulate,
+        residuals_of=residuals_of,
+        jitted={},
+        stress=None if p0.stress is None else np.concatenate([m.stress for m in problems]),
+    )
+    return JointProblem(**fields, members=list(problems), seeds=list(seeds))
+
+
+def seed_spread(thetas) -> np.ndarray:
+    """Relative standard deviation over packings of each parameter: thetas (K, p) log
+    parameters of the per-packing fits; std (ddof = 1) of exp(theta) over K divided by its
+    mean, (p,) (0 for a parameter held fixed)."""
+    x = np.exp(np.asarray(thetas, float))
+    return np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
+
+
+def check_seeds(seeds) -> list:
+    """``fit.seeds`` as a list of distinct non-negative integers, at least two."""
+    ok = isinstance(seeds, list | tuple) and all(
+        isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds
+    )
+    if not ok or len(seeds) < 2 or len(set(seeds)) != len(seeds):
+        raise ConfigError(
+            f"fit.seeds must be a list of at least two distinct integers >= 0, got {seeds!r} "
+            "(or set fit.n_seeds = K for seeds 0 .. K-1)"
+        )
+    return list(seeds)
+
+
 def fitted_scene_config(problem: Problem, theta) -> dict:
     """The problem's resolved scene config with the law of ``theta`` (its shear law tied, wall
     contacts on the particle laws, as :meth:`Problem.material`) and the scene settings the fit
@@ -751,6 +821,8 @@ class DemFit:
     se_theta: np.ndarray | None = None  # (p,) standard errors of log parameters (0: fixed)
     correlation: np.ndarray | None = None  # (f, f) over the free parameters, theta order
     condition: float = math.nan  # of Jr^T Jr at the optimum
+    # several packings (fit.seeds): each packing's own fit from the joint law (RefineResult)
+    seed_fits: list = dataclasses.field(default_factory=list)
 
     @property
     def param_names(self) -> list[str]:
@@ -770,6 +842,24 @@ class DemFit:
     @property
     def normal(self) -> creep.CreepParams:
         return self.problem.material(self.refine.theta).normal
+
+    @property
+    def seeds(self) -> list:
+        """The packings' seeds of a joint fit (empty for one packing)."""
+        return list(getattr(self.problem, "seeds", []))
+
+    @property
+    def seed_normals(self) -> list:
+        """Each packing's own fitted normal law (a joint fit; else empty)."""
+        return [self.problem.material(r.theta).normal for r in self.seed_fits]
+
+    @property
+    def normal_spread(self) -> creep.CreepParams | None:
+        """Relative standard deviation over the packings' own fits (:func:`seed_spread`), same
+        shape as :attr:`normal`; None for one packing."""
+        if not self.seed_fits:
+            return None
+        return _split(seed_spread([r.theta for r in self.seed_fits]), self.problem.n_kelvin)
 
     @property
     def shear(self) -> creep.CreepParams | None:
@@ -803,6 +893,9 @@ def fit_dem(
     start_spread: float = 0.3,
     seed: int = 0,
     stress=None,
+    seeds=None,
+    seed_key: str = "packing.seed",
+    seed_iter: int = 3,
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
@@ -817,7 +910,13 @@ def fit_dem(
 
     ``stress`` (Pa, at the data times): ``d_data`` is a strain under that stress history
     (creep-recovery, stepped loads); the bulk pre-fit superposes it and the scene runs it
-    (:func:`make_problem`)."""
+    (:func:`make_problem`).
+
+    ``seeds`` (a list of at least two): one packing per seed (``seed_key`` set to it in the
+    scene), one law fitted to all jointly (:class:`JointProblem`: the loss is the mean over the
+    packings; the calibration and the starts act on it), then each packing's own fit, ``seed_iter``
+    refinement iterations from the joint law (``DemFit.seed_fits``), whose relative standard
+    deviation is ``DemFit.normal_spread``."""
     cache.enable()  # before the first compile: a later process loads it
     from fitting.bulk import fit_bulk
 
@@ -835,9 +934,20 @@ def fit_dem(
         keep = t_data >= 2.0 * ramp  # the points the loss uses
         bulk = fit_bulk((t_data[keep], d_data[keep]), n_kelvin, starts=16)
     guess = contact_from_bulk(bulk, 2.0 * cfg["particles"]["radius"])
-    prob = make_problem(
-        scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides, stress
-    )
+    if seeds is None:
+        prob = make_problem(
+            scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides, stress
+        )
+    else:
+        seeds = check_seeds(seeds)
+        members = [
+            make_problem(
+                scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint,
+                list(overrides or []) + [f"{seed_key}={s}"], stress,
+            )  # fmt: skip
+            for s in seeds
+        ]
+        prob = make_joint_problem(members, seeds)
     theta, rho = prob.theta_fixed, 1.0
     if calibrate_first:
         theta, rho = calibrate(prob, theta)
@@ -859,5 +969,8 @@ def fit_dem(
     ]
     d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
     se, corr, cond = uncertainty(prob, res.theta)
+    own = []
+    for m in getattr(prob, "members", []):  # each packing's own fit, from the joint law
+        own.append(refine(m, res.theta, seed_iter, optimizer, **refine_kw))
     seconds = time.perf_counter() - t0
-    return DemFit(prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond)
+    return DemFit(prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond, own)
