@@ -154,6 +154,7 @@ def pair_law(
     dt,
     mu=None,
     per_contact: bool = False,
+    fade=None,
 ) -> PairResult:
     """Forces of a batch of contacts and their new creep state.
 
@@ -167,6 +168,10 @@ def pair_law(
       dt: time step, s.
       mu: Coulomb coefficient (scalar) or None for no cap.
       per_contact: coefficients carry the batch axes B (heterogeneous contacts).
+      fade: None (the explicit engine), or a band (m): the *applied* shear force is the
+        element's times min(overlap / fade, 1), so it goes to zero continuously as the contact
+        opens instead of jumping there; the element state is kept as computed, as in tension.
+        The quasi-static step uses it (:mod:`dem_jax.quasistatic`, ``FADE``).
     """
     state = reset(state, active)
     du_n = jnp.where(active, overlap - state.delta, 0.0)
@@ -189,6 +194,8 @@ def pair_law(
             slip = mag2 > cap * cap
             f_t = f_t * jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0)
             shear = creep.CreepState(f_t, shear.u_k)
+        if fade is not None:
+            f_t = f_t * jnp.clip(overlap / fade, 0.0, 1.0)
         f_t = jnp.where(active, f_t, 0.0)
         force = force + f_t
     new = reset(ContactState(jnp.where(active, overlap, 0.0), normal, shear), active)

@@ -69,6 +69,7 @@ ETA = 1e-3  # Krylov tolerance of a Newton system relative to its right-hand sid
 LINE_SEARCH = 8  # most residual evaluations of a line search (:func:`line_search`)
 MOVE = 0.25  # line search: most distance an unknown moves per Newton iteration, x skin
 SLOPE = 0.1  # line search: stop at |energy slope| <= SLOPE x its value at the Newton iterate
+FADE = 1e-6  # shear force faded over overlaps below FADE * mean radius (docs: the 1000-sphere fix)
 TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there
 TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
 
@@ -402,6 +403,7 @@ def make_step(scene, parts):
     tol_abs = scene.tolerance * f_ref
     krylov = bicgstab if scene.shear else pcg
     gravity = None if scene.gravity is None else np.asarray(scene.gravity, float)
+    fade = FADE * r_ref if scene.shear and FADE > 0 else None
 
     def split(z):
         dx = z[:n_x].reshape(p_count, dim)
@@ -443,13 +445,15 @@ def make_step(scene, parts):
         dx, dth, dw = split(z)
         pos = parts.wrap(sys.pos + dx)
         w = None if dth is None else dth / dt_n
-        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0])
+        pf = parts.particle_forces(
+            prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0], fade
+        )
         force, torque, wall = pf.force, pf.torque, None
         wst, wf = None, None
         if walls:
             wst = moved_walls(sys.walls, dw, dt_n)
             force, torque, wcs, wst, wf, rw, geo = parts.wall_forces(
-                prep, sys.wall_contacts, wst, pf, dt_n, touch[1]
+                prep, sys.wall_contacts, wst, pf, dt_n, touch[1], fade
             )
             wall = (wcs, wf, rw, geo)
         f = force.T  # (P, dim)

@@ -501,13 +501,16 @@ def make_simulation(scene: Scene) -> Simulation:
         s, e = two_sum(hi, -shift)
         return wrapped, lo + ((s - wrapped) + e)
 
-    def particle_forces(prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt, sheared=None):
+    def particle_forces(
+        prep: Prepared, cs, nbrs, pos, pos_lo, v_half, w_half, dt=dt, sheared=None, fade=None
+    ):
         """Particle-particle contacts at positions ``pos`` (+ ``pos_lo``) moving at ``v_half``
         (spin ``w_half``) over one step of ``dt`` (default the scene's): :class:`ParticleForces`
         (sums over slots, the contacts' new state and the geometry the wall contacts reuse).
         ``sheared`` (the quasi-static step; bool (S, P)): the contacts that get a shear increment
         in the step, the others start at rest in shear (:func:`dem_jax.quasistatic.make_step`).
-        None (the explicit step): all."""
+        None (the explicit step): all. ``fade`` (m, the quasi-static step): the shear force's
+        fade band at opening (:func:`dem_jax.contacts.pair_law`); None: none."""
         dtype = pos.dtype
         rad = radius.astype(dtype)
         # structure of arrays: components first, slots before particles
@@ -527,7 +530,17 @@ def make_simulation(scene: Scene) -> Simulation:
         else:
             cn, ctt = prep.normal, prep.shear
         res = ct.pair_law(
-            cn, ctt, cs, n, overlap, v_rel, active, dt, prep.mu, per_contact=scene.heterogeneous
+            cn,
+            ctt,
+            cs,
+            n,
+            overlap,
+            v_rel,
+            active,
+            dt,
+            prep.mu,
+            per_contact=scene.heterogeneous,
+            fade=fade,
         )
         force = jnp.sum(res.force, axis=1)  # (dim, P)
         torque = None
@@ -537,7 +550,7 @@ def make_simulation(scene: Scene) -> Simulation:
             force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt
         )
 
-    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None):
+    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None, fade=None):
         """Particle-wall contacts with the walls in state ``wst`` (at the end of a step of
         ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
         walls with their recorded torque, wall force (W, dim), wall
@@ -559,6 +572,7 @@ def make_simulation(scene: Scene) -> Simulation:
             ov > 0,
             dt,
             prep.wall_mu,
+            fade=fade,
         )
         force = force + jnp.sum(rw.force, axis=1)
         if scene.rotation:
