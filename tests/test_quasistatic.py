@@ -177,6 +177,43 @@ def test_a_contact_slides_in_a_step_and_the_force_balance_holds():
     assert float(s1.pos[0, 0] - 5 * R) > 5e-6  # it moved with the pusher
 
 
+def test_a_contact_in_tension_that_its_own_shear_force_opens_converges():
+    # The 1000-sphere stall in miniature (docs/quasistatic.md). A disc on a floor sinks under its
+    # weight W in the step and slides along an inclined wall C (45 degrees, above and right of
+    # it) whose contact is in tension (previous overlap far above the current one: element
+    # normal force < 0, applied 0), so C acts by its shear spring alone. The disc's motion
+    # along the normal of C is linear in the forces: open (no C) it would end with C's overlap
+    # d0 - a, closed (C's shear spring acting) d0 - b with b > a (the spring pushes the disc
+    # away from C). With d0 between a and b neither state is an equilibrium when C's shear
+    # force jumps to zero at opening: at 0edcc23 Newton cycles and the step fails
+    # (ConvergenceError). With the shear force faded over overlaps below FADE r, the
+    # equilibrium sits at the opening, inside the band, and the force balance holds.
+    dt = 1e-3
+    kn = float(creep.step_stiffness(creep.coefficients(LAW, dt, "exponential")))
+    kt = float(creep.step_stiffness(creep.coefficients(SHEAR, dt, "exponential")))
+    h = np.sqrt(0.5)
+    n_c, t_c = np.array([-h, -h]), np.array([h, -h])  # C's normal into the domain, tangent
+    weight = 1000.0 * np.pi * R**2 * 2 * R * 981.0
+    k_open = np.diag([kt, kn])  # the floor's shear and normal springs
+    a, b = (
+        -n_c @ np.linalg.solve(k, [0.0, -weight])
+        for k in (k_open, k_open + kt * np.outer(t_c, t_c))
+    )
+    assert b < a < 0  # both states open C; closed further (b - a = -6.4e-7 m)
+    d0 = -0.5 * (a + b)
+    p0 = np.array([5 * R, R])
+    floor = PlaneWall(normal=(0.0, 1.0), origin=(0.0, 0.0))
+    wall_c = PlaneWall(normal=tuple(n_c), origin=tuple(p0 - (R - d0) * n_c))
+    scene = disc_scene((floor, wall_c))
+    _, s1 = one_step(scene, material(), [p0], jnp.asarray([[0.0], [d0 + 1e-5]]))
+    assert float(s1.solver.residual) <= 1e-9
+    assert 0.0 < float(s1.wall_contacts.delta[1, 0]) <= quasistatic.FADE * R
+    wf = np.asarray(s1.wall_force)
+    assert abs(wf[1] @ n_c) <= 1e-12 * weight  # C in tension: no normal force
+    assert np.linalg.norm(wf[1]) > 0.05 * weight  # ... but a partly faded shear force
+    np.testing.assert_allclose(wf.sum(0), [0.0, -weight], atol=1e-9 * weight)
+
+
 def test_a_rattler_gives_a_finite_converged_solve_and_the_regularisation_moves_nothing(
     monkeypatch,
 ):
