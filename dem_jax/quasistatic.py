@@ -114,7 +114,9 @@ class Problem(NamedTuple):
     """One step's equilibrium problem (``make_step(...).problem(prepared, system)``): the
     residual ``R(z)``, ``operator_at(z, lin)`` (the Newton operator, inverse
     Jacobi diagonal and regularisation at an iterate), the warm start ``z0``, and the step's
-    coefficients, neighbour list, contact states, dt and end time."""
+    coefficients, neighbour list, contact states, dt and end time; ``evaluate(z)`` every force
+    of a state, ``residual_aux(z)`` the residual with the preconditioner (inverse diagonal, reg)
+    as auxiliary output."""
 
     residual: object
     operator_at: object
@@ -125,6 +127,7 @@ class Problem(NamedTuple):
     dt: jax.Array
     time: jax.Array
     evaluate: object = None
+    residual_aux: object = None
 
 
 # --------------------------------------------------------------------------- time grid
@@ -290,40 +293,47 @@ def bicgstab(matvec, b, minv, atol, maxiter):
 
 
 def backtrack(res, z, dz, r2):
-    """The step alpha dz, alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH), first to lower |R|_2
-    by the Armijo margin (the last tried otherwise): the fallback of :func:`line_search` when
-    dz is not a descent direction of the step's energy."""
+    """(alpha dz, R(z + alpha dz)), alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH), the first
+    to lower |R|_2 by the Armijo margin (the last tried otherwise): the fallback of
+    :func:`line_search` when dz is not a descent direction of the step's energy."""
 
     def norm(a):
         r = res(z + a * dz)
-        return jnp.sqrt(_dot(r, r))
+        return jnp.sqrt(_dot(r, r)), r
 
     def cond(c):
-        a, n, i = c
+        a, n, _, i = c
         return ~(n < (1.0 - 1e-4 * a) * r2) & (i < LINE_SEARCH)
 
     def body(c):
-        a, _, i = c
-        return 0.5 * a, norm(0.5 * a), i + 1
+        a, _, _, i = c
+        return (0.5 * a,) + norm(0.5 * a) + (i + 1,)
 
     one = jnp.ones((), z.dtype)
-    a, *_ = jax.lax.while_loop(cond, body, (one, norm(one), jnp.zeros((), jnp.int32)))
-    return a * dz
+    a, _, r, _ = jax.lax.while_loop(cond, body, (one,) + norm(one) + (jnp.zeros((), jnp.int32),))
+    return a * dz, r
 
 
 def line_search(res, z, dz, r, max_move=jnp.inf):
-    """The step alpha dz along the Newton direction dz from z (residual r = R(z)): a line
-    search on the step's energy E (R = -grad E: module docstring), whose slope along the line
-    is phi'(a) = -R(z + a dz) . dz. The tension rule, contacts that open and contacts that form
-    are kinks of R but E stays convex and C1 across them (each contact's energy is the
-    integral of max(f, 0)), so phi' is continuous and increasing: alpha = 1 when phi'(1) <= 0
-    (the full step does not overshoot the minimum), else the root of phi' in (0, 1) by
-    regula falsi (Illinois), stopped at |phi'| <= SLOPE |phi'(0)| or after LINE_SEARCH
-    evaluations. A search on |R|_2 instead (the earlier rule) stalls where a step crosses a
-    kink: |R|_2 jumps there although E decreases (measured: the 100-sphere compression test
-    with spin, Newton stuck at 1e-5 of the load while the full step changed two contacts).
-    Falls back to :func:`backtrack` when dz is not a descent direction (phi'(0) >= 0: an
-    inexact BiCGStab solve of a non-symmetric tangent).
+    """The step alpha dz along the Newton direction: :func:`search` without the residual."""
+    return search(res, z, dz, r, max_move)[0]
+
+
+def search(res, z, dz, r, max_move=jnp.inf):
+    """(alpha dz, R(z + alpha dz)): the step alpha dz along the Newton direction dz from z
+    (residual r = R(z)): a line search on the step's energy E (R = -grad E: module docstring),
+    whose slope along the line is phi'(a) = -R(z + a dz) . dz. The tension rule, contacts that
+    open and contacts that form are kinks of R but E stays convex and C1 across them (each
+    contact's energy is the integral of max(f, 0)), so phi' is continuous and increasing: alpha
+    = 1 when phi'(1) <= 0 (the full step does not overshoot the minimum), else the root of phi'
+    in (0, 1) by regula falsi (Illinois), stopped at |phi'| <= SLOPE |phi'(0)| or after
+    LINE_SEARCH evaluations. A search on |R|_2 instead (the earlier rule) stalls where a step
+    crosses a kink: |R|_2 jumps there although E decreases (measured: the 100-sphere compression
+    test with spin, Newton stuck at 1e-5 of the load while the full step changed two contacts).
+    Falls back to :func:`backtrack` when dz is not a descent direction (phi'(0) >= 0: an inexact
+    BiCGStab solve of a non-symmetric tangent). The residual at the accepted point is the last
+    one evaluated: Newton's next convergence check reuses it (one residual fewer per Newton
+    iteration).
 
     ``max_move`` (m): the search runs on [0, a_max], a_max = min(1, max_move / max|dz|), so no
     unknown moves more than that per Newton iteration. Where a contact is about to form (or
@@ -335,38 +345,44 @@ def line_search(res, z, dz, r, max_move=jnp.inf):
     dz = dz * jnp.minimum(1.0, max_move / jnp.where(big > 0, big, 1.0))
 
     def slope(a):
-        s = -_dot(res(z + a * dz), dz)
-        return jnp.where(jnp.isfinite(s), s, jnp.inf)  # a non-finite residual: overshoot
+        ra = res(z + a * dz)
+        s = -_dot(ra, dz)
+        return jnp.where(jnp.isfinite(s), s, jnp.inf), ra  # a non-finite residual: overshoot
 
     g0 = -_dot(r, dz)
     one = jnp.ones((), dtype)
-    g1 = slope(one)
+    g1, r1 = slope(one)
 
     def cond(c):
-        _, _, _, _, _, g, i, _ = c
+        _, _, _, _, _, g, _, i, _ = c
         full = (i == 1) & (g <= 0)  # the full step stays short of the minimum: take it
         return ~full & (jnp.abs(g) > SLOPE * jnp.abs(g0)) & (i < LINE_SEARCH)
 
     def body(c):
-        lo, g_lo, hi, g_hi, a, g, i, side = c
+        lo, g_lo, hi, g_hi, a, g, _, i, side = c
         w = hi - lo
         a = lo - g_lo * w / jnp.where(jnp.isfinite(g_hi), g_hi - g_lo, jnp.inf)
         a = jnp.where(jnp.isfinite(g_hi), a, 0.5 * (lo + hi))
         a = jnp.clip(a, lo + 0.01 * w, hi - 0.01 * w)
-        g = slope(a)
+        g, ra = slope(a)
         right = g > 0
         # Illinois: halve the kept end's slope when the same end moved twice in a row
         g_lo_n = jnp.where(right & (side > 0), 0.5 * g_lo, g)
         g_hi_n = jnp.where(~right & (side < 0), 0.5 * g_hi, g)
         lo, g_lo = jnp.where(right, lo, a), jnp.where(right, g_lo_n, g)
         hi, g_hi = jnp.where(right, a, hi), jnp.where(right, g, g_hi_n)
-        return lo, g_lo, hi, g_hi, a, g, i + 1, jnp.where(right, 1, -1).astype(jnp.int32)
+        side = jnp.where(right, 1, -1).astype(jnp.int32)
+        return lo, g_lo, hi, g_hi, a, g, ra, i + 1, side
 
     zero = jnp.zeros((), dtype)
-    init = (zero, g0, one, g1, one, g1, jnp.ones((), jnp.int32), jnp.zeros((), jnp.int32))
-    _, _, _, _, a, g, _, _ = jax.lax.while_loop(cond, body, init)
+    i1 = jnp.ones((), jnp.int32)
+    init = (zero, g0, one, g1, one, g1, r1, i1, jnp.zeros((), jnp.int32))
+    _, _, _, _, a, g, ra, _, _ = jax.lax.while_loop(cond, body, init)
     return jax.lax.cond(
-        g0 < 0, lambda _: a * dz, lambda _: backtrack(res, z, dz, jnp.sqrt(_dot(r, r))), None
+        g0 < 0,
+        lambda _: (a * dz, ra),
+        lambda _: backtrack(res, z, dz, jnp.sqrt(_dot(r, r))),
+        None,
     )
 
 
@@ -445,9 +461,7 @@ def make_step(scene, parts):
         dx, dth, dw = split(z)
         pos = parts.wrap(sys.pos + dx)
         w = None if dth is None else dth / dt_n
-        pf = parts.particle_forces(
-            prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0], fade
-        )
+        pf = parts.particle_forces(prep, cs, nbrs, pos, None, dx / dt_n, w, dt_n, touch[0], fade)
         force, torque, wall = pf.force, pf.torque, None
         wst, wf = None, None
         if walls:
@@ -593,7 +607,18 @@ def make_step(scene, parts):
         def evaluate_at(z):
             return evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
 
-        return Problem(residual, operator_at, z0, prep_n, nbrs, cs, dt_n, t_new, evaluate_at)
+        def residual_aux(z):
+            """(R(z), (inverse Jacobi diagonal, reg)): the residual with the preconditioner of
+            :func:`operator_at` from the same evaluation (``jax.linearize(..., has_aux=True)``:
+            one residual per Newton system instead of two)."""
+            r, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
+            near, near_w = near_contacts(prep_n, pf, wall)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n)
+            return r, (1.0 / diag, reg)
+
+        return Problem(
+            residual, operator_at, z0, prep_n, nbrs, cs, dt_n, t_new, evaluate_at, residual_aux
+        )
 
     def step(prep, sys):
         st = sys.solver
@@ -603,30 +628,33 @@ def make_step(scene, parts):
         nbrs, dt_n, t_new = pb.nbrs, pb.dt, pb.time
 
         def newton(res, z_init):
+            """Semi-smooth Newton from z_init; the carry holds R at the iterate (the line
+            search's last residual), so a converged iterate costs no linearisation."""
+
             def cond(c):
-                return ~c[4] & (c[1] < scene.max_newton + 1)
+                return ~c[5] & (c[2] < scene.max_newton + 1)
 
             def body(c):
-                z, evals, kry, _, _ = c
-                r, lin = jax.linearize(res, z)
+                z, r, evals, kry, _, _ = c
                 rn = jnp.max(jnp.abs(r))
                 conv = rn <= tol_abs
                 last = evals >= scene.max_newton
 
                 def solve(_):
-                    r2 = jnp.sqrt(_dot(r, r))
+                    r_l, lin, (minv, reg) = jax.linearize(pb.residual_aux, z, has_aux=True)
+                    r2 = jnp.sqrt(_dot(r_l, r_l))
                     atol = jnp.maximum(ETA * r2, 0.5 * tol_abs)  # inexact Newton
-                    op, minv, _ = operator_at(z, lin)
-                    dz, k, _ = krylov(op, r, minv, atol, scene.max_krylov)
-                    return z + line_search(res, z, dz, r, MOVE * scene.skin), k
+                    dz, k, _ = krylov(lambda v: reg * v - lin(v), r_l, minv, atol, scene.max_krylov)
+                    step, r_new = search(res, z, dz, r_l, MOVE * scene.skin)
+                    return z + step, r_new, k
 
-                keep = (z, jnp.zeros((), jnp.int32))
-                z, k = jax.lax.cond(conv | last, lambda _: keep, solve, None)
-                return z, evals + 1, kry + k, rn, conv
+                keep = (z, r, jnp.zeros((), jnp.int32))
+                z, r, k = jax.lax.cond(conv | last, lambda _: keep, solve, None)
+                return z, r, evals + 1, kry + k, rn, conv
 
             i0 = jnp.zeros((), jnp.int32)
-            init = (z_init, i0, i0, jnp.asarray(jnp.inf, dtype), jnp.zeros((), bool))
-            z, evals, kry, rn, conv = jax.lax.while_loop(cond, body, init)
+            init = (z_init, res(z_init), i0, i0, jnp.asarray(jnp.inf, dtype), jnp.zeros((), bool))
+            z, _, evals, kry, rn, conv = jax.lax.while_loop(cond, body, init)
             # aux as floats: custom_root's JVP gives its aux float tangents, which integer or
             # boolean aux (float0 tangents) would fail (jacfwd: "Custom JVP rule must produce
             # primal and tangent outputs with corresponding shapes and dtypes")
