@@ -548,7 +548,7 @@ def make_simulation(scene: Scene) -> Simulation:
         return wrapped, lo + ((s - wrapped) + e)
 
     def particle_forces(
-        prep: Prepared, cs, nbrs, rad, pos, pos_lo, v_half, w_half, dt=dt, sheared=None
+        prep: Prepared, cs, nbrs, rad, pos, pos_lo, v_half, w_half, dt=dt, sheared=None, fade=None
     ):
         """Particle-particle contacts of particles of radii ``rad`` (P,) at positions ``pos``
         (+ ``pos_lo``) moving at ``v_half`` (spin ``w_half``) over one step of ``dt`` (default
@@ -556,7 +556,8 @@ def make_simulation(scene: Scene) -> Simulation:
         (sums over slots, the contacts' new state and the geometry the wall contacts reuse).
         ``sheared`` (the quasi-static step; bool (S, P)): the contacts that get a shear increment
         in the step, the others start at rest in shear (:func:`dem_jax.quasistatic.make_step`).
-        None (the explicit step): all."""
+        None (the explicit step): all. ``fade`` (m, the quasi-static step): the shear force's
+        fade band at opening (:func:`dem_jax.contacts.pair_law`); None: none."""
         # structure of arrays: components first, slots before particles
         j, valid = slot_partners(nbrs.idx, p_count)  # (S, P)
         pos_t, vel_t = pos.T, v_half.T  # (dim, P)
@@ -574,7 +575,17 @@ def make_simulation(scene: Scene) -> Simulation:
         else:
             cn, ctt = prep.normal, prep.shear
         res = ct.pair_law(
-            cn, ctt, cs, n, overlap, v_rel, active, dt, prep.mu, per_contact=scene.heterogeneous
+            cn,
+            ctt,
+            cs,
+            n,
+            overlap,
+            v_rel,
+            active,
+            dt,
+            prep.mu,
+            per_contact=scene.heterogeneous,
+            fade=fade,
         )
         force = jnp.sum(res.force, axis=1)  # (dim, P)
         torque = None
@@ -584,7 +595,7 @@ def make_simulation(scene: Scene) -> Simulation:
             force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt, rad
         )
 
-    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None):
+    def wall_forces(prep: Prepared, wcs, wst, pf: ParticleForces, dt=dt, sheared=None, fade=None):
         """Particle-wall contacts with the walls in state ``wst`` (at the end of a step of
         ``dt``), added to the particle sums ``pf``: (force (dim, P), torque, wall contact state,
         walls with their recorded torque, wall force (W, dim), wall
@@ -606,6 +617,7 @@ def make_simulation(scene: Scene) -> Simulation:
             ov > 0,
             dt,
             prep.wall_mu,
+            fade=fade,
         )
         force = force + jnp.sum(rw.force, axis=1)
         if scene.rotation:
