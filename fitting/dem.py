@@ -7,11 +7,15 @@ Pipeline (:func:`fit_dem`):
    (:mod:`dem_jax.scenes.lattice`): a column of n contacts of compliance J_c(t) over height
    2 R n with a column area (2R)^2 has D(t) = 2 R J_c(t) for large n, so
    J_c = D / alpha with alpha = 2 R_mean (m). Time constants carry over unchanged.
-3. Calibration run: one simulation of the scene with that guess. For a linear viscoelastic
-   network whose contacts all share one law shape (shear law = ``shear_ratio`` x normal law),
-   quasi-static and at small strain, the bulk compliance is exactly proportional to the contact
-   compliance, D_sim(t) = alpha_eff J_c(t) (correspondence principle). The least-squares ratio
-   of D_sim to the data rescales every k and c of the guess by one factor.
+3. Calibration: for a linear viscoelastic network whose contacts all share one law shape
+   (shear law = ``shear_ratio`` x normal law), quasi-static and at small strain, the bulk
+   compliance is exactly proportional to the contact compliance, D_sim(t) = alpha_eff J_c(t)
+   (correspondence principle); alpha_eff (m) is the packing's geometry factor. The
+   least-squares ratio of D_sim to the data rescales every k and c of the guess by one factor.
+   With ``time.integrator = "quasistatic"`` D_sim comes from one equilibrium solve
+   (:func:`geometry_factor`: the loaded packing with elastic contacts, alpha_eff = k D) times
+   the guess's closed-form response (:func:`correspondence_curve`); with the explicit
+   integrator from one simulation of the scene (its inertia and drag included).
 4. Refinement through the full ``lax.scan`` rollout, in log parameters. Default:
    Levenberg–Marquardt on the residual vector with its Jacobian by forward mode
    (``jax.jacfwd``: one JVP per free parameter, memory independent of the rollout length).
@@ -375,6 +379,13 @@ def make_problem(
     return problem
 
 
+def _query_times(problem: Problem) -> np.ndarray:
+    """The times (s) at which the fit reads the simulated curve: the data times, shifted by
+    half the scene's load ramp for step data (module docstring)."""
+    shift = 0.0 if problem.stress is not None else float(problem.setup.cfg["load"].get("ramp", 0.0))
+    return problem.t_data + 0.5 * shift
+
+
 def fitted_scene_config(problem: Problem, theta) -> dict:
     """The problem's resolved scene config with the law of ``theta`` (its shear law tied, wall
     contacts on the particle laws, as :meth:`Problem.material`) and the scene settings the fit
@@ -388,9 +399,19 @@ def fitted_scene_config(problem: Problem, theta) -> dict:
     return _scene_cfg(cfg, law, ratio, cfg["time"]["duration"])
 
 
-def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
-    """Rescale every k and c by the least-squares ratio of simulated to data compliance."""
-    d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
+def calibrate(problem: Problem, theta, factor: float | None = None) -> tuple[np.ndarray, float]:
+    """Rescale every k and c by the least-squares ratio of simulated to data compliance.
+
+    The simulated curve: with ``time.integrator = "quasistatic"`` (or a given ``factor``) the
+    correspondence principle's :func:`correspondence_curve` from one equilibrium solve
+    (:func:`geometry_factor`; ``factor``: that solve's result, when already known), else one
+    run of the whole scene (explicit: inertia and drag are in it)."""
+    if factor is None and problem.setup.sim.scene.integrator == "quasistatic":
+        factor = geometry_factor(problem, theta)
+    if factor is None:
+        d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
+    else:
+        d_sim = correspondence_curve(problem, theta, factor)
     m = problem.mask
     if problem.stress is None:
         rho = float(np.sum(d_sim[m] / problem.d_data[m]) / m.sum())  # mean ratio (relative)
@@ -401,6 +422,126 @@ def calibrate(problem: Problem, theta) -> tuple[np.ndarray, float]:
         rho = float(np.sum(w2 * d_sim[m] * problem.d_data[m]) / np.sum(w2 * problem.d_data[m] ** 2))
     # D_sim = alpha_eff J_c: multiplying k and c by rho divides J_c (hence D_sim) by rho
     return np.asarray(theta) + math.log(rho), rho
+
+
+# one equilibrium solve of the loaded packing with elastic contacts (:func:`geometry_factor`):
+# every element but the Maxwell spring STIFF times stiffer (its compliance 1/STIFF of the
+# spring's: the factor is exact to ~ (1 + n_kelvin) / STIFF), loaded at once for one step.
+# With particle spin the step keeps the real (unscaled) inertia as backward Euler, m / dt^2
+# = INERTIA x the contact stiffness: a rolling particle has no static equilibrium (a static
+# solve of the 120-sphere PEG scene stalled at 2e-3 of the load), while the inertia then
+# changes the network's response by ~INERTIA
+STIFF = 1e12
+INERTIA = 1e-5
+
+
+def elastic_law(k: float, n_kelvin: int, dt: float) -> creep.CreepParams:
+    """The law of shape (1 Maxwell + ``n_kelvin`` units) whose compliance over a step ``dt`` is
+    1/k to ~(1 + n_kelvin)/STIFF relative: the dashpots and Kelvin springs :data:`STIFF` x
+    stiffer (Kelvin time constants 10 dt: no scheme rings)."""
+    big = STIFF * k
+    return creep.CreepParams(k, big * dt, [big] * n_kelvin, [big * 10.0 * dt] * n_kelvin)
+
+
+def unit_response(problem: Problem, law: creep.CreepParams) -> np.ndarray:
+    """What :attr:`Problem.simulate` gives for a bulk compliance equal to the contact law's
+    (geometry factor 1, m): the law's response (:func:`dem_jax.creep.history_response`) to the
+    scene's own load history (its smoothstep ramp, or the data's history) per reference stress,
+    at the times the fit reads the simulation (the data times + ramp / 2 for step data); under a
+    stress history times the reference stress (a strain)."""
+    scene = problem.setup.sim.scene
+    h = scene.load_history  # normalized (a factor of the reference load), or the ramp shorthand
+    if h is not None:
+        times, factors, smooth = h.times, h.stresses, h.smooth
+    elif scene.load_ramp > 0:
+        times, factors, smooth = (0.0, scene.load_ramp), (0.0, 1.0), True
+    else:
+        times, factors, smooth = (0.0,), (1.0,), False
+    u = creep.history_response(law, times, factors, _query_times(problem), smooth)
+    scale = 1.0 if problem.stress is None else float(np.max(np.abs(problem.stress)))
+    return np.asarray(u) * scale
+
+
+def correspondence_curve(problem: Problem, theta, factor: float) -> np.ndarray:
+    """:attr:`Problem.simulate` of ``theta`` by the correspondence principle: ``factor`` (the
+    packing's :func:`geometry_factor`, m) times the contact law's :func:`unit_response`. Exact
+    for a quasi-static, small-strain linear network whose contacts share one law shape, as the
+    fit's do (shear law tied, walls on the particle laws); no simulation."""
+    return factor * unit_response(problem, _params(jnp.asarray(theta), problem.n_kelvin))
+
+
+def run_factor(problem: Problem, theta, d_sim) -> float:
+    """The geometry factor a run measures: the mean ratio of its curve ``d_sim`` (what
+    :attr:`Problem.simulate` gave for ``theta``) to the law's :func:`unit_response` over the
+    points the fit uses; equals :func:`geometry_factor` where the correspondence principle
+    holds (quasi-static, linear), otherwise it carries the run's inertia, drag, nonlinearity."""
+    unit = unit_response(problem, _params(jnp.asarray(theta), problem.n_kelvin))
+    m = problem.mask & (unit != 0)
+    return float(np.mean(np.asarray(d_sim)[m] / unit[m]))
+
+
+def geometry_factor(problem: Problem, theta=None) -> float:
+    """The packing's geometry factor alpha_eff (m): its bulk compliance (strain per reference
+    stress) with contacts of unit compliance, D = alpha_eff J_c (the correspondence principle:
+    module docstring), from one quasi-static equilibrium solve.
+
+    The scene of ``problem`` (its packing, walls, tied shear law; any integrator) stepped once,
+    quasi-statically, under its full reference load with the elastic contact law of
+    :func:`elastic_law` (spring k = the Maxwell spring of ``theta``, default the problem's law):
+    alpha_eff = k D. Mass scaling and an explicit scene's drag do not enter. With particle spin
+    the step carries the real particle inertia at a step where m / dt^2 is :data:`INERTIA` x
+    the softest contact spring (module constants); without spin, no inertia and a step of the
+    scene's duration. Raises :class:`dem_jax.quasistatic.ConvergenceError` when the solve does
+    not converge."""
+    from dem_jax import quasistatic
+
+    theta = np.asarray(problem.theta_fixed if theta is None else theta, float)
+    setup = problem.setup
+    sc = setup.sim.scene
+    k = float(np.exp(theta[0]))
+    scaling = float(setup.cfg["time"].get("mass_scaling", 1.0))
+    mass, inertia = np.asarray(sc.mass) / scaling, np.asarray(sc.inertia) / scaling
+    if sc.rotation:
+        k_soft = k * min(1.0, problem.shear_ratio or 1.0)
+        dt = math.sqrt(float(np.max(mass)) / (INERTIA * k_soft))
+    else:
+        dt = float(setup.cfg["time"]["duration"])
+    key = ("geometry_factor", dt)  # compiled once per problem (the law is an argument)
+    if key not in problem.jitted:
+        problem.jitted[key] = _factor_solve(problem, mass, inertia, dt)
+    final, rec = problem.jitted[key](
+        problem.material(jnp.asarray(_theta(elastic_law(k, problem.n_kelvin, dt))))
+    )
+    quasistatic.check(final)
+    return float(np.asarray(setup.compliance(rec))[0]) * k
+
+
+def _factor_solve(problem: Problem, mass, inertia, dt: float) -> Callable:
+    """Compiled material -> (system, record) of :func:`geometry_factor`'s one quasi-static step."""
+    from dem_jax import quasistatic
+    from dem_jax.simulate import make_simulation
+
+    setup = problem.setup
+    sc = setup.sim.scene
+    scene = sc.replace(
+        integrator="quasistatic",
+        qs_inertia=sc.rotation,
+        mass=mass,
+        inertia=inertia,
+        damping=0.0,
+        dt=dt,
+        dt_growth=1.0,
+        dt_max=math.inf,
+        load_ramp=0.0,  # the whole reference load at the end of the step
+        load_history=None,
+    )
+    quasistatic.check_scene(scene)
+    system = setup.system
+    if system.solver is None:  # an explicit scene's state: add the solver's
+        solver = quasistatic.init_solver(scene, system.pos, system.pos.dtype)
+        system = system._replace(solver=solver)
+    roll = jax.jit(make_rollout(make_simulation(scene), setup.measure, 1, 1))
+    return lambda material: roll(material, system)
 
 
 HELD = "held by the stable step"
@@ -668,8 +809,7 @@ def sensitivity(problem: Problem, theta) -> dict:
     field = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (p_count,) + jnp.shape(a)), mat0.normal
     )
-    shift = 0.0 if problem.stress is not None else float(setup.cfg["load"].get("ramp", 0.0))
-    t_query = jnp.asarray(problem.t_data + 0.5 * shift)
+    t_query = jnp.asarray(_query_times(problem))
     w = jnp.asarray(problem.mask / max(problem.mask.sum(), 1))
     scale = 1.0 if problem.stress is None else float(np.max(np.abs(problem.stress)))
 
@@ -751,6 +891,12 @@ class DemFit:
     se_theta: np.ndarray | None = None  # (p,) standard errors of log parameters (0: fixed)
     correlation: np.ndarray | None = None  # (f, f) over the free parameters, theta order
     condition: float = math.nan  # of Jr^T Jr at the optimum
+    # the packing's geometry factor alpha_eff (m, bulk / contact compliance): from the one-solve
+    # calibration (geometry_factor_source "solve", quasi-static scenes) or, without it, the
+    # fitted run's ratio ("run", :func:`run_factor`, which geometry_factor_run always holds)
+    geometry_factor: float = math.nan
+    geometry_factor_source: str = ""
+    geometry_factor_run: float = math.nan
 
     @property
     def param_names(self) -> list[str]:
@@ -806,9 +952,10 @@ def fit_dem(
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
-    calibration run -> refinement through the rollout. :func:`preflight` checks the inputs
-    first (before the bulk fit); the stable explicit step is checked again at the first guess,
-    the calibrated guess and every iterate (:func:`levenberg_marquardt`, :func:`refine`).
+    calibration (one solve on a quasi-static scene, else one run) -> refinement through the
+    rollout. :func:`preflight` checks the inputs first (before the bulk fit); the stable
+    explicit step is checked again at the first guess, the calibrated guess and every iterate
+    (:func:`levenberg_marquardt`, :func:`refine`).
 
     ``starts`` > 1: multi-start refinement (:func:`start_points`, :func:`multi_start`): the
     calibrated guess and ``starts - 1`` jittered copies (log spread ``start_spread``) are each
@@ -838,9 +985,11 @@ def fit_dem(
     prob = make_problem(
         scene_raw, t_data, d_data, guess, shear_ratio, free, checkpoint, overrides, stress
     )
-    theta, rho = prob.theta_fixed, 1.0
+    theta, rho, factor = prob.theta_fixed, 1.0, None
     if calibrate_first:
-        theta, rho = calibrate(prob, theta)
+        if prob.setup.sim.scene.integrator == "quasistatic":  # one solve, not one run
+            factor = geometry_factor(prob, theta)
+        theta, rho = calibrate(prob, theta, factor)
         prob.theta_fixed = theta
         prob.check_step(theta, f"the calibrated first guess (contact law x {rho:.3g})")
     thetas = start_points(prob, theta, starts, start_spread, seed)
@@ -859,5 +1008,9 @@ def fit_dem(
     ]
     d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
     se, corr, cond = uncertainty(prob, res.theta)
+    g_run = run_factor(prob, res.theta, d_fit)
+    g, source = (factor, "solve") if factor is not None else (g_run, "run")
     seconds = time.perf_counter() - t0
-    return DemFit(prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond)
+    return DemFit(
+        prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond, g, source, g_run
+    )

@@ -10,7 +10,7 @@ Config (TOML, see configs/fit_dem_peg1500.toml):
     n_kelvin = 2                    # Kelvin units ("auto": chosen by the bulk pre-fit)
     shear_ratio = 0.5               # shear law = ratio x normal law (k and c); 0: no tie
     free = ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]
-    calibrate = true                # rescale the first guess by one calibration run
+    calibrate = true                # rescale the first guess (quasi-static: one solve; else a run)
     optimizer = "lm"                # "lm" | "lbfgs" | "adam"
     max_iter = 8
     sensitivity = true              # per-particle d(loss)/d(parameter) into the HDF5
@@ -22,6 +22,9 @@ again at every law the fit simulates (docs/stability.md).
 Output: one JSON line with ``normal`` and ``shear`` laws (k_maxwell, c_maxwell, k_kelvin,
 c_kelvin, SI), ``normal_se`` (their Gauss–Newton standard errors, :func:`fitting.dem.uncertainty`),
 ``correlation`` / ``param_names`` (free parameters), ``rms_residual`` (1/Pa) of the bulk curve,
+``geometry_factor`` (m, the packing's bulk / contact compliance: :func:`fitting.dem.
+geometry_factor`, ``geometry_factor_source`` "solve" or "run"; ``geometry_factor_run``: the
+fitted run's ratio, :func:`fitting.dem.run_factor`),
 ``dt`` (s) and ``scene_toml``; HDF5
 (layout in :func:`write_dem_h5`); ``OUT.scene.toml``, the scene as the fit ran it with the
 fitted law (``dem-jax run OUT.scene.toml`` re-runs it); a PNG of data vs simulation when
@@ -149,6 +152,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "rms_relative": fit.rms_relative,
         "n_kelvin": prob.n_kelvin,
         "calibration_factor": fit.calibration_factor,
+        "geometry_factor": json_safe(fit.geometry_factor),
+        "geometry_factor_source": fit.geometry_factor_source,
+        "geometry_factor_run": json_safe(fit.geometry_factor_run),
         "iterations": len(res.grad_norm_history),
         "particles": prob.setup.sim.scene.n,
         "steps_per_simulation": prob.setup.steps,
@@ -211,7 +217,8 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
     fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa
       (a stress history: strain, residual_strain, simulated at the data times unshifted),
       used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
-      events (JSON attr)
+      events (JSON attr), geometry_factor (m: bulk / contact compliance of the packing, attr
+      source "solve" (the one-solve calibration) or "run" (the fitted run's ratio))
     starts/ (only with fit.starts > 1): theta0, theta (starts, p) log parameters before and
       after each start's refinement, loss (starts,) final loss (inf: non-finite); attr best
     parameters/normal/, parameters/shear/: k_maxwell, c_maxwell, k_kelvin, c_kelvin (SI)
@@ -241,6 +248,9 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
         g["loss_history"] = np.asarray(res.loss_history)
         g["grad_norm_history"] = np.asarray(res.grad_norm_history)
         g["theta"] = res.theta
+        gf = summary["geometry_factor"]
+        g["geometry_factor"] = np.nan if gf is None else float(gf)
+        g["geometry_factor"].attrs["source"] = summary["geometry_factor_source"]
         g.attrs["events"] = json.dumps(res.events)
         if len(info.get("starts", [])) > 1:  # multi-start: every start's guess, result and loss
             st = fh.create_group("starts")

@@ -241,18 +241,67 @@ def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
     assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
 
 
+# --------------------------------------------------------------------------- one-solve calibration
+
+# the lattice column on the quasi-static integrator (issue 13): 200 steps of 1 ms, a record
+# every 2 (normal-only contacts: no spin, no inertia needed)
+QS_OV = ["lattice.counts=[3, 3, 4]", "time.record_every=2", "load.ramp=0.01", "time.dt=1e-3"]
+QS_OV += ["time.integrator=quasistatic"]
+
+
+@pytest.fixture(scope="module")
+def qs_run(raw):
+    """(problem with the law TRUE, its full quasi-static run at the data times)."""
+    prob = dem.make_problem(raw, T_DATA, np.ones_like(T_DATA), TRUE, None, overrides=QS_OV)
+    return prob, np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
+
+
+def test_geometry_factor_of_one_solve_is_the_full_runs_ratio(qs_run):
+    """The geometry factor by one elastic solve equals (a) the lattice's closed form, columns of
+    n_z = 4 spheres at a lateral pitch 2R (1 + gap): (2R (1 + gap))^2 (n_z + 1) / (2R n_z)
+    (n_z - 1 contacts and 2 wall contacts in series), to the solve's tolerance (1e-6 of the
+    load; measured 8e-7); and (b) the ratio the full 200-step run measures against the law's
+    closed-form ramp response, to the run's own accuracy at dt = 1 ms against the 0.04 s Kelvin
+    time (measured: <= 9e-5 at any data point, 3e-5 on the mean). The closed form is 27 % off
+    the lattice guess 2R the first guess uses: the solve is what finds it."""
+    prob, d_run = qs_run
+    g = dem.geometry_factor(prob)
+    two_r, gap = 2e-3, 0.01
+    closed = (two_r * (1 + gap)) ** 2 * 5 / (two_r * 4)
+    assert g == pytest.approx(closed, rel=5e-6)
+    assert abs(g / two_r - 1) > 0.2
+    assert dem.run_factor(prob, prob.theta_fixed, d_run) == pytest.approx(g, rel=2e-4)
+    curve = dem.correspondence_curve(prob, prob.theta_fixed, g)
+    np.testing.assert_allclose(curve[prob.mask], d_run[prob.mask], rtol=5e-4)
+
+
+def test_one_solve_calibration_recovers_a_known_law(qs_run, monkeypatch):
+    """Data: the quasi-static run of TRUE; start: every k and c at 0.45 x (contacts 2.2x too
+    compliant). On a quasi-static scene the calibration is one solve, never a run of the scene
+    (simulate is disabled here), and gives back the law within 2 % (measured 3e-5: the
+    correspondence curve is the run to its accuracy)."""
+    prob, d_run = qs_run
+    prob = prob.with_data(d_run)  # the scene of the run, its compiled solve shared
+
+    def no_run(theta):
+        raise AssertionError("the quasi-static calibration ran the scene")
+
+    monkeypatch.setattr(prob, "simulate", no_run)
+    theta, rho = dem.calibrate(prob, prob.theta_fixed + np.log(0.45))
+    assert rho == pytest.approx(1 / 0.45, rel=1e-3)
+    np.testing.assert_allclose(np.exp(theta), np.exp(dem._theta(TRUE)), rtol=0.02)
+    np.testing.assert_allclose(np.exp(theta), np.exp(dem._theta(TRUE)), rtol=2e-4)
+
+
 @pytest.mark.slow
-def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw):
+def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw, qs_run):
     """fitting.dem with time.integrator = "quasistatic" (issue 13): LM (jacfwd through every
     step's implicit derivative) from a start 30 % off recovers the law within 2 % (measured
     9e-6 at dt = 5e-4 s, 14 iterations). The explicit scene's stable-step check does not
     apply (no inertia): at a7c9b36 make_problem refused dt = 1e-3 s (30x the explicit limit)."""
-    ov = ["lattice.counts=[3, 3, 4]", "time.record_every=2", "load.ramp=0.01", "time.dt=1e-3"]
-    ov += ["time.integrator=quasistatic"]
-    prob = dem.make_problem(raw, T_DATA, np.ones_like(T_DATA), TRUE, None, overrides=ov)
-    data = np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
+    data = qs_run[1]
     start = creep.CreepParams(k_maxwell=1.3e3, c_maxwell=140.0, k_kelvin=[1.4e3], c_kelvin=[104.0])
-    prob = dem.make_problem(raw, T_DATA, data, start, None, overrides=ov)
+    prob = dem.make_problem(raw, T_DATA, data, start, None, overrides=QS_OV)
     res = dem.refine(prob, prob.theta_fixed, max_iter=10)
     err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
     assert np.max(np.abs(err)) < 0.02, err
