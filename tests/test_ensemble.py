@@ -478,9 +478,10 @@ def _disc_setups(seeds):
 
 def test_packings_of_different_radii_run_as_one_program_equal_to_one_by_one():
     """Per-particle radius, mass and inertia are state leaves: packings that differ in them
-    (and in capacity and skin) make one batch (batch_plan), whose curves equal each member run
-    by itself on its own scene; the program does not depend on the radii, and a 4-member batch
-    lowers to a program of the same size as a 2-member one (nothing per member in it)."""
+    (and in capacity and skin) make one batch (batch_plan), whose curves equal a member run
+    by itself on its own scene (members 0 and 3: the smallest and largest capacity and skin);
+    the program does not depend on the radii, and a 4-member batch lowers to a program of the
+    same size as a 2-member one (nothing per member in it)."""
     from dem_jax import batch_plan
 
     setups = _disc_setups([0, 1, 2, 3])
@@ -497,7 +498,8 @@ def test_packings_of_different_radii_run_as_one_program_equal_to_one_by_one():
         sim, mats, systems, st0.steps, st0.record_every, st0.measure, system_batched=True
     )
     assert info["overflows"] == []
-    for i, st in enumerate(setups):
+    for i in (0, 3):  # the extremes (capacity 6 / 8, skin 0.2 / 0.5 mm): one compile each
+        st = setups[i]
         _, ref, _ = run(st.sim, DISC_MAT, st.system, st.steps, st.record_every, st.measure)
         for k in ref:  # round-off only: slot order after the joint rebuilds
             np.testing.assert_allclose(rec[k][i], ref[k], rtol=1e-10, atol=1e-16, err_msg=k)

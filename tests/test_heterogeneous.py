@@ -1,5 +1,7 @@
 """Per-particle parameter fields: mixing, uniform equivalence, per-particle gradients."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,51 +55,46 @@ def test_softer_particles_creep_more_and_gradients_split_by_the_mixing_rule():
     cfg, setup = _setup()
     n = setup.sim.scene.n
     het = setup.sim.scene.replace(heterogeneous=True)
-    _, roll_h = _roll(setup, het)
-    _, roll_u = _roll(setup, setup.sim.scene)
+    roll_h = jax.jit(_roll(setup, het)[1])
+    roll_u = jax.jit(_roll(setup, setup.sim.scene)[1])  # test_uniform_field_equals_...'s
     h0 = float(setup.system.walls.origin[1, -1])
 
-    def loss(mat, roll):
-        _, rec = roll(mat, setup.system)
-        return (h0 - rec["h"][-1]) / h0  # final strain
+    def strain(mat, roll):  # final strain
+        return (h0 - float(roll(mat, setup.system)[1]["h"][-1])) / h0
 
-    mat_h = setup.material._replace(normal=_per_particle(setup.material.normal, n))
-    g_h = jax.jit(jax.grad(lambda m: loss(m, roll_h)))(mat_h)
-    g_u = jax.jit(jax.grad(lambda m: loss(m, roll_u)))(setup.material)
+    def central(roll, mat, leaf, index, rel=1e-4):
+        """d(strain)/d(mat.normal.<leaf>[index]) by central differences (step rel x value)."""
+        a = getattr(mat.normal, leaf)
+        eps = rel * (a if index is None else a[index])
+        out = []
+        for sign in (1.0, -1.0):
+            if index is None:  # a Python float stays one (its weak type: the same program)
+                b = a + sign * eps
+            else:
+                b = np.array(a, float)
+                b[index] += sign * eps
+            out.append(
+                strain(mat._replace(normal=dataclasses.replace(mat.normal, **{leaf: b})), roll)
+            )
+        return (out[0] - out[1]) / (2.0 * eps)
+
+    field = jax.tree_util.tree_map(np.asarray, _per_particle(setup.material.normal, n))
+    mat_h = setup.material._replace(normal=field)
+    g_h = jax.jit(jax.grad(lambda m: (h0 - roll_h(m, setup.system)[1]["h"][-1]) / h0))(mat_h)
     # d(strain)/d(k_maxwell) < 0 for every particle (stiffer -> less strain), and the per-particle
-    # sensitivities add up to the uniform one: the harmonic mean of equal values has
-    # d/da = 1/2 for each of the two particles of a contact.
+    # sensitivities add up to the uniform one (the harmonic mean of equal values has d/da = 1/2
+    # for each of the two particles of a contact), here against central differences of the
+    # uniform-contact program: truncation ~(1e-4)^2 and round-off ~1e-16 / 1e-4 of the strain
     gk = np.asarray(g_h.normal.k_maxwell)
     assert gk.shape == (n,) and np.all(gk < 0)
-    np.testing.assert_allclose(gk.sum(), float(g_u.normal.k_maxwell), rtol=1e-9)
-    np.testing.assert_allclose(
-        np.asarray(g_h.normal.c_kelvin).sum(axis=0), np.asarray(g_u.normal.c_kelvin), rtol=1e-9
-    )
+    mat_u = setup.material
+    np.testing.assert_allclose(gk.sum(), central(roll_u, mat_u, "k_maxwell", None), rtol=1e-6)
+    gc = np.asarray(g_h.normal.c_kelvin).sum(axis=0)
+    for u in range(gc.size):
+        np.testing.assert_allclose(gc[u], central(roll_u, mat_u, "c_kelvin", u), rtol=1e-6)
     # one particle softer -> larger final strain; finite difference agrees with its gradient
     i = n // 2
-    k = np.asarray(mat_h.normal.k_maxwell, float).copy()
-    eps = 1e-4 * k[i]
-    kp, km = k.copy(), k.copy()
-    kp[i] += eps
-    km[i] -= eps
-    lf = jax.jit(lambda m: loss(m, roll_h))
-    fd = (
-        lf(
-            mat_h._replace(
-                normal=mat_h.normal.__class__(
-                    kp, mat_h.normal.c_maxwell, mat_h.normal.k_kelvin, mat_h.normal.c_kelvin
-                )
-            )
-        )
-        - lf(
-            mat_h._replace(
-                normal=mat_h.normal.__class__(
-                    km, mat_h.normal.c_maxwell, mat_h.normal.k_kelvin, mat_h.normal.c_kelvin
-                )
-            )
-        )
-    ) / (2 * eps)
-    np.testing.assert_allclose(gk[i], fd, rtol=1e-5)
+    np.testing.assert_allclose(gk[i], central(roll_h, mat_h, "k_maxwell", i), rtol=1e-5)
 
 
 def test_energies_accept_a_per_particle_field():
