@@ -299,7 +299,7 @@ def test_gradients_and_vmap_through_the_compensated_step():
             mat = s.material._replace(normal=dataclasses.replace(s.material.normal, c_maxwell=c_m))
             return roll(mat, s.system)[1]["height"][-1]
 
-        out[comp] = jax.grad(loss)(jnp.asarray(1e3))
+        out[comp] = jax.jit(jax.grad(loss))(jnp.asarray(1e3))
         if comp:
             mats = [
                 s.material._replace(normal=dataclasses.replace(s.material.normal, c_maxwell=c))
