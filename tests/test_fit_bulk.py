@@ -310,12 +310,12 @@ def test_creep_recovery_fit_recovers_the_law_and_decorrelates_eta_n():
     recovers every parameter within 1 %, and the correlation of eta_N with the slowest Kelvin
     unit (J_1, tau_1: tau 442 s) is smaller than that of the creep-only fit of the same creep."""
     t, strain, stress = creep_recovery_curve(PEG)
-    both = bulk.fit_bulk((t, strain, stress), n_kelvin=2, starts=8)
+    both = bulk.fit_bulk((t, strain, stress), n_kelvin=2, starts=4)
     np.testing.assert_allclose(both.params, natural(PEG), rtol=0.01)
     assert both.stress is not None and both.rms_relative < 1e-6
     # the creep part alone, as a compliance curve (held stress: strain / sigma after the ramp)
     held = (t >= 1.0) & (t <= 1500.0)
-    creep_only = bulk.fit_bulk((t[held] - 0.5, strain[held] / 100.0), n_kelvin=2, starts=8)
+    creep_only = bulk.fit_bulk((t[held] - 0.5, strain[held] / 100.0), n_kelvin=2, starts=4)
     names = both.param_names
     i_eta = names.index("eta_N")
     corr = {}
