@@ -397,6 +397,25 @@ class JointProblem(Problem):
         """A stacked (K n,) vector as (K, n): one row per packing."""
         return np.asarray(d_stacked).reshape(len(self.members), -1)
 
+    def lm_functions(self, free_idx) -> tuple[Callable, Callable]:
+        """(z, theta, d) -> the stacked residuals and their Jacobian over ``z = theta[free_idx]``
+        (NumPy), from each packing's own compiled programs (:func:`_residual_jacobian` of the
+        member): the joint Levenberg–Marquardt, its uncertainty and each packing's own fit
+        (:func:`fit_dem`) share one residual and one Jacobian program per packing instead of
+        compiling the K rollouts again as one program."""
+        fns = [_residual_jacobian(m, free_idx) for m in self.members]
+        n, w = self.members[0].d_data.size, 1.0 / math.sqrt(len(self.members))
+
+        def stacked(which):
+            def f(z, b, d):
+                d = jnp.asarray(d)
+                parts = [fn[which](z, b, d[i * n : (i + 1) * n]) for i, fn in enumerate(fns)]
+                return w * np.concatenate([np.asarray(x) for x in parts])
+
+            return f
+
+        return stacked(0), stacked(1)
+
 
 def make_joint_problem(problems: list, seeds: list) -> JointProblem:
     """The :class:`JointProblem` of per-packing ``problems`` (from :func:`make_problem` with
@@ -426,6 +445,17 @@ def make_joint_problem(problems: list, seeds: list) -> JointProblem:
         stress=None if p0.stress is None else np.concatenate([m.stress for m in problems]),
     )
     return JointProblem(**fields, members=list(problems), seeds=list(seeds))
+
+
+def simulated(problem: Problem, theta) -> np.ndarray:
+    """:attr:`Problem.simulate` of ``theta`` as NumPy, compiled once per problem (kept in
+    ``problem.jitted``, shared by its :meth:`Problem.with_data` copies); a :class:`JointProblem`:
+    each packing's own program, the curves stacked (K n,)."""
+    if isinstance(problem, JointProblem):
+        return np.concatenate([simulated(m, theta) for m in problem.members])
+    if "simulate" not in problem.jitted:
+        problem.jitted["simulate"] = jax.jit(problem.simulate)
+    return np.asarray(problem.jitted["simulate"](jnp.asarray(theta)))
 
 
 def seed_spread(thetas) -> np.ndarray:
@@ -479,7 +509,7 @@ def calibrate(problem: Problem, theta, factor: float | None = None) -> tuple[np.
     if factor is None and problem.setup.sim.scene.integrator == "quasistatic":
         factor = geometry_factor(problem, theta)
     if factor is None:
-        d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
+        d_sim = simulated(problem, theta)
     else:
         d_sim = correspondence_curve(problem, theta, factor)
     m = problem.mask
@@ -745,6 +775,8 @@ def _residual_jacobian(problem: Problem, free_idx) -> tuple[Callable, Callable]:
     """Compiled (z, theta, d_data) -> residuals and their forward-mode Jacobian over the free
     log parameters z = theta[free_idx]; built once per problem (and its :meth:`Problem.with_data`
     copies) and set of free parameters, so multi-start and :func:`uncertainty` reuse them."""
+    if isinstance(problem, JointProblem):  # the packings' own programs, stacked
+        return problem.lm_functions(free_idx)
     key = ("lm", tuple(int(i) for i in free_idx))
     if key not in problem.jitted:
 
@@ -984,6 +1016,7 @@ class DemFit:
     geometry_factor: float = math.nan
     geometry_factor_source: str = ""
     geometry_factor_run: float = math.nan
+    seed_se: list = dataclasses.field(default_factory=list)  # per packing: its own fit's se_theta
 
     @property
     def param_names(self) -> list[str]:
@@ -1021,6 +1054,24 @@ class DemFit:
         if not self.seed_fits:
             return None
         return _split(seed_spread([r.theta for r in self.seed_fits]), self.problem.n_kelvin)
+
+    @property
+    def normal_total_se(self) -> creep.CreepParams | None:
+        """Standard error of the joint law as the law of the representative volume (the mean
+        over packings of this size), SI, same shape as :attr:`normal`; None for one packing:
+        sqrt(normal_se^2 + s^2 / K), s the standard deviation (ddof = 1) of the K packings' own
+        fits, normal_se the data's part (the root mean square of the packings' own Gauss–Newton
+        standard errors). The two add: the data are one curve shared by every packing, so
+        their noise moves every packing's fit alike and is not in s; the packing-to-packing
+        scatter is not in normal_se. One new packing of this size scatters by s itself, not
+        s / sqrt(K); the size bias (the law of an infinite sample) is in neither: the size
+        study (:func:`fit_sizes`, docs/fitting.md)."""
+        if not self.seed_fits:
+            return None
+        x = np.exp(np.asarray([r.theta for r in self.seed_fits], float))
+        s = np.std(x, axis=0, ddof=1)
+        se = np.exp(np.asarray(self.refine.theta)) * np.asarray(self.se_theta)
+        return _split(np.sqrt(se**2 + s**2 / len(self.seed_fits)), self.problem.n_kelvin)
 
     @property
     def shear(self) -> creep.CreepParams | None:
@@ -1138,15 +1189,18 @@ def fit_dem(
         }
         for th, r, v in zip(thetas, results, losses, strict=True)
     ]
-    d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
+    d_fit = simulated(prob, res.theta)
     se, corr, cond = uncertainty(prob, res.theta)
-    own = []
+    own, own_se = [], []
     for m in getattr(prob, "members", []):  # each packing's own fit, from the joint law
         own.append(refine(m, res.theta, seed_iter, optimizer, **refine_kw))
+        own_se.append(uncertainty(m, own[-1].theta)[0])
+    if own:  # the data's part of the error: each packing's own fit to the data (DemFit.normal_se)
+        se = np.sqrt(np.mean(np.square(own_se), axis=0))
     g_run = run_factor(prob, res.theta, d_fit)
     g, source = (factor, "solve") if factor is not None else (g_run, "run")
     seconds = time.perf_counter() - t0
     return DemFit(
         prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond, own,
-        g, source, g_run,
+        g, source, g_run, seed_se=own_se,
     )  # fmt: skip

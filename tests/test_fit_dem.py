@@ -306,3 +306,103 @@ def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw,
     err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
     assert np.max(np.abs(err)) < 0.02, err
     assert not res.events
+
+
+# --------------------------------------------------------------------------- several packings
+
+# A 16-disc 2D compression creep test on the quasi-static integrator (no spin: contact.rotation
+# off; the shear law tied at 0.5), 30 geometric steps from 2 ms to 0.3 s: polydisperse, so its
+# packings (seeds) differ in radii, cell and plate gap. Every contact shares one law shape, so
+# each packing's curve is its geometry factor times the law's closed-form response
+# (correspondence principle): a joint fit's answer is known exactly (test below).
+CT_OV = ["scene.dim=2", "load.mode=compression", "packing.n_particles=16"]
+CT_OV += ["contact.rotation=false", "contact.scheme=exponential", "load.ramp=0.01"]
+CT_OV += ["time.integrator=quasistatic", "time.dt=2e-3", "time.dt_growth=1.1"]
+CT_OV += ["time.dt_max=0.05", "time.record_every=1"]
+CT_TRUE = creep.CreepParams(k_maxwell=1e3, c_maxwell=1e3, k_kelvin=[2e3], c_kelvin=[100.0])
+CT_T = np.geomspace(0.02, 0.3, 20)
+SEEDS = [0, 1]
+
+
+def _values(p: creep.CreepParams) -> np.ndarray:
+    """A law's (or its spread's, its standard errors') fields flat, in theta order."""
+    return np.exp(dem._theta(p))
+
+
+@pytest.fixture(scope="module")
+def ct_raw():
+    with open("configs/creep_test.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.fixture(scope="module")
+def ct_data(ct_raw):
+    """(each packing's curve under CT_TRUE (K, n), its geometry factor (K,), the data).
+
+    The data are the packings' contraharmonic mean sum D_i^2 / sum D_i: with D_i = g_i U the
+    joint loss sum_i (s g_i U / D - 1)^2 is stationary at s = 1 in the scale and (the shapes
+    being one) in every time constant, so CT_TRUE is the joint fit's exact answer; the plain
+    mean would bias it by the packings' relative variance of g (1 - cv^2)."""
+    curves, factors = [], []
+    for s in SEEDS:
+        over = CT_OV + [f"packing.seed={s}"]
+        p = dem.make_problem(ct_raw, CT_T, np.ones_like(CT_T), CT_TRUE, 0.5, overrides=over)
+        curves.append(dem.simulated(p, p.theta_fixed))
+        factors.append(dem.geometry_factor(p))
+    curves = np.array(curves)
+    return curves, np.array(factors), np.sum(curves**2, axis=0) / np.sum(curves, axis=0)
+
+
+@pytest.fixture(scope="module")
+def joint(ct_raw, ct_data):
+    return dem.fit_dem(
+        ct_raw, CT_T, ct_data[2], n_kelvin=1, overrides=CT_OV, max_iter=6, seeds=SEEDS,
+        seed_iter=6,
+    )  # fmt: skip
+
+
+def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
+    """The whole pipeline (bulk pre-fit, one-solve calibration per packing, joint LM) on two
+    packings recovers CT_TRUE within 2 % (measured: ...). The packings really differ (their
+    geometry factors by ...), the joint law fits neither exactly (rms relative residual ~ the
+    packings' spread), and each packing's simulated curve at the joint law is its own."""
+    curves, factors, _ = ct_data
+    err = _values(joint.normal) / _values(CT_TRUE) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err
+    assert joint.seeds == SEEDS and len(joint.problem.members) == 2
+    assert abs(factors[1] / factors[0] - 1.0) > 0.02
+    np.testing.assert_allclose(joint.geometry_factor, factors, rtol=1e-4)
+    assert joint.geometry_factor_source == "solve"
+    np.testing.assert_allclose(joint.problem.curves(joint.d_fit), curves, rtol=0.02)
+
+
+def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, ct_data):
+    """``normal_spread`` equals the relative standard deviation (ddof 1) of the packings'
+    laws fitted one by one with the same settings (fit_dem without seeds, packing.seed set;
+    measured agreement ...), which by the correspondence principle is the relative spread of
+    1 / g over the packings for every parameter; ``normal_total_se`` combines it as
+    sqrt(se^2 + s^2 / K) (noise-free data: se ~ 0, so s / sqrt(K))."""
+    _, factors, data = ct_data
+    alone = [
+        dem.fit_dem(
+            ct_raw, CT_T, data, n_kelvin=1, overrides=CT_OV + [f"packing.seed={s}"], max_iter=6
+        )
+        for s in SEEDS
+    ]
+    x = np.array([_values(f.normal) for f in alone])
+    expected = np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
+    spread = _values(joint.normal_spread)
+    np.testing.assert_allclose(spread, expected, rtol=1e-3)
+    inv = 1.0 / factors
+    np.testing.assert_allclose(spread, np.std(inv, ddof=1) / np.mean(inv), rtol=1e-3)
+    s = np.std(x, axis=0, ddof=1)
+    total = _values(joint.normal_total_se)
+    se = _values(joint.normal_se)
+    np.testing.assert_allclose(total, np.sqrt(se**2 + s**2 / 2), rtol=1e-3)
+    assert np.all(se < 1e-3 * s)
+
+
+@pytest.mark.parametrize("seeds", [[0], [0, 0], [0, -1], [0, 1.5], "0,1", [True, 2], 3])
+def test_bad_seeds_name_the_key(seeds):
+    with pytest.raises(dem.ConfigError, match=r"fit\.seeds"):
+        dem.check_seeds(seeds)
