@@ -479,6 +479,70 @@ def check_seeds(seeds) -> list:
     return list(seeds)
 
 
+def check_sizes(sizes) -> list:
+    """``fit.sizes`` as an ascending list of distinct particle counts (integers >= 2), at
+    least two."""
+    ok = isinstance(sizes, list | tuple) and all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 2 for n in sizes
+    )
+    if not ok or len(sizes) < 2 or len(set(sizes)) != len(sizes):
+        raise ConfigError(
+            f"fit.sizes must be a list of at least two distinct particle counts (integers "
+            f">= 2, values of packing.n_particles), got {sizes!r}"
+        )
+    return sorted(sizes)
+
+
+def fit_sizes(
+    scene_raw: dict,
+    t_data,
+    d_data,
+    sizes,
+    size_key: str = "packing.n_particles",
+    overrides: list | None = None,
+    **fit_kw,
+) -> list:
+    """The size study: :func:`fit_dem` (the joint fit over ``seeds`` when given in
+    ``fit_kw``) with ``size_key`` set to each of ``sizes`` (after ``overrides``, so it wins),
+    smallest first; returns the :class:`DemFit` per size in that order (the last, largest, is
+    the best-converged). :func:`size_convergence` tabulates them, :func:`size_change` gives
+    the relative change between the two largest."""
+    sizes = check_sizes(sizes)
+    base = list(overrides or [])
+    return [
+        fit_dem(scene_raw, t_data, d_data, overrides=base + [f"{size_key}={n}"], **fit_kw)
+        for n in sizes
+    ]
+
+
+def size_convergence(fits) -> list[dict]:
+    """One row per size of :func:`fit_sizes`: n_particles (the scene's count), the fitted
+    normal law, its packing spread (None for one packing) and the relative rms residual."""
+    return [
+        {
+            "n_particles": int(f.problem.setup.sim.scene.n),
+            "normal": law_dict(f.normal),
+            "normal_spread": None if f.normal_spread is None else law_dict(f.normal_spread),
+            "rms_relative": f.rms_relative,
+        }
+        for f in fits
+    ]
+
+
+def size_change(fits) -> dict:
+    """Relative change |x_big - x_next| / x_big of each free parameter between the two largest
+    sizes of :func:`fit_sizes`, by name (``DemFit.param_names``); +inf for every parameter when
+    the two have different law shapes (``n_kelvin = "auto"`` chose differently)."""
+    a, b = fits[-2], fits[-1]
+    if a.problem.n_kelvin != b.problem.n_kelvin:
+        return {name: math.inf for name in b.param_names}
+    xa, xb = np.exp(np.asarray(a.refine.theta)), np.exp(np.asarray(b.refine.theta))
+    rel = np.abs(xb - xa) / xb
+    return {
+        name: float(v) for name, v in zip(b.param_names, rel[b.problem.free], strict=True)
+    }  # fmt: skip
+
+
 def _query_times(problem: Problem) -> np.ndarray:
     """The times (s) at which the fit reads the simulated curve: the data times, shifted by
     half the scene's load ramp for step data (module docstring)."""

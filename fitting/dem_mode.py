@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,11 @@ DEM_SCHEMA_FIT = {
     "starts": Field(int, 1, positive=True, doc="multi-start: refinements from jittered guesses"),
     "start_spread": Field(float, 0.3, positive=True, doc="log spread of the extra starts"),
     "seed": Field(int, 0, nonneg=True, doc="seed of the extra starts"),
+    "seeds": Field("any", None, doc="packings: one per packing.seed, fitted jointly"),
+    "n_seeds": Field(int, None, positive=True, doc="packings 0 .. K-1 (instead of fit.seeds)"),
+    "seed_iter": Field(int, 3, positive=True, doc="LM iterations of each packing's own fit"),
+    "sizes": Field("any", None, doc="size study: packing.n_particles values, one fit each"),
+    "size_tolerance": Field(float, 0.05, positive=True, doc="warn above this relative change"),
 }
 
 DEM_SCHEMA = {
@@ -76,6 +82,32 @@ DEM_SCHEMA = {
         "plot_log_time": Field(bool, True),
     },
 }
+
+
+def seeds_of(f: dict) -> list | None:
+    """The packings' seeds from ``fit.seeds`` or ``fit.n_seeds`` (seeds 0 .. K-1); None for
+    one packing. ConfigError when both are given or either is malformed."""
+    from fitting import dem
+
+    if f["seeds"] is not None and f["n_seeds"] is not None:
+        raise ConfigError(
+            f"fit.seeds = {f['seeds']!r} and fit.n_seeds = {f['n_seeds']!r} are both set: give "
+            "one (fit.seeds lists the packings' seeds, fit.n_seeds = K means seeds 0 .. K-1)"
+        )
+    if f["n_seeds"] is not None:
+        if f["n_seeds"] < 2:
+            raise ConfigError(
+                f"fit.n_seeds must be at least 2 (several packings), got {f['n_seeds']}; for "
+                "one packing leave it out (packing.seed in fit.scene_set picks it)"
+            )
+        return list(range(f["n_seeds"]))
+    return None if f["seeds"] is None else dem.check_seeds(f["seeds"])
+
+
+def _law(p):
+    from fitting import dem
+
+    return None if p is None else json_safe(dem.law_dict(p))
 
 
 def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
@@ -93,6 +125,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         raise ConfigError(f"fit.scene_set must be a list of 'key=value' strings, got {sets!r}")
     sets = list(sets)
     dem.check_free(f["free"])
+    seeds = seeds_of(f)
+    sizes = None if f["sizes"] is None else dem.check_sizes(f["sizes"])
     curve = load_curve(data, kind=f["kind"] or None, stress_Pa=f["stress_Pa"])
     scene_path = Path(cfg.get("_base_dir", ".")) / f["scene"]
     raw = load_toml(scene_path)
@@ -107,30 +141,38 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
     ratio = f["shear_ratio"] or None
     free = f["free"]
     history = getattr(curve, "stress", None)  # a HistoryCurve: strain under a stress history
-    fit = dem.fit_dem(
-        raw,
-        curve.time,
-        curve.compliance if history is None else curve.strain,
-        f["n_kelvin"],
-        ratio,
-        free,
-        sets,
-        f["calibrate"],
-        f["optimizer"],
-        f["max_iter"],
-        f["checkpoint"],
-        progress,
+    kw = dict(
+        n_kelvin=f["n_kelvin"],
+        shear_ratio=ratio,
+        free=free,
+        calibrate_first=f["calibrate"],
+        optimizer=f["optimizer"],
+        max_iter=f["max_iter"],
+        checkpoint=f["checkpoint"],
+        progress=progress,
         starts=f["starts"],
         start_spread=f["start_spread"],
         seed=f["seed"],
         stress=history,
+        seeds=seeds,
+        seed_iter=f["seed_iter"],
         **(
             {"bound": f["bound"]}
             if f["optimizer"] == "lm"
             else {"learning_rate": f["learning_rate"], "clip": f["clip"]}
         ),
     )
-    prob, res, d_fit = fit.problem, fit.refine, fit.d_fit
+    y = curve.compliance if history is None else curve.strain
+    if sizes is None:
+        fit, by_size = dem.fit_dem(raw, curve.time, y, overrides=sets, **kw), None
+    else:  # the size study: one (joint) fit per size; the largest is the reported fit
+        by_size = dem.fit_sizes(raw, curve.time, y, sizes, overrides=sets, **kw)
+        fit = by_size[-1]
+    prob, res = fit.problem, fit.refine
+    joint = bool(fit.seeds)
+    # a joint fit: the packings' curves at the joint law (K, n); their mean stands for the fit
+    curves = prob.curves(fit.d_fit) if joint else fit.d_fit[None, :]
+    d_fit = curves.mean(axis=0)
     held = [e for e in res.events if e["event"].startswith(dem.HELD)]
     if held:
         print(
@@ -141,7 +183,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         )
     scene_cfg = dem.fitted_scene_config(prob, res.theta)
     scene_cfg["scene"]["description"] = f"DEM fit of {curve.label}: the fitted contact law"
-    sens = dem.sensitivity(prob, res.theta) if f["sensitivity"] else None
+    # a joint fit: the first packing's field (each packing has its own particles)
+    sens_prob = prob.members[0] if joint else prob
+    sens = dem.sensitivity(sens_prob, res.theta) if f["sensitivity"] else None
     summary = {
         "normal": dem.law_dict(fit.normal),
         "shear": dem.law_dict(fit.shear) if fit.shear is not None else None,
@@ -157,6 +201,16 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "geometry_factor_run": json_safe(fit.geometry_factor_run),
         "iterations": len(res.grad_norm_history),
         "particles": prob.setup.sim.scene.n,
+        "n_particles": int(prob.setup.sim.scene.n),
+        "seeds": fit.seeds if joint else None,
+        "normal_spread": _law(fit.normal_spread),
+        "normal_total_se": _law(fit.normal_total_se),
+        "seed_fits": [
+            {"seed": s, "normal": _law(law), "geometry_factor": json_safe(g)}
+            for s, law, g in zip(fit.seeds, fit.seed_normals, fit.geometry_factor, strict=True)
+        ]
+        if joint
+        else None,
         "steps_per_simulation": prob.setup.steps,
         "events": res.events,
         "starts": len(fit.starts),
@@ -168,6 +222,21 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "scene_toml": str(scene_toml_path(out)),
         "dt": prob.dt,
     }
+    if by_size is not None:
+        summary["size_convergence"] = dem.size_convergence(by_size)
+        change = dem.size_change(by_size)
+        summary["size_change"] = json_safe(change)
+        summary["size_tolerance"] = f["size_tolerance"]
+        worst = max(change, key=change.get)
+        if change[worst] > f["size_tolerance"]:
+            n_a, n_b = (r["n_particles"] for r in summary["size_convergence"][-2:])
+            warnings.warn(
+                f"fit.sizes: the fitted {worst} changes by {100 * change[worst]:.3g} % between "
+                f"{n_a} and {n_b} particles, above fit.size_tolerance = "
+                f"{f['size_tolerance']:g}: the law is not converged in the sample size; add a "
+                "larger size (docs/fitting.md: choosing the sample size)",
+                stacklevel=2,
+            )
     info = {
         "bulk": fit.bulk.summary(),
         "guess": dem.law_dict(fit.guess),
@@ -176,13 +245,16 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "seconds_total": time.perf_counter() - t_start,
         "starts": fit.starts,
         "best_start": fit.best_start,
+        "seed_thetas": [r.theta.tolist() for r in fit.seed_fits],
     }
-    write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg)
+    used = prob.members[0].mask if joint else prob.mask
+    write_dem_h5(out, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg, curves, used)
     write_scene_toml(scene_toml_path(out), scene_cfg, out)
     summary["plot"] = None
     if cfg["output"]["plot"]:
         png = out.with_suffix(".png")
-        if plot_dem(png, curve, d_fit, prob.mask, cfg["output"]["plot_log_time"]):
+        band = curves if joint else None
+        if plot_dem(png, curve, d_fit, used, cfg["output"]["plot_log_time"], band, fit.seeds):
             summary["plot"] = str(png)
     return summary
 
@@ -207,18 +279,30 @@ def write_scene_toml(path: Path, scene_cfg: dict, out: Path) -> None:
         tmp.write_text(head + dumps_toml(scene_cfg), encoding="utf-8")
 
 
-def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg) -> None:
+def write_dem_h5(
+    path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_cfg, curves=None, used=None
+) -> None:
     """HDF5 layout:
 
     attrs: mode="dem", config (JSON), scene_config (the resolved scene with the fitted contact
       law and the fit's settings, JSON: the ``.scene.toml`` written beside), summary (JSON), info
     data/: time_s, compliance_per_Pa (attrs kind, metadata); data under a stress history:
       strain, stress_Pa instead of compliance_per_Pa
-    fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2), residual_per_Pa
-      (a stress history: strain, residual_strain, simulated at the data times unshifted),
-      used (bool: points in the loss), loss_history, grad_norm_history, theta (log parameters),
-      events (JSON attr), geometry_factor (m: bulk / contact compliance of the packing, attr
-      source "solve" (the one-solve calibration) or "run" (the fitted run's ratio))
+    fit/: compliance_per_Pa (simulated, at the data times shifted by ramp/2; several packings:
+      the mean of the packings' curves at the joint law), residual_per_Pa (a stress history:
+      strain, residual_strain, simulated at the data times unshifted), used (bool: points in
+      the loss), loss_history, grad_norm_history, theta (log parameters), events (JSON attr),
+      geometry_factor (m: bulk / contact compliance of the packing, attr source "solve" (the
+      one-solve calibration) or "run" (the fitted run's ratio); several packings: one per
+      seed, (K,)), n_particles (the packing's particle count); several packings (fit.seeds /
+      fit.n_seeds) also: seeds (K,), normal_spread/ and normal_total_se/ (k_maxwell,
+      c_maxwell, k_kelvin, c_kelvin: relative standard deviation over the packings' own fits,
+      and the combined standard error, SI), seeds/<seed>/ per packing: compliance_per_Pa (its
+      curve at the joint law; a history: strain), theta (log parameters of its own fit),
+      normal/ (its own fitted law), geometry_factor
+    fit/size_convergence/ (only with fit.sizes): n_particles (S,), normal/ (k_maxwell,
+      c_maxwell (S,), k_kelvin, c_kelvin (S, N)), attrs size_change (JSON: relative change
+      of each free parameter between the two largest sizes) and size_tolerance
     starts/ (only with fit.starts > 1): theta0, theta (starts, p) log parameters before and
       after each start's refinement, loss (starts,) final loss (inf: non-finite); attr best
     parameters/normal/, parameters/shear/: k_maxwell, c_maxwell, k_kelvin, c_kelvin (SI)
@@ -244,13 +328,37 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
         else:
             g["compliance_per_Pa"] = d_fit
             g["residual_per_Pa"] = d_fit - curve.compliance
-        g["used"] = prob.mask
+        g["used"] = prob.mask if used is None else used
         g["loss_history"] = np.asarray(res.loss_history)
         g["grad_norm_history"] = np.asarray(res.grad_norm_history)
         g["theta"] = res.theta
         gf = summary["geometry_factor"]
-        g["geometry_factor"] = np.nan if gf is None else float(gf)
+        g["geometry_factor"] = np.asarray(np.nan if gf is None else gf, float)
         g["geometry_factor"].attrs["source"] = summary["geometry_factor_source"]
+        g["n_particles"] = summary["n_particles"]
+        if summary.get("seeds"):  # several packings: the spread and every packing's curve
+            g["seeds"] = np.asarray(summary["seeds"])
+            for name in ("normal_spread", "normal_total_se"):
+                _write_law(g.create_group(name), summary[name])
+            gs = g.create_group("seeds")
+            key = "strain" if history else "compliance_per_Pa"
+            for k, row in enumerate(summary["seed_fits"]):
+                s = gs.create_group(str(row["seed"]))
+                s[key] = np.asarray(curves[k])
+                s["theta"] = np.asarray(info["seed_thetas"][k])
+                s["geometry_factor"] = (
+                    np.nan if row["geometry_factor"] is None else row["geometry_factor"]
+                )
+                _write_law(s.create_group("normal"), row["normal"])
+        if "size_convergence" in summary:
+            table = summary["size_convergence"]
+            sc = g.create_group("size_convergence")
+            sc["n_particles"] = np.asarray([r["n_particles"] for r in table])
+            law = sc.create_group("normal")
+            for k in table[0]["normal"]:
+                law[k] = np.asarray([r["normal"][k] for r in table], float)
+            sc.attrs["size_change"] = json.dumps(summary["size_change"])
+            sc.attrs["size_tolerance"] = summary["size_tolerance"]
         g.attrs["events"] = json.dumps(res.events)
         if len(info.get("starts", [])) > 1:  # multi-start: every start's guess, result and loss
             st = fh.create_group("starts")
@@ -260,12 +368,8 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
             st.attrs["best"] = info["best_start"]
         p = fh.create_group("parameters")
         for name in ("normal", "shear", "normal_se"):
-            law = summary[name]
-            if law is None:
-                continue
-            gg = p.create_group(name)
-            for k, v in law.items():
-                gg[k] = np.asarray(v, float)  # a null standard error: NaN
+            if summary[name] is not None:
+                _write_law(p.create_group(name), summary[name])
         corr = p.create_dataset("correlation", data=np.asarray(summary["correlation"], float))
         corr.attrs["param_names"] = json.dumps(summary["param_names"])
         if sens is not None:
@@ -275,7 +379,15 @@ def write_dem_h5(path, cfg, curve, prob, res, d_fit, summary, info, sens, scene_
             s["positions"] = np.asarray(prob.setup.system.pos)
 
 
-def plot_dem(png: Path, curve, d_fit, used, log_time: bool) -> bool:
+def _write_law(group, law: dict) -> None:
+    """A law's fields (k_maxwell, c_maxwell, k_kelvin, c_kelvin) as datasets; null: NaN."""
+    for k, v in law.items():
+        group[k] = np.asarray(np.nan if v is None else v, float)
+
+
+def plot_dem(png: Path, curve, d_fit, used, log_time: bool, curves=None, seeds=()) -> bool:
+    """Data and the fitted simulation; several packings (``curves`` (K, n), ``seeds``): each
+    packing's curve at the joint law, their band (min .. max) shaded, and their mean."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -292,7 +404,19 @@ def plot_dem(png: Path, curve, d_fit, used, log_time: bool) -> bool:
     keep = t > 0 if log_time else np.ones_like(t, bool)
     y = curve.compliance if history is None else curve.strain
     ax.plot(t[keep], y[keep], "o", ms=3, label=f"data ({curve.label})")
-    ax.plot(t[keep & used], d_fit[keep & used], "-", label="DEM, fitted contacts")
+    on = keep & used
+    if curves is not None:
+        ax.fill_between(
+            t[on], curves[:, on].min(axis=0), curves[:, on].max(axis=0), color="C1", alpha=0.2,
+            lw=0, label=f"{len(curves)} packings: min .. max",
+        )  # fmt: skip
+        each = "each packing (seeds " + ", ".join(map(str, seeds)) + ")"
+        for k, c in enumerate(curves):
+            ax.plot(
+                t[on], c[on], "-", color="C1", lw=0.7, alpha=0.8, label=each if k == 0 else None
+            )
+    label = "DEM, fitted contacts" if curves is None else "DEM, mean over the packings"
+    ax.plot(t[on], d_fit[on], "-", color="C1" if curves is None else "k", label=label)
     if log_time:
         ax.set_xscale("log")
     ax.set_xlabel("time (s)")
