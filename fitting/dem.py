@@ -421,7 +421,10 @@ def make_joint_problem(problems: list, seeds: list) -> JointProblem:
     """The :class:`JointProblem` of per-packing ``problems`` (from :func:`make_problem` with
     the packings' seeds ``seeds``). Each packing runs its own compiled rollout: a polydisperse
     creep test sizes its periodic cell and plate gap from its packing, which are static in the
-    scene (docs/ensembles.md), so its packings cannot share one vmapped program yet."""
+    scene (docs/ensembles.md), so its packings cannot share one vmapped program yet. The
+    Levenberg–Marquardt path (:meth:`JointProblem.lm_functions`, :func:`simulated`) calls the
+    packings' own compiled programs one after the other; :attr:`Problem.loss` (the optax
+    optimizers) traces them into one."""
     k = len(problems)
     p0 = problems[0]
     n = p0.d_data.size
@@ -1093,7 +1096,9 @@ class DemFit:
     @property
     def normal_se(self) -> creep.CreepParams:
         """Standard errors of the normal law's parameters (SI, same shape as :attr:`normal`;
-        0 for a parameter held fixed): se(x) = x se(log x)."""
+        0 for a parameter held fixed): se(x) = x se(log x). A joint fit: the data's part, the
+        root mean square over the packings of their own fits' standard errors
+        (:attr:`normal_total_se` adds the packing spread)."""
         se = np.exp(np.asarray(self.refine.theta)) * np.asarray(self.se_theta)
         return _split(se, self.problem.n_kelvin)
 
@@ -1193,7 +1198,9 @@ def fit_dem(
     scene), one law fitted to all jointly (:class:`JointProblem`: the loss is the mean over the
     packings; the calibration and the starts act on it), then each packing's own fit, ``seed_iter``
     refinement iterations from the joint law (``DemFit.seed_fits``), whose relative standard
-    deviation is ``DemFit.normal_spread``."""
+    deviation is ``DemFit.normal_spread``; ``DemFit.se_theta`` is then the root mean square of
+    the packings' own Gauss–Newton errors (the data's part) and ``DemFit.normal_total_se``
+    adds the packings' spread (docs/fitting.md: why)."""
     cache.enable()  # before the first compile: a later process loads it
     from fitting.bulk import fit_bulk
 

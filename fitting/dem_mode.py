@@ -14,6 +14,11 @@ Config (TOML, see configs/fit_dem_peg1500.toml):
     optimizer = "lm"                # "lm" | "lbfgs" | "adam"
     max_iter = 8
     sensitivity = true              # per-particle d(loss)/d(parameter) into the HDF5
+    seeds = [0, 1, 2, 3]            # several packings (packing.seed), one law fitted jointly
+    # n_seeds = 4                   # the same as seeds = [0, 1, 2, 3] (not both)
+    seed_iter = 3                   # LM iterations of each packing's own fit (the spread)
+    sizes = [250, 500, 1000]        # size study: the fit at each packing.n_particles
+    size_tolerance = 0.05           # warn when the two largest sizes differ by more
 
 Checks before any work (:func:`fitting.dem.preflight`): ``fit.free``, ``fit.scene_set``, the
 scene config it gives (the scene's schema) and the stable explicit step; the step is checked
@@ -25,7 +30,11 @@ c_kelvin, SI), ``normal_se`` (their Gauss–Newton standard errors, :func:`fitti
 ``geometry_factor`` (m, the packing's bulk / contact compliance: :func:`fitting.dem.
 geometry_factor`, ``geometry_factor_source`` "solve" or "run"; ``geometry_factor_run``: the
 fitted run's ratio, :func:`fitting.dem.run_factor`),
-``dt`` (s) and ``scene_toml``; HDF5
+``dt`` (s) and ``scene_toml``, ``n_particles``; with several packings also ``seeds``,
+``normal_spread`` (relative standard deviation of the packings' own fits), ``normal_total_se``
+(sqrt(normal_se^2 + s^2 / K)), ``seed_fits`` and ``geometry_factor`` as a list per seed; with
+``fit.sizes`` ``size_convergence`` ({n_particles, normal, ...} per size), ``size_change`` and a
+warning above ``fit.size_tolerance`` (docs/fitting.md); HDF5
 (layout in :func:`write_dem_h5`); ``OUT.scene.toml``, the scene as the fit ran it with the
 fitted law (``dem-jax run OUT.scene.toml`` re-runs it); a PNG of data vs simulation when
 matplotlib is installed.
