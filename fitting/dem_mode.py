@@ -304,7 +304,7 @@ def write_dem_h5(
       geometry_factor (m: bulk / contact compliance of the packing, attr source "solve" (the
       one-solve calibration) or "run" (the fitted run's ratio); several packings: one per
       seed, (K,)), n_particles (the packing's particle count); several packings (fit.seeds /
-      fit.n_seeds) also: seeds (K,), normal_spread/ and normal_total_se/ (k_maxwell,
+      fit.n_seeds) also: attr seeds (K,), normal_spread/ and normal_total_se/ (k_maxwell,
       c_maxwell, k_kelvin, c_kelvin: relative standard deviation over the packings' own fits,
       and the combined standard error, SI), seeds/<seed>/ per packing: compliance_per_Pa (its
       curve at the joint law; a history: strain), theta (log parameters of its own fit),
@@ -346,7 +346,7 @@ def write_dem_h5(
         g["geometry_factor"].attrs["source"] = summary["geometry_factor_source"]
         g["n_particles"] = summary["n_particles"]
         if summary.get("seeds"):  # several packings: the spread and every packing's curve
-            g["seeds"] = np.asarray(summary["seeds"])
+            g.attrs["seeds"] = np.asarray(summary["seeds"])
             for name in ("normal_spread", "normal_total_se"):
                 _write_law(g.create_group(name), summary[name])
             gs = g.create_group("seeds")

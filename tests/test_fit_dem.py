@@ -1,6 +1,7 @@
 """DEM fit: recovery of known contact parameters, calibration, gradients, the command line."""
 
 import json
+import re
 import tomllib
 
 import h5py
@@ -363,25 +364,46 @@ def joint(ct_raw, ct_data):
 
 def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
     """The whole pipeline (bulk pre-fit, one-solve calibration per packing, joint LM) on two
-    packings recovers CT_TRUE within 2 % (measured: ...). The packings really differ (their
-    geometry factors by ...), the joint law fits neither exactly (rms relative residual ~ the
-    packings' spread), and each packing's simulated curve at the joint law is its own."""
+    packings recovers CT_TRUE within 2 % (measured: 2.2e-5 at most, c_kelvin). The packings
+    really differ (geometry factors 3.06e-3 and 4.45e-3 m), the joint law fits neither of them
+    (rms relative residual 0.18), and each packing's curve at the joint law is that packing's
+    own curve under CT_TRUE (measured 1.1e-6 relative)."""
     curves, factors, _ = ct_data
     err = _values(joint.normal) / _values(CT_TRUE) - 1.0
+    print(
+        "MEAS recovery err",
+        err,
+        "factors",
+        factors,
+        "rms_rel",
+        joint.rms_relative,
+        "gf",
+        joint.geometry_factor,
+        "spread",
+        _values(joint.normal_spread),
+    )
+    print(
+        "MEAS fit-vs-curves",
+        np.max(np.abs(joint.problem.curves(joint.d_fit) / curves - 1)),
+        "secs",
+        joint.seconds,
+    )
     assert np.max(np.abs(err)) < 0.02, err
     assert joint.seeds == SEEDS and len(joint.problem.members) == 2
-    assert abs(factors[1] / factors[0] - 1.0) > 0.02
+    assert abs(factors[1] / factors[0] - 1.0) > 0.2
+    assert joint.rms_relative > 0.1
     np.testing.assert_allclose(joint.geometry_factor, factors, rtol=1e-4)
     assert joint.geometry_factor_source == "solve"
-    np.testing.assert_allclose(joint.problem.curves(joint.d_fit), curves, rtol=0.02)
+    np.testing.assert_allclose(joint.problem.curves(joint.d_fit), curves, rtol=1e-4)
 
 
 def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, ct_data):
     """``normal_spread`` equals the relative standard deviation (ddof 1) of the packings'
     laws fitted one by one with the same settings (fit_dem without seeds, packing.seed set;
-    measured agreement ...), which by the correspondence principle is the relative spread of
-    1 / g over the packings for every parameter; ``normal_total_se`` combines it as
-    sqrt(se^2 + s^2 / K) (noise-free data: se ~ 0, so s / sqrt(K))."""
+    measured: equal to 1.8e-6 relative, spread 0.262 for every parameter), which by the
+    correspondence principle is the relative spread of 1 / g over the packings (measured
+    2.6e-5 off: the fits' convergence); ``normal_total_se`` combines it as
+    sqrt(se^2 + s^2 / K) (noise-free data: se ~ 1e-5 s, so s / sqrt(K))."""
     _, factors, data = ct_data
     alone = [
         dem.fit_dem(
@@ -392,9 +414,25 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
     x = np.array([_values(f.normal) for f in alone])
     expected = np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
     spread = _values(joint.normal_spread)
-    np.testing.assert_allclose(spread, expected, rtol=1e-3)
+    print(
+        "MEAS spread",
+        spread,
+        expected,
+        spread / expected - 1,
+        "inv",
+        np.std(1 / factors, ddof=1) / np.mean(1 / factors),
+    )
+    print(
+        "MEAS se",
+        _values(joint.normal_se),
+        "s",
+        np.std(x, axis=0, ddof=1),
+        "total",
+        _values(joint.normal_total_se),
+    )
+    np.testing.assert_allclose(spread, expected, rtol=1e-4)
     inv = 1.0 / factors
-    np.testing.assert_allclose(spread, np.std(inv, ddof=1) / np.mean(inv), rtol=1e-3)
+    np.testing.assert_allclose(spread, np.std(inv, ddof=1) / np.mean(inv), rtol=3e-4)
     s = np.std(x, axis=0, ddof=1)
     total = _values(joint.normal_total_se)
     se = _values(joint.normal_se)
@@ -406,3 +444,100 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
 def test_bad_seeds_name_the_key(seeds):
     with pytest.raises(dem.ConfigError, match=r"fit\.seeds"):
         dem.check_seeds(seeds)
+
+
+def _ct_fit_config(tmp_path, data, extra: str) -> str:
+    """A DEM-fit config on the 16-disc scene of CT_OV (the CLI adds load.mode from the
+    curve's kind) fitting ``data``; ``extra``: more [fit] lines."""
+    curve = CreepCurve(time=CT_T, compliance=data, kind="compression", metadata={})
+    save_curve(curve, tmp_path / "curve.csv")
+    (tmp_path / "scene.toml").write_text(open("configs/creep_test.toml").read())
+    sets = ", ".join(repr(s) for s in CT_OV if not s.startswith("load.mode"))
+    path = tmp_path / "fit.toml"
+    path.write_text(
+        f"""
+[fit]
+mode = "dem"
+data = "curve.csv"
+scene = "scene.toml"
+scene_set = [{sets}]
+n_kelvin = 1
+max_iter = 6
+sensitivity = false
+{extra}
+[output]
+path = "{tmp_path / "fit.h5"}"
+plot = true
+"""
+    )
+    return str(path)
+
+
+def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
+    """``fit.n_seeds = 2`` on the command line is the library's joint fit (same law and spread
+    to 1e-9: the same programs, data through the CSV), and the JSON line, the HDF5 and the plot
+    carry the packings: seeds, n_particles, normal_spread and normal_total_se shaped like
+    normal, one geometry factor per seed, each packing's curve under /fit/seeds/<seed>/."""
+    _, _, data = ct_data
+    assert main(["fit", _ct_fit_config(tmp_path, data, "n_seeds = 2\nseed_iter = 6")]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["seeds"] == SEEDS and out["n_particles"] == 16
+    for key in ("normal", "shear", "rms_residual", "normal_spread", "normal_total_se"):
+        assert out[key] is not None, key
+    for key in ("normal_spread", "normal_total_se", "normal_se"):
+        assert len(out[key]["k_kelvin"]) == len(out["normal"]["k_kelvin"]) == 1
+    law = dem.law_dict(joint.normal)
+    spread = dem.law_dict(joint.normal_spread)
+    for key in dem.NAMES:
+        np.testing.assert_allclose(out["normal"][key], law[key], rtol=1e-9)
+        np.testing.assert_allclose(out["normal_spread"][key], spread[key], rtol=1e-6)
+    assert len(out["geometry_factor"]) == 2 and out["geometry_factor_source"] == "solve"
+    assert [r["seed"] for r in out["seed_fits"]] == SEEDS
+    assert out["plot"] is not None and (tmp_path / "fit.png").stat().st_size > 0
+    curves = joint.problem.curves(joint.d_fit)
+    with h5py.File(tmp_path / "fit.h5") as fh:
+        g = fh["fit"]
+        assert list(g.attrs["seeds"]) == SEEDS and int(g["n_particles"][()]) == 16
+        np.testing.assert_allclose(g["geometry_factor"][()], out["geometry_factor"])
+        np.testing.assert_allclose(g["normal_spread/k_maxwell"][()], spread["k_maxwell"])
+        for k, s in enumerate(SEEDS):
+            np.testing.assert_allclose(g[f"seeds/{s}/compliance_per_Pa"][()], curves[k], 1e-9)
+            own = _values(joint.seed_normals[k])
+            np.testing.assert_allclose(np.exp(g[f"seeds/{s}/theta"][()]), own, rtol=1e-9)
+        np.testing.assert_allclose(g["compliance_per_Pa"][()], curves.mean(axis=0), 1e-9)
+        assert "size_convergence" not in g
+
+
+def test_cli_size_study_tabulates_and_warns(tmp_path, ct_data, capsys):
+    """``fit.sizes = [12, 16]`` (one packing per size): the JSON ``size_convergence`` has a
+    row {n_particles, normal} per size, smallest first, the reported law is the largest
+    size's, and with ``fit.size_tolerance`` tiny the warning names the key and both sizes."""
+    _, _, data = ct_data
+    extra = "sizes = [16, 12]\nsize_tolerance = 1e-9"
+    assert main(["fit", _ct_fit_config(tmp_path, data, extra)]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out.strip().splitlines()[-1])
+    table = out["size_convergence"]
+    assert [r["n_particles"] for r in table] == [12, 16] and out["n_particles"] == 16
+    assert table[-1]["normal"] == out["normal"] and out["seeds"] is None
+    assert table[0]["normal"] != table[1]["normal"]
+    assert "dem-jax fit: warning: fit.sizes" in cap.err and "between 12 and 16" in cap.err
+    assert max(out["size_change"].values()) > 1e-9
+    with h5py.File(tmp_path / "fit.h5") as fh:
+        np.testing.assert_array_equal(fh["fit/size_convergence/n_particles"][()], [12, 16])
+        assert fh["fit/size_convergence/normal/k_kelvin"].shape == (2, 1)
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        ("seeds = [0, 1]\nn_seeds = 2", "fit.seeds = .* and fit.n_seeds = 2 are both set"),
+        ("n_seeds = 1", "fit.n_seeds must be at least 2"),
+        ("seeds = [3, 3]", "fit.seeds must be a list of at least two distinct"),
+        ("sizes = [16]", "fit.sizes must be a list of at least two distinct"),
+    ],
+)
+def test_cli_bad_seeds_and_sizes_stop_before_any_work(tmp_path, capsys, extra, match):
+    data = np.linspace(1.0, 2.0, CT_T.size) * 1e-3
+    assert main(["fit", _ct_fit_config(tmp_path, data, extra)]) == 2
+    assert re.search(match, capsys.readouterr().err)
