@@ -370,24 +370,6 @@ def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
     own curve under CT_TRUE (measured 1.1e-6 relative)."""
     curves, factors, _ = ct_data
     err = _values(joint.normal) / _values(CT_TRUE) - 1.0
-    print(
-        "MEAS recovery err",
-        err,
-        "factors",
-        factors,
-        "rms_rel",
-        joint.rms_relative,
-        "gf",
-        joint.geometry_factor,
-        "spread",
-        _values(joint.normal_spread),
-    )
-    print(
-        "MEAS fit-vs-curves",
-        np.max(np.abs(joint.problem.curves(joint.d_fit) / curves - 1)),
-        "secs",
-        joint.seconds,
-    )
     assert np.max(np.abs(err)) < 0.02, err
     assert joint.seeds == SEEDS and len(joint.problem.members) == 2
     assert abs(factors[1] / factors[0] - 1.0) > 0.2
@@ -414,22 +396,6 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
     x = np.array([_values(f.normal) for f in alone])
     expected = np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
     spread = _values(joint.normal_spread)
-    print(
-        "MEAS spread",
-        spread,
-        expected,
-        spread / expected - 1,
-        "inv",
-        np.std(1 / factors, ddof=1) / np.mean(1 / factors),
-    )
-    print(
-        "MEAS se",
-        _values(joint.normal_se),
-        "s",
-        np.std(x, axis=0, ddof=1),
-        "total",
-        _values(joint.normal_total_se),
-    )
     np.testing.assert_allclose(spread, expected, rtol=1e-4)
     inv = 1.0 / factors
     np.testing.assert_allclose(spread, np.std(inv, ddof=1) / np.mean(inv), rtol=3e-4)
