@@ -316,6 +316,10 @@ def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw,
 # packings (seeds) differ in radii, cell and plate gap. Every contact shares one law shape, so
 # each packing's curve is its geometry factor times the law's closed-form response
 # (correspondence principle): a joint fit's answer is known exactly (test below).
+# Cost: compiles, four programs per packing and size (forward, factor solve, residual,
+# Jacobian); the four slow tests below took 4.3 + 0.8 + 0.8 + 2.6 min one after the other at a
+# load average of 6-7 on the 2 cores (the packings fitted alone and the CLI reuse the programs
+# through the suite's compilation cache).
 CT_OV = ["scene.dim=2", "load.mode=compression", "packing.n_particles=16"]
 CT_OV += ["contact.rotation=false", "contact.scheme=exponential", "load.ramp=0.01"]
 CT_OV += ["time.integrator=quasistatic", "time.dt=2e-3", "time.dt_growth=1.1"]
@@ -362,6 +366,7 @@ def joint(ct_raw, ct_data):
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
     """The whole pipeline (bulk pre-fit, one-solve calibration per packing, joint LM) on two
     packings recovers CT_TRUE within 2 % (measured: 2.2e-5 at most, c_kelvin). The packings
@@ -379,6 +384,7 @@ def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
     np.testing.assert_allclose(joint.problem.curves(joint.d_fit), curves, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, ct_data):
     """``normal_spread`` equals the relative standard deviation (ddof 1) of the packings'
     laws fitted one by one with the same settings (fit_dem without seeds, packing.seed set;
@@ -439,6 +445,7 @@ plot = true
     return str(path)
 
 
+@pytest.mark.slow
 def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
     """``fit.n_seeds = 2`` on the command line is the library's joint fit (same law and spread
     to 1e-9: the same programs, data through the CSV), and the JSON line, the HDF5 and the plot
@@ -474,10 +481,13 @@ def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
         assert "size_convergence" not in g
 
 
+@pytest.mark.slow
 def test_cli_size_study_tabulates_and_warns(tmp_path, ct_data, capsys):
-    """``fit.sizes = [12, 16]`` (one packing per size): the JSON ``size_convergence`` has a
-    row {n_particles, normal} per size, smallest first, the reported law is the largest
-    size's, and with ``fit.size_tolerance`` tiny the warning names the key and both sizes."""
+    """``fit.sizes = [16, 12]`` (one packing per size, given unsorted): the JSON
+    ``size_convergence`` has a row {n_particles, normal} per size, smallest first, the reported
+    law is the largest size's, and with ``fit.size_tolerance`` tiny the warning names the key
+    and both sizes (12 and 16 discs of this scene differ by tens of percent: neither is a
+    representative volume)."""
     _, _, data = ct_data
     extra = "sizes = [16, 12]\nsize_tolerance = 1e-9"
     assert main(["fit", _ct_fit_config(tmp_path, data, extra)]) == 0
