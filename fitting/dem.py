@@ -45,6 +45,12 @@ the data times (no shift) from twice the end of the first loading ramp on (:func
 the analogue of 2 t_r: the inertial ringing of the first loading), weighted relative to
 max(|strain|, 1 % of its peak), and the bulk pre-fit superposes the same history.
 
+Several packings (``fit_dem(seeds=...)``, ``fit.seeds``): one law fitted to K packings at once
+(:class:`JointProblem`, the loss the mean of the packings' losses), each packing's own fit from
+it (their spread: ``DemFit.normal_spread``), the data's and the sample's errors combined in
+``DemFit.normal_total_se``; :func:`fit_sizes` repeats that at several particle counts (the
+size study). docs/fitting.md says how to read them and how to choose the sample.
+
 Reduced parameter set (documented choice): the free parameters are the normal law's
 k_maxwell, c_maxwell, k_kelvin[i], c_kelvin[i] (any subset, ``free``); the shear law is tied
 to it, k and c of every unit times ``shear_ratio``; wall contacts use the particle laws.

@@ -317,7 +317,7 @@ def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw,
 # each packing's curve is its geometry factor times the law's closed-form response
 # (correspondence principle): a joint fit's answer is known exactly (test below).
 # Cost: compiles, four programs per packing and size (forward, factor solve, residual,
-# Jacobian); the four slow tests below took 4.3 + 0.8 + 0.8 + 2.6 min one after the other at a
+# Jacobian); the four slow tests below took 4.6 + 0.8 + 1.0 + 2.6 min one after the other at a
 # load average of 6-7 on the 2 cores (the packings fitted alone and the CLI reuse the programs
 # through the suite's compilation cache).
 CT_OV = ["scene.dim=2", "load.mode=compression", "packing.n_particles=16"]
