@@ -389,9 +389,10 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
     """``normal_spread`` equals the relative standard deviation (ddof 1) of the packings'
     laws fitted one by one with the same settings (fit_dem without seeds, packing.seed set;
     measured: equal to 1.8e-6 relative, spread 0.262 for every parameter), which by the
-    correspondence principle is the relative spread of 1 / g over the packings (measured
-    2.6e-5 off: the fits' convergence); ``normal_total_se`` combines it as
-    sqrt(se^2 + s^2 / K) (noise-free data: se ~ 1e-5 s, so s / sqrt(K))."""
+    correspondence principle is the relative spread of the geometry factor g over the packings
+    (packing i fits every k and c as g_i / g_data x the law; measured 2.6e-5 off, the fits'
+    convergence); ``normal_total_se`` combines it as sqrt(se^2 + s^2 / K) (noise-free data:
+    se ~ 1e-5 s, so s / sqrt(K))."""
     _, factors, data = ct_data
     alone = [
         dem.fit_dem(
@@ -403,8 +404,7 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
     expected = np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
     spread = _values(joint.normal_spread)
     np.testing.assert_allclose(spread, expected, rtol=1e-4)
-    inv = 1.0 / factors
-    np.testing.assert_allclose(spread, np.std(inv, ddof=1) / np.mean(inv), rtol=3e-4)
+    np.testing.assert_allclose(spread, np.std(factors, ddof=1) / np.mean(factors), rtol=3e-4)
     s = np.std(x, axis=0, ddof=1)
     total = _values(joint.normal_total_se)
     se = _values(joint.normal_se)
