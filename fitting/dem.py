@@ -45,6 +45,12 @@ the data times (no shift) from twice the end of the first loading ramp on (:func
 the analogue of 2 t_r: the inertial ringing of the first loading), weighted relative to
 max(|strain|, 1 % of its peak), and the bulk pre-fit superposes the same history.
 
+Several packings (``fit_dem(seeds=...)``, ``fit.seeds``): one law fitted to K packings at once
+(:class:`JointProblem`, the loss the mean of the packings' losses), each packing's own fit from
+it (their spread: ``DemFit.normal_spread``), the data's and the sample's errors combined in
+``DemFit.normal_total_se``; :func:`fit_sizes` repeats that at several particle counts (the
+size study). docs/fitting.md says how to read them and how to choose the sample.
+
 Reduced parameter set (documented choice): the free parameters are the normal law's
 k_maxwell, c_maxwell, k_kelvin[i], c_kelvin[i] (any subset, ``free``); the shear law is tied
 to it, k and c of every unit times ``shear_ratio``; wall contacts use the particle laws.
@@ -397,12 +403,34 @@ class JointProblem(Problem):
         """A stacked (K n,) vector as (K, n): one row per packing."""
         return np.asarray(d_stacked).reshape(len(self.members), -1)
 
+    def lm_functions(self, free_idx) -> tuple[Callable, Callable]:
+        """(z, theta, d) -> the stacked residuals and their Jacobian over ``z = theta[free_idx]``
+        (NumPy), from each packing's own compiled programs (:func:`_residual_jacobian` of the
+        member): the joint Levenberg–Marquardt, its uncertainty and each packing's own fit
+        (:func:`fit_dem`) share one residual and one Jacobian program per packing instead of
+        compiling the K rollouts again as one program."""
+        fns = [_residual_jacobian(m, free_idx) for m in self.members]
+        n, w = self.members[0].d_data.size, 1.0 / math.sqrt(len(self.members))
+
+        def stacked(which):
+            def f(z, b, d):
+                d = jnp.asarray(d)
+                parts = [fn[which](z, b, d[i * n : (i + 1) * n]) for i, fn in enumerate(fns)]
+                return w * np.concatenate([np.asarray(x) for x in parts])
+
+            return f
+
+        return stacked(0), stacked(1)
+
 
 def make_joint_problem(problems: list, seeds: list) -> JointProblem:
     """The :class:`JointProblem` of per-packing ``problems`` (from :func:`make_problem` with
     the packings' seeds ``seeds``). Each packing runs its own compiled rollout: a polydisperse
     creep test sizes its periodic cell and plate gap from its packing, which are static in the
-    scene (docs/ensembles.md), so its packings cannot share one vmapped program yet."""
+    scene (docs/ensembles.md), so its packings cannot share one vmapped program yet. The
+    Levenberg–Marquardt path (:meth:`JointProblem.lm_functions`, :func:`simulated`) calls the
+    packings' own compiled programs one after the other; :attr:`Problem.loss` (the optax
+    optimizers) traces them into one."""
     k = len(problems)
     p0 = problems[0]
     n = p0.d_data.size
@@ -428,6 +456,17 @@ def make_joint_problem(problems: list, seeds: list) -> JointProblem:
     return JointProblem(**fields, members=list(problems), seeds=list(seeds))
 
 
+def simulated(problem: Problem, theta) -> np.ndarray:
+    """:attr:`Problem.simulate` of ``theta`` as NumPy, compiled once per problem (kept in
+    ``problem.jitted``, shared by its :meth:`Problem.with_data` copies); a :class:`JointProblem`:
+    each packing's own program, the curves stacked (K n,)."""
+    if isinstance(problem, JointProblem):
+        return np.concatenate([simulated(m, theta) for m in problem.members])
+    if "simulate" not in problem.jitted:
+        problem.jitted["simulate"] = jax.jit(problem.simulate)
+    return np.asarray(problem.jitted["simulate"](jnp.asarray(theta)))
+
+
 def seed_spread(thetas) -> np.ndarray:
     """Relative standard deviation over packings of each parameter: thetas (K, p) log
     parameters of the per-packing fits; std (ddof = 1) of exp(theta) over K divided by its
@@ -447,6 +486,70 @@ def check_seeds(seeds) -> list:
             "(or set fit.n_seeds = K for seeds 0 .. K-1)"
         )
     return list(seeds)
+
+
+def check_sizes(sizes) -> list:
+    """``fit.sizes`` as an ascending list of distinct particle counts (integers >= 2), at
+    least two."""
+    ok = isinstance(sizes, list | tuple) and all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 2 for n in sizes
+    )
+    if not ok or len(sizes) < 2 or len(set(sizes)) != len(sizes):
+        raise ConfigError(
+            f"fit.sizes must be a list of at least two distinct particle counts (integers "
+            f">= 2, values of packing.n_particles), got {sizes!r}"
+        )
+    return sorted(sizes)
+
+
+def fit_sizes(
+    scene_raw: dict,
+    t_data,
+    d_data,
+    sizes,
+    size_key: str = "packing.n_particles",
+    overrides: list | None = None,
+    **fit_kw,
+) -> list:
+    """The size study: :func:`fit_dem` (the joint fit over ``seeds`` when given in
+    ``fit_kw``) with ``size_key`` set to each of ``sizes`` (after ``overrides``, so it wins),
+    smallest first; returns the :class:`DemFit` per size in that order (the last, largest, is
+    the best-converged). :func:`size_convergence` tabulates them, :func:`size_change` gives
+    the relative change between the two largest."""
+    sizes = check_sizes(sizes)
+    base = list(overrides or [])
+    return [
+        fit_dem(scene_raw, t_data, d_data, overrides=base + [f"{size_key}={n}"], **fit_kw)
+        for n in sizes
+    ]
+
+
+def size_convergence(fits) -> list[dict]:
+    """One row per size of :func:`fit_sizes`: n_particles (the scene's count), the fitted
+    normal law, its packing spread (None for one packing) and the relative rms residual."""
+    return [
+        {
+            "n_particles": int(f.problem.setup.sim.scene.n),
+            "normal": law_dict(f.normal),
+            "normal_spread": None if f.normal_spread is None else law_dict(f.normal_spread),
+            "rms_relative": f.rms_relative,
+        }
+        for f in fits
+    ]
+
+
+def size_change(fits) -> dict:
+    """Relative change |x_big - x_next| / x_big of each free parameter between the two largest
+    sizes of :func:`fit_sizes`, by name (``DemFit.param_names``); +inf for every parameter when
+    the two have different law shapes (``n_kelvin = "auto"`` chose differently)."""
+    a, b = fits[-2], fits[-1]
+    if a.problem.n_kelvin != b.problem.n_kelvin:
+        return {name: math.inf for name in b.param_names}
+    xa, xb = np.exp(np.asarray(a.refine.theta)), np.exp(np.asarray(b.refine.theta))
+    rel = np.abs(xb - xa) / xb
+    return {
+        name: float(v) for name, v in zip(b.param_names, rel[b.problem.free], strict=True)
+    }  # fmt: skip
 
 
 def _query_times(problem: Problem) -> np.ndarray:
@@ -479,7 +582,7 @@ def calibrate(problem: Problem, theta, factor: float | None = None) -> tuple[np.
     if factor is None and problem.setup.sim.scene.integrator == "quasistatic":
         factor = geometry_factor(problem, theta)
     if factor is None:
-        d_sim = np.asarray(jax.jit(problem.simulate)(jnp.asarray(theta)))
+        d_sim = simulated(problem, theta)
     else:
         d_sim = correspondence_curve(problem, theta, factor)
     m = problem.mask
@@ -745,6 +848,8 @@ def _residual_jacobian(problem: Problem, free_idx) -> tuple[Callable, Callable]:
     """Compiled (z, theta, d_data) -> residuals and their forward-mode Jacobian over the free
     log parameters z = theta[free_idx]; built once per problem (and its :meth:`Problem.with_data`
     copies) and set of free parameters, so multi-start and :func:`uncertainty` reuse them."""
+    if isinstance(problem, JointProblem):  # the packings' own programs, stacked
+        return problem.lm_functions(free_idx)
     key = ("lm", tuple(int(i) for i in free_idx))
     if key not in problem.jitted:
 
@@ -984,6 +1089,7 @@ class DemFit:
     geometry_factor: float = math.nan
     geometry_factor_source: str = ""
     geometry_factor_run: float = math.nan
+    seed_se: list = dataclasses.field(default_factory=list)  # per packing: its own fit's se_theta
 
     @property
     def param_names(self) -> list[str]:
@@ -996,7 +1102,9 @@ class DemFit:
     @property
     def normal_se(self) -> creep.CreepParams:
         """Standard errors of the normal law's parameters (SI, same shape as :attr:`normal`;
-        0 for a parameter held fixed): se(x) = x se(log x)."""
+        0 for a parameter held fixed): se(x) = x se(log x). A joint fit: the data's part, the
+        root mean square over the packings of their own fits' standard errors
+        (:attr:`normal_total_se` adds the packing spread)."""
         se = np.exp(np.asarray(self.refine.theta)) * np.asarray(self.se_theta)
         return _split(se, self.problem.n_kelvin)
 
@@ -1021,6 +1129,24 @@ class DemFit:
         if not self.seed_fits:
             return None
         return _split(seed_spread([r.theta for r in self.seed_fits]), self.problem.n_kelvin)
+
+    @property
+    def normal_total_se(self) -> creep.CreepParams | None:
+        """Standard error of the joint law as the law of the representative volume (the mean
+        over packings of this size), SI, same shape as :attr:`normal`; None for one packing:
+        sqrt(normal_se^2 + s^2 / K), s the standard deviation (ddof = 1) of the K packings' own
+        fits, normal_se the data's part (the root mean square of the packings' own Gauss–Newton
+        standard errors). The two add: the data are one curve shared by every packing, so
+        their noise moves every packing's fit alike and is not in s; the packing-to-packing
+        scatter is not in normal_se. One new packing of this size scatters by s itself, not
+        s / sqrt(K); the size bias (the law of an infinite sample) is in neither: the size
+        study (:func:`fit_sizes`, docs/fitting.md)."""
+        if not self.seed_fits:
+            return None
+        x = np.exp(np.asarray([r.theta for r in self.seed_fits], float))
+        s = np.std(x, axis=0, ddof=1)
+        se = np.exp(np.asarray(self.refine.theta)) * np.asarray(self.se_theta)
+        return _split(np.sqrt(se**2 + s**2 / len(self.seed_fits)), self.problem.n_kelvin)
 
     @property
     def shear(self) -> creep.CreepParams | None:
@@ -1078,7 +1204,9 @@ def fit_dem(
     scene), one law fitted to all jointly (:class:`JointProblem`: the loss is the mean over the
     packings; the calibration and the starts act on it), then each packing's own fit, ``seed_iter``
     refinement iterations from the joint law (``DemFit.seed_fits``), whose relative standard
-    deviation is ``DemFit.normal_spread``."""
+    deviation is ``DemFit.normal_spread``; ``DemFit.se_theta`` is then the root mean square of
+    the packings' own Gauss–Newton errors (the data's part) and ``DemFit.normal_total_se``
+    adds the packings' spread (docs/fitting.md: why)."""
     cache.enable()  # before the first compile: a later process loads it
     from fitting.bulk import fit_bulk
 
@@ -1138,15 +1266,18 @@ def fit_dem(
         }
         for th, r, v in zip(thetas, results, losses, strict=True)
     ]
-    d_fit = np.asarray(jax.jit(prob.simulate)(jnp.asarray(res.theta)))
+    d_fit = simulated(prob, res.theta)
     se, corr, cond = uncertainty(prob, res.theta)
-    own = []
+    own, own_se = [], []
     for m in getattr(prob, "members", []):  # each packing's own fit, from the joint law
         own.append(refine(m, res.theta, seed_iter, optimizer, **refine_kw))
+        own_se.append(uncertainty(m, own[-1].theta)[0])
+    if own:  # the data's part of the error: each packing's own fit to the data (DemFit.normal_se)
+        se = np.sqrt(np.mean(np.square(own_se), axis=0))
     g_run = run_factor(prob, res.theta, d_fit)
     g, source = (factor, "solve") if factor is not None else (g_run, "run")
     seconds = time.perf_counter() - t0
     return DemFit(
         prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond, own,
-        g, source, g_run,
+        g, source, g_run, seed_se=own_se,
     )  # fmt: skip

@@ -1,6 +1,7 @@
 """DEM fit: recovery of known contact parameters, calibration, gradients, the command line."""
 
 import json
+import re
 import tomllib
 
 import h5py
@@ -306,3 +307,213 @@ def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw,
     err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
     assert np.max(np.abs(err)) < 0.02, err
     assert not res.events
+
+
+# --------------------------------------------------------------------------- several packings
+
+# A 16-disc 2D compression creep test on the quasi-static integrator (no spin: contact.rotation
+# off; the shear law tied at 0.5), 30 geometric steps from 2 ms to 0.3 s: polydisperse, so its
+# packings (seeds) differ in radii, cell and plate gap. Every contact shares one law shape, so
+# each packing's curve is its geometry factor times the law's closed-form response
+# (correspondence principle): a joint fit's answer is known exactly (test below).
+# Cost: compiles, four programs per packing and size (forward, factor solve, residual,
+# Jacobian); the four slow tests below took 4.6 + 0.8 + 1.0 + 2.6 min one after the other at a
+# load average of 6-7 on the 2 cores (the packings fitted alone and the CLI reuse the programs
+# through the suite's compilation cache).
+CT_OV = ["scene.dim=2", "load.mode=compression", "packing.n_particles=16"]
+CT_OV += ["contact.rotation=false", "contact.scheme=exponential", "load.ramp=0.01"]
+CT_OV += ["time.integrator=quasistatic", "time.dt=2e-3", "time.dt_growth=1.1"]
+CT_OV += ["time.dt_max=0.05", "time.record_every=1"]
+CT_TRUE = creep.CreepParams(k_maxwell=1e3, c_maxwell=1e3, k_kelvin=[2e3], c_kelvin=[100.0])
+CT_T = np.geomspace(0.02, 0.3, 20)
+SEEDS = [0, 1]
+
+
+def _values(p: creep.CreepParams) -> np.ndarray:
+    """A law's (or its spread's, its standard errors') fields flat, in theta order."""
+    return np.exp(dem._theta(p))
+
+
+@pytest.fixture(scope="module")
+def ct_raw():
+    with open("configs/creep_test.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.fixture(scope="module")
+def ct_data(ct_raw):
+    """(each packing's curve under CT_TRUE (K, n), its geometry factor (K,), the data).
+
+    The data are the packings' contraharmonic mean sum D_i^2 / sum D_i: with D_i = g_i U the
+    joint loss sum_i (s g_i U / D - 1)^2 is stationary at s = 1 in the scale and (the shapes
+    being one) in every time constant, so CT_TRUE is the joint fit's exact answer; the plain
+    mean would bias it by the packings' relative variance of g (1 - cv^2)."""
+    curves, factors = [], []
+    for s in SEEDS:
+        over = CT_OV + [f"packing.seed={s}"]
+        p = dem.make_problem(ct_raw, CT_T, np.ones_like(CT_T), CT_TRUE, 0.5, overrides=over)
+        curves.append(dem.simulated(p, p.theta_fixed))
+        factors.append(dem.geometry_factor(p))
+    curves = np.array(curves)
+    return curves, np.array(factors), np.sum(curves**2, axis=0) / np.sum(curves, axis=0)
+
+
+@pytest.fixture(scope="module")
+def joint(ct_raw, ct_data):
+    return dem.fit_dem(
+        ct_raw, CT_T, ct_data[2], n_kelvin=1, overrides=CT_OV, max_iter=6, seeds=SEEDS,
+        seed_iter=6,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_joint_fit_over_packings_recovers_known_parameters(joint, ct_data):
+    """The whole pipeline (bulk pre-fit, one-solve calibration per packing, joint LM) on two
+    packings recovers CT_TRUE within 2 % (measured: 2.2e-5 at most, c_kelvin). The packings
+    really differ (geometry factors 3.06e-3 and 4.45e-3 m), the joint law fits neither of them
+    (rms relative residual 0.18), and each packing's curve at the joint law is that packing's
+    own curve under CT_TRUE (measured 1.1e-6 relative)."""
+    curves, factors, _ = ct_data
+    err = _values(joint.normal) / _values(CT_TRUE) - 1.0
+    assert np.max(np.abs(err)) < 0.02, err
+    assert joint.seeds == SEEDS and len(joint.problem.members) == 2
+    assert abs(factors[1] / factors[0] - 1.0) > 0.2
+    assert joint.rms_relative > 0.1
+    np.testing.assert_allclose(joint.geometry_factor, factors, rtol=1e-4)
+    assert joint.geometry_factor_source == "solve"
+    np.testing.assert_allclose(joint.problem.curves(joint.d_fit), curves, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, ct_data):
+    """``normal_spread`` equals the relative standard deviation (ddof 1) of the packings'
+    laws fitted one by one with the same settings (fit_dem without seeds, packing.seed set;
+    measured: equal to 1.8e-6 relative, spread 0.262 for every parameter), which by the
+    correspondence principle is the relative spread of the geometry factor g over the packings
+    (packing i fits every k and c as g_i / g_data x the law; measured 2.6e-5 off, the fits'
+    convergence); ``normal_total_se`` combines it as sqrt(se^2 + s^2 / K) (noise-free data:
+    se ~ 1e-5 s, so s / sqrt(K))."""
+    _, factors, data = ct_data
+    alone = [
+        dem.fit_dem(
+            ct_raw, CT_T, data, n_kelvin=1, overrides=CT_OV + [f"packing.seed={s}"], max_iter=6
+        )
+        for s in SEEDS
+    ]
+    x = np.array([_values(f.normal) for f in alone])
+    expected = np.std(x, axis=0, ddof=1) / np.mean(x, axis=0)
+    spread = _values(joint.normal_spread)
+    np.testing.assert_allclose(spread, expected, rtol=1e-4)
+    np.testing.assert_allclose(spread, np.std(factors, ddof=1) / np.mean(factors), rtol=3e-4)
+    s = np.std(x, axis=0, ddof=1)
+    total = _values(joint.normal_total_se)
+    se = _values(joint.normal_se)
+    np.testing.assert_allclose(total, np.sqrt(se**2 + s**2 / 2), rtol=1e-3)
+    assert np.all(se < 1e-3 * s)
+
+
+@pytest.mark.parametrize("seeds", [[0], [0, 0], [0, -1], [0, 1.5], "0,1", [True, 2], 3])
+def test_bad_seeds_name_the_key(seeds):
+    with pytest.raises(dem.ConfigError, match=r"fit\.seeds"):
+        dem.check_seeds(seeds)
+
+
+def _ct_fit_config(tmp_path, data, extra: str) -> str:
+    """A DEM-fit config on the 16-disc scene of CT_OV (the CLI adds load.mode from the
+    curve's kind) fitting ``data``; ``extra``: more [fit] lines."""
+    curve = CreepCurve(time=CT_T, compliance=data, kind="compression", metadata={})
+    save_curve(curve, tmp_path / "curve.csv")
+    (tmp_path / "scene.toml").write_text(open("configs/creep_test.toml").read())
+    sets = ", ".join(repr(s) for s in CT_OV if not s.startswith("load.mode"))
+    path = tmp_path / "fit.toml"
+    path.write_text(
+        f"""
+[fit]
+mode = "dem"
+data = "curve.csv"
+scene = "scene.toml"
+scene_set = [{sets}]
+n_kelvin = 1
+max_iter = 6
+sensitivity = false
+{extra}
+[output]
+path = "{tmp_path / "fit.h5"}"
+plot = true
+"""
+    )
+    return str(path)
+
+
+@pytest.mark.slow
+def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
+    """``fit.n_seeds = 2`` on the command line is the library's joint fit (same law and spread
+    to 1e-9: the same programs, data through the CSV), and the JSON line, the HDF5 and the plot
+    carry the packings: seeds, n_particles, normal_spread and normal_total_se shaped like
+    normal, one geometry factor per seed, each packing's curve under /fit/seeds/<seed>/."""
+    _, _, data = ct_data
+    assert main(["fit", _ct_fit_config(tmp_path, data, "n_seeds = 2\nseed_iter = 6")]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["seeds"] == SEEDS and out["n_particles"] == 16
+    for key in ("normal", "shear", "rms_residual", "normal_spread", "normal_total_se"):
+        assert out[key] is not None, key
+    for key in ("normal_spread", "normal_total_se", "normal_se"):
+        assert len(out[key]["k_kelvin"]) == len(out["normal"]["k_kelvin"]) == 1
+    law = dem.law_dict(joint.normal)
+    spread = dem.law_dict(joint.normal_spread)
+    for key in dem.NAMES:
+        np.testing.assert_allclose(out["normal"][key], law[key], rtol=1e-9)
+        np.testing.assert_allclose(out["normal_spread"][key], spread[key], rtol=1e-6)
+    assert len(out["geometry_factor"]) == 2 and out["geometry_factor_source"] == "solve"
+    assert [r["seed"] for r in out["seed_fits"]] == SEEDS
+    assert out["plot"] is not None and (tmp_path / "fit.png").stat().st_size > 0
+    curves = joint.problem.curves(joint.d_fit)
+    with h5py.File(tmp_path / "fit.h5") as fh:
+        g = fh["fit"]
+        assert list(g.attrs["seeds"]) == SEEDS and int(g["n_particles"][()]) == 16
+        np.testing.assert_allclose(g["geometry_factor"][()], out["geometry_factor"])
+        np.testing.assert_allclose(g["normal_spread/k_maxwell"][()], spread["k_maxwell"])
+        for k, s in enumerate(SEEDS):
+            np.testing.assert_allclose(g[f"seeds/{s}/compliance_per_Pa"][()], curves[k], 1e-9)
+            own = _values(joint.seed_normals[k])
+            np.testing.assert_allclose(np.exp(g[f"seeds/{s}/theta"][()]), own, rtol=1e-9)
+        np.testing.assert_allclose(g["compliance_per_Pa"][()], curves.mean(axis=0), 1e-9)
+        assert "size_convergence" not in g
+
+
+@pytest.mark.slow
+def test_cli_size_study_tabulates_and_warns(tmp_path, ct_data, capsys):
+    """``fit.sizes = [16, 12]`` (one packing per size, given unsorted): the JSON
+    ``size_convergence`` has a row {n_particles, normal} per size, smallest first, the reported
+    law is the largest size's, and with ``fit.size_tolerance`` tiny the warning names the key
+    and both sizes (12 and 16 discs of this scene differ by tens of percent: neither is a
+    representative volume)."""
+    _, _, data = ct_data
+    extra = "sizes = [16, 12]\nsize_tolerance = 1e-9"
+    assert main(["fit", _ct_fit_config(tmp_path, data, extra)]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out.strip().splitlines()[-1])
+    table = out["size_convergence"]
+    assert [r["n_particles"] for r in table] == [12, 16] and out["n_particles"] == 16
+    assert table[-1]["normal"] == out["normal"] and out["seeds"] is None
+    assert table[0]["normal"] != table[1]["normal"]
+    assert "dem-jax fit: warning: fit.sizes" in cap.err and "between 12 and 16" in cap.err
+    assert max(out["size_change"].values()) > 1e-9
+    with h5py.File(tmp_path / "fit.h5") as fh:
+        np.testing.assert_array_equal(fh["fit/size_convergence/n_particles"][()], [12, 16])
+        assert fh["fit/size_convergence/normal/k_kelvin"].shape == (2, 1)
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        ("seeds = [0, 1]\nn_seeds = 2", "fit.seeds = .* and fit.n_seeds = 2 are both set"),
+        ("n_seeds = 1", "fit.n_seeds must be at least 2"),
+        ("seeds = [3, 3]", "fit.seeds must be a list of at least two distinct"),
+        ("sizes = [16]", "fit.sizes must be a list of at least two distinct"),
+    ],
+)
+def test_cli_bad_seeds_and_sizes_stop_before_any_work(tmp_path, capsys, extra, match):
+    data = np.linspace(1.0, 2.0, CT_T.size) * 1e-3
+    assert main(["fit", _ct_fit_config(tmp_path, data, extra)]) == 2
+    assert re.search(match, capsys.readouterr().err)
