@@ -271,14 +271,14 @@ def test_gradients_reverse_and_forward_match_central_differences():
         _, rec = roll(base._replace(normal=law, wall_normal=law), setup.system)
         return setup.compliance(rec)[-1] * 1e3  # 1/kPa, order 1
 
-    g_rev = np.asarray(jax.jit(jax.grad(loss))(theta0))
+    vg = jax.jit(jax.value_and_grad(loss))  # its values are the differences' (one compile)
+    g_rev = np.asarray(vg(theta0)[1])
     g_fwd = np.asarray(jax.jit(jax.jacfwd(loss))(theta0))
-    f = jax.jit(loss)
     g_fd = []
     for i in range(6):
         h = 1e-4 * float(theta0[i])
         e = jnp.zeros(6).at[i].set(h)
-        g_fd.append((float(f(theta0 + e)) - float(f(theta0 - e))) / (2 * h))
+        g_fd.append((float(vg(theta0 + e)[0]) - float(vg(theta0 - e)[0])) / (2 * h))
     g_fd = np.asarray(g_fd)
     scale = np.abs(g_fd)
     np.testing.assert_allclose(g_rev, g_fd, rtol=1e-5, atol=1e-5 * scale.max() * 1e-3)
