@@ -618,7 +618,7 @@ def make_step(scene, parts):
             one residual per Newton system instead of two)."""
             r, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
             near, near_w = near_contacts(prep_n, pf, wall)
-            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles)
             return r, (1.0 / diag, reg)
 
         return Problem(
