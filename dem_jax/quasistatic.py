@@ -52,6 +52,7 @@ Time grid: dt_k = min(dt * growth^k, dt_max) (``time.dt``, ``time.dt_growth``,
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -70,8 +71,15 @@ LINE_SEARCH = 8  # most residual evaluations of a line search (:func:`line_searc
 MOVE = 0.25  # line search: most distance an unknown moves per Newton iteration, x skin
 SLOPE = 0.1  # line search: stop at |energy slope| <= SLOPE x its value at the Newton iterate
 FADE = 1e-6  # shear force faded over overlaps below FADE * mean radius (docs: the 1000-sphere fix)
-TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there
-TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|
+TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there,
+TANGENT_REG_TOL = 100.0  # ... or this times time.tolerance, at most REG, where that is larger:
+# modes softer than that are not resolved by the forward solve either (its residual is only
+# converged to time.tolerance); at 1e-12 the derivative solves of the spinning PEG 1500 scene
+# (inertia m / dt^2 ~ 1e-9 N/m at dt = 60 s against 229 N/m contacts) never converged
+TANGENT_RTOL = 1e-12  # Krylov tolerance of the implicit-derivative solves, relative to |rhs|,
+TANGENT_FRACTION = 1e-2  # ... or this fraction of time.tolerance where that is larger: the
+# derivative needs no more accuracy than the solution it differentiates (that is converged to
+# time.tolerance only); 1e-12 at the default 1e-6 did not converge on the PEG 1500 fit's scene
 
 FAILURES = {
     1: "the Newton iteration did not reach the tolerance within time.max_newton systems "
@@ -255,12 +263,20 @@ def pcg(matvec, b, minv, atol, maxiter):
     return x, k, jnp.sqrt(_dot(r, r))
 
 
-def bicgstab(matvec, b, minv, atol, maxiter):
+def bicgstab(matvec, b, minv, atol, maxiter, best=False):
     """Right-preconditioned BiCGStab for a general ``matvec`` from x = 0: (x, iterations,
-    |r|_2); same stopping rule as :func:`pcg`. Two operator products per iteration."""
+    |r|_2); same stopping rule as :func:`pcg`. Two operator products per iteration.
+
+    ``best``: return the iterate of smallest residual seen (and that residual) instead of the
+    last. BiCGStab's residual is not monotone; on a nearly singular operator that it cannot
+    solve to ``atol`` (the implicit-derivative solves of a spinning packing at large dt, where
+    the backward-Euler inertia no longer holds the rolling modes) it can grow without bound
+    (measured: 340 x |b| after 1000 iterations on the PEG 1500 fit's scene at 1e-12)."""
     one = jnp.ones((), b.dtype)
     init = (jnp.zeros_like(b), b, b, jnp.zeros_like(b), jnp.zeros_like(b), one, one, one)
     init = init + (jnp.zeros((), jnp.int32),)
+    if best:
+        init = init + (jnp.zeros_like(b), jnp.sqrt(_dot(b, b)))
 
     def safe(num, den):
         ok = den != 0
@@ -270,7 +286,7 @@ def bicgstab(matvec, b, minv, atol, maxiter):
         return (jnp.sqrt(_dot(c[1], c[1])) > atol) & (c[8] < maxiter)
 
     def body(c):
-        x, r, r_hat, p, v, rho, alpha, omega, k = c
+        x, r, r_hat, p, v, rho, alpha, omega, k = c[:9]  # best: c[9], c[10] = best x, |r|
         rho_new = _dot(r_hat, r)
         beta = safe(rho_new, rho) * safe(alpha, omega)
         p = r + beta * (p - omega * v)
@@ -283,9 +299,17 @@ def bicgstab(matvec, b, minv, atol, maxiter):
         omega = safe(_dot(t, s), _dot(t, t))
         x = x + alpha * ph + omega * sh
         r = s - omega * t
-        return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1
+        if not best:
+            return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1
+        rn = jnp.sqrt(_dot(r, r))
+        better = rn < c[10]
+        x_best = jnp.where(better, x, c[9])
+        rn_best = jnp.where(better, rn, c[10])
+        return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1, x_best, rn_best
 
     out = jax.lax.while_loop(cond, body, init)
+    if best:
+        return out[9], out[8], out[10]
     return out[0], out[8], jnp.sqrt(_dot(out[1], out[1]))
 
 
@@ -420,6 +444,10 @@ def make_step(scene, parts):
     f_ref = reference_load(scene)
     tol_abs = scene.tolerance * f_ref
     krylov = bicgstab if scene.shear else pcg
+    # the implicit-derivative solves: BiCGStab keeps its best iterate (see :func:`bicgstab`)
+    tangent_krylov = functools.partial(bicgstab, best=True) if scene.shear else pcg
+    tangent_rtol = max(TANGENT_RTOL, TANGENT_FRACTION * float(scene.tolerance))
+    tangent_reg = max(TANGENT_REG, min(REG, TANGENT_REG_TOL * float(scene.tolerance)))
     gravity = None if scene.gravity is None else np.asarray(scene.gravity, float)
     fade = FADE * r_ref if scene.shear and FADE > 0 else None
 
@@ -670,13 +698,13 @@ def make_step(scene, parts):
         # Newton preconditioner at the warm start (its contacts about to form count: at the
         # lattice's first step every contact is touching and the exact diagonal is zero)
         _, minv_t, reg_t = operator_at(z0, lambda v: v)
-        reg_t = reg_t * (TANGENT_REG / REG)
+        reg_t = reg_t * (tangent_reg / REG)
 
         def tangent_solve(g, y):
             def sol(mv, b):
-                atol = TANGENT_RTOL * jnp.sqrt(_dot(b, b))
+                atol = tangent_rtol * jnp.sqrt(_dot(b, b))
                 op = lambda v: reg_t * v - mv(v)  # noqa: E731
-                return -krylov(op, b, minv_t, atol, scene.max_krylov)[0]
+                return -tangent_krylov(op, b, minv_t, atol, scene.max_krylov)[0]
 
             return jax.lax.custom_linear_solve(g, y, sol, sol)
 
