@@ -400,3 +400,45 @@ def test_compression_creep_with_spin_converges_through_the_load_ramp():
     _, c = run_creep(setup)
     assert np.all(c["residual"] <= cfg["time"]["tolerance"])
     assert np.mean(c["newton_iterations"]) < 4
+
+
+@pytest.mark.slow
+def test_forward_derivative_of_a_spinning_packing_at_large_dt_matches_central_differences():
+    # 30 spheres, compression, spin with time.inertia at steps of 2 s: m / dt^2 ~ 1e-6 N/m
+    # against 1e3 N/m contacts, so the rolling modes are nearly free (as in the PEG 1500 fit's
+    # scene at its 60 s steps: docs/quasistatic.md). The implicit-derivative BiCGStab solves at
+    # the old 1e-12 tolerance and regularisation did not converge there (residual 340 x the rhs
+    # on the PEG scene, Jacobian 1e4-1e7 off); now (tolerance 1e-2 x time.tolerance,
+    # regularisation 100 x time.tolerance, best iterate) d J(t_end) / d log k_maxwell agrees
+    # with central differences of the same runs (step 1e-3, solutions to 1e-9 of the load).
+    # One compiled program (value and tangent by jax.jvp) serves both.
+    cfg = scenes.load_config(
+        "configs/creep_test.toml",
+        QS
+        + ["load.mode=compression", "packing.n_particles=30", "contact.rotation=true"]
+        + ["time.inertia=true", "time.dt=2.0", "time.duration=8.0", "time.record_every=4"]
+        + ["load.ramp=2.0", "contact.scheme=exponential", "time.tolerance=1e-9"],
+    )
+    setup = scenes.build(cfg)
+    roll = make_rollout(setup.sim, setup.measure, setup.record_every, 1)
+    base = setup.material
+
+    def j_end(log_k):
+        s = jnp.exp(log_k)
+
+        def stiffer(p):
+            return creep.CreepParams(p.k_maxwell * s, p.c_maxwell, p.k_kelvin, p.c_kelvin)
+
+        law, shear = stiffer(base.normal), stiffer(base.shear)
+        wall_n = law if base.wall_normal is not None else None  # else: the particle laws
+        wall_s = shear if base.wall_shear is not None else None
+        mat = base._replace(normal=law, shear=shear, wall_normal=wall_n, wall_shear=wall_s)
+        _, rec = roll(mat, setup.system)
+        return setup.compliance(rec)[-1] * 1e3  # 1/kPa, order 1
+
+    both = jax.jit(lambda x: jax.jvp(j_end, (x,), (jnp.ones_like(x),)))
+    h = 1e-3
+    _, g = both(jnp.asarray(0.0))
+    g_fd = (float(both(jnp.asarray(h))[0]) - float(both(jnp.asarray(-h))[0])) / (2 * h)
+    assert np.isfinite(float(g)) and float(g) < 0  # a stiffer Maxwell spring: less compliance
+    assert float(g) == pytest.approx(g_fd, rel=1e-3)
