@@ -9,19 +9,27 @@ Krylov iterations and Newton systems per step (or the error that stopped it). On
 quasi-static run needs ``--inertia``: docs/quasistatic.md, limitations):
 
     python benchmarks/bench_quasistatic.py --n 100 400 [--tolerance 1e-6] [--duration 0.3]
+
+``--mass-scaling S`` adds a third run: explicit with ``time.mass_scaling = S`` at the step
+that grows with it (8e-6 s x sqrt(S), rounded down so that the records stay 1 ms apart), the
+cheapest explicit setting of a given accuracy (docs/tradeoff.md: x10 gave 0.46 %); its J(t)
+is compared with the unscaled explicit run's, as the quasi-static one's.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 import jax
 import numpy as np
 
+DT_EXPLICIT = 8e-6  # s: configs/creep_test.toml's step (no mass scaling)
 
-def config(n, integrator, duration, tolerance, max_newton, rotation, inertia=False):
+
+def config(n, integrator, duration, tolerance, max_newton, rotation, inertia=False, scaling=1.0):
     from dem_jax import scenes
 
     over = [
@@ -39,6 +47,13 @@ def config(n, integrator, duration, tolerance, max_newton, rotation, inertia=Fal
             f"time.tolerance={tolerance}",
             f"time.max_newton={max_newton}",
             f"time.inertia={str(inertia).lower()}",
+        ]
+    elif integrator == "explicit-scaled":  # the stable step grows as sqrt(mass)
+        per_record = math.ceil(1e-3 / (DT_EXPLICIT * math.sqrt(scaling)))
+        over += [
+            f"time.mass_scaling={scaling}",
+            f"time.dt={1e-3 / per_record!r}",
+            f"time.record_every={per_record}",
         ]
     return scenes.load_config("configs/creep_test.toml", over)
 
@@ -77,6 +92,12 @@ def main(argv=None):
         help="particle spin in both runs (the quasi-static one then needs --inertia)",
     )
     ap.add_argument("--inertia", action="store_true", help="quasi-static: time.inertia = true")
+    ap.add_argument(
+        "--mass-scaling",
+        type=float,
+        default=None,
+        help="also run explicit with this time.mass_scaling (and the larger stable step)",
+    )
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dem_jax import scenes
@@ -84,13 +105,18 @@ def main(argv=None):
 
     for n in args.n:
         curves = {}
-        for integ in ("quasistatic",) + (() if args.skip_explicit else ("explicit",)):
+        integs = ("quasistatic",) + (() if args.skip_explicit else ("explicit",))
+        if args.mass_scaling is not None:
+            integs += ("explicit-scaled",)
+        for integ in integs:
             cfg = config(
                 n, integ, args.duration, args.tolerance, args.max_newton, args.rotation,
-                args.inertia,
+                args.inertia, args.mass_scaling or 1.0,
             )  # fmt: skip
             setup = scenes.build(cfg)
             row = {"n": n, "integrator": integ, "steps": setup.steps, "dt": cfg["time"]["dt"]}
+            if integ == "explicit-scaled":
+                row["mass_scaling"] = args.mass_scaling
             try:
                 (first, second), c = timed_run(setup)
             except ConvergenceError as e:
@@ -104,13 +130,17 @@ def main(argv=None):
                 row["max_residual"] = float(np.max(c["residual"]))
             curves[integ] = (np.asarray(c["time"]), np.asarray(c["compliance"]))
             print(json.dumps(row), flush=True)
-        if len(curves) == 2:
-            (tq, jq), (te, je) = curves["quasistatic"], curves["explicit"]
+        if "explicit" in curves:  # each other run's J(t) against the unscaled explicit one
+            te, je = curves["explicit"]
             ramp = cfg["load"]["ramp"]
-            keep = tq >= 2 * ramp - 1e-12
-            j_ref = np.interp(tq[keep], te, je)
-            rms = float(np.sqrt(np.mean((jq[keep] / j_ref - 1.0) ** 2)))
-            print(json.dumps({"n": n, "J_rel_rms_t_ge_2_ramps": rms}), flush=True)
+            for integ, (tq, jq) in curves.items():
+                if integ == "explicit":
+                    continue
+                keep = tq >= 2 * ramp - 1e-12
+                j_ref = np.interp(tq[keep], te, je)
+                rms = float(np.sqrt(np.mean((jq[keep] / j_ref - 1.0) ** 2)))
+                key = "J_rel_rms_t_ge_2_ramps"
+                print(json.dumps({"n": n, "integrator": integ, key: rms}), flush=True)
 
 
 if __name__ == "__main__":
