@@ -446,8 +446,11 @@ def make_step(scene, parts):
     krylov = bicgstab if scene.shear else pcg
     # the implicit-derivative solves: BiCGStab keeps its best iterate (see :func:`bicgstab`)
     tangent_krylov = functools.partial(bicgstab, best=True) if scene.shear else pcg
-    tangent_rtol = max(TANGENT_RTOL, TANGENT_FRACTION * float(scene.tolerance))
-    tangent_reg = max(TANGENT_REG, min(REG, TANGENT_REG_TOL * float(scene.tolerance)))
+    # ... with the tolerance and regularisation tied to time.tolerance where it needs them (shear:
+    # the rolling modes); normal-only scenes (CG) keep TANGENT_RTOL and TANGENT_REG
+    tol = float(scene.tolerance) if scene.shear else 0.0
+    tangent_rtol = max(TANGENT_RTOL, TANGENT_FRACTION * tol)
+    tangent_reg = max(TANGENT_REG, min(REG, TANGENT_REG_TOL * tol))
     gravity = None if scene.gravity is None else np.asarray(scene.gravity, float)
     fade = FADE * r_ref if scene.shear and FADE > 0 else None
 
