@@ -402,22 +402,38 @@ def test_compression_creep_with_spin_converges_through_the_load_ramp():
     assert np.mean(c["newton_iterations"]) < 4
 
 
+# the explicit PEG 1500 DEM fit's law (docs/fitting.md), shear = 0.5 x normal
+PEG_LAW = [
+    "contact.normal.k_maxwell=229.0",
+    "contact.normal.c_maxwell=9.5e5",
+    "contact.normal.k_kelvin=[153.0, 280.0]",
+    "contact.normal.c_kelvin=[6.7e4, 1.6e4]",
+    "contact.shear.k_maxwell=114.5",
+    "contact.shear.c_maxwell=4.75e5",
+    "contact.shear.k_kelvin=[76.5, 140.0]",
+    "contact.shear.c_kelvin=[3.35e4, 8.0e3]",
+]
+
+
 @pytest.mark.slow
 def test_forward_derivative_of_a_spinning_packing_at_large_dt_matches_central_differences():
-    # 30 spheres, compression, spin with time.inertia at steps of 2 s: m / dt^2 ~ 1e-6 N/m
-    # against 1e3 N/m contacts, so the rolling modes are nearly free (as in the PEG 1500 fit's
-    # scene at its 60 s steps: docs/quasistatic.md). The implicit-derivative BiCGStab solves at
-    # the old 1e-12 tolerance and regularisation did not converge there (residual 340 x the rhs
-    # on the PEG scene, Jacobian 1e4-1e7 off); now (tolerance 1e-2 x time.tolerance,
-    # regularisation 100 x time.tolerance, best iterate) d J(t_end) / d log k_maxwell agrees
-    # with central differences of the same runs (step 1e-3, solutions to 1e-9 of the load).
-    # One compiled program (value and tangent by jax.jvp) serves both.
+    # 30 spheres, compression, the PEG 1500 fit's law, spin with time.inertia at steps of 20 s:
+    # m / dt^2 ~ 1e-8 N/m against ~200 N/m contacts, so the rolling modes are nearly free (as in
+    # the PEG fit's scene at its 60 s steps: docs/quasistatic.md). With the derivative-solve
+    # rule for shear scenes (tolerance 1e-2 x time.tolerance, regularisation 100 x
+    # time.tolerance, best iterate) d J(t_end) / d log k_maxwell agrees with central
+    # differences of the same runs (step 1e-3, solutions to 1e-9 of the load). Not a
+    # reproduction of the failure that rule fixes: at 30 spheres and 4 steps the old 1e-12 /
+    # 1e-12 settings pass too (checked); the failure needed the 120-sphere PEG scene over
+    # 129 steps (minutes per Jacobian). One compiled program (value and tangent by jax.jvp)
+    # serves both.
     cfg = scenes.load_config(
         "configs/creep_test.toml",
         QS
         + ["load.mode=compression", "packing.n_particles=30", "contact.rotation=true"]
-        + ["time.inertia=true", "time.dt=2.0", "time.duration=8.0", "time.record_every=4"]
-        + ["load.ramp=2.0", "contact.scheme=exponential", "time.tolerance=1e-9"],
+        + ["time.inertia=true", "time.dt=20.0", "time.duration=80.0", "time.record_every=4"]
+        + ["load.ramp=20.0", "contact.scheme=exponential", "time.tolerance=1e-9"]
+        + PEG_LAW,
     )
     setup = scenes.build(cfg)
     roll = make_rollout(setup.sim, setup.measure, setup.record_every, 1)
@@ -442,3 +458,26 @@ def test_forward_derivative_of_a_spinning_packing_at_large_dt_matches_central_di
     g_fd = (float(both(jnp.asarray(h))[0]) - float(both(jnp.asarray(-h))[0])) / (2 * h)
     assert np.isfinite(float(g)) and float(g) < 0  # a stiffer Maxwell spring: less compliance
     assert float(g) == pytest.approx(g_fd, rel=1e-3)
+
+
+def test_bicgstab_best_iterate_is_the_smallest_residual_it_saw():
+    # a nonsymmetric 60 x 60 system with three near-null eigenvalues (1e-12 of the largest):
+    # BiCGStab cannot reach 1e-14 of |b| in 300 iterations; with best=True it returns the
+    # iterate of smallest recursive residual, which is <= |b| and <= the last iterate's, and
+    # the reported norm is that iterate's true residual to 1e-6 relative (measured: best
+    # 8.55e-3 |b|, last 8.96e-3 |b|, recursive and true residual equal to 2e-9 relative)
+    rng = np.random.default_rng(0)
+    n = 60
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    ev = np.geomspace(1.0, 1e4, n)
+    ev[:3] = 1e-8
+    a = q @ np.diag(ev) @ q.T + 0.05 * np.triu(rng.normal(size=(n, n)), 1)
+    a, b = jnp.asarray(a), jnp.asarray(rng.normal(size=n))
+    bn = float(jnp.linalg.norm(b))
+    args = (lambda v: a @ v, b, jnp.ones(n), 1e-14 * bn, 300)
+    x_last, k_last, r_last = quasistatic.bicgstab(*args)
+    x_best, k_best, r_best = quasistatic.bicgstab(*args, best=True)
+    assert int(k_best) == int(k_last) == 300
+    assert float(r_best) <= min(float(r_last), bn)
+    true_best = float(jnp.linalg.norm(b - a @ x_best))
+    assert true_best == pytest.approx(float(r_best), rel=1e-6, abs=1e-10 * bn)
