@@ -35,6 +35,7 @@ def test_give_up_names_the_key_and_is_a_config_error():
         GROWTH.next(cells, 0, on_overflow="error")
 
 
+@pytest.mark.slow
 def test_bench_overflow_grows_and_times_the_run_of_the_larger_capacity():
     """A lattice squeezed to 0.76 of its contact spacing and shaken: diagonal neighbours come
     within range during the run (6 at t = 0, ~14 later). The bench grows its buffers, and the

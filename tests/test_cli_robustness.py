@@ -176,7 +176,7 @@ def _signalled_run(tmp_path, where: str, sig: int, delay: float):
     "where, sig, code",
     [
         ("compile", signal.SIGINT, 130),
-        ("write", signal.SIGINT, 130),
+        pytest.param("write", signal.SIGINT, 130, marks=pytest.mark.slow),  # SIGTERM's path
         ("write", signal.SIGTERM, 143),
     ],
 )

@@ -253,6 +253,7 @@ def test_numerics_key_is_validated(override, needle):
     assert needle in str(err.value)
 
 
+@pytest.mark.slow
 def test_compensated_runs_do_not_warn_of_unresolved_creep():
     """The lattice column in float32 (0.1 s): the creep per step (~5e-10 m) is below the
     spacing of positions ~1.6 cm from the floor, so the uncompensated run warns after it

@@ -116,6 +116,7 @@ def test_bench_prints_the_issue_keys(capsys):
     assert rec["particles"] == 216 and rec["contacts_mean"] == 6.0
 
 
+@pytest.mark.slow
 def test_bench_grad_times_reverse_mode_and_checks_it(capsys):
     """--grad: the reverse-mode gradient of the final mean normal force through the
     checkpointed rollout equals a central difference (float64: both to ~1e-9 here)."""

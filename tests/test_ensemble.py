@@ -74,6 +74,7 @@ def test_sweep_parsing_product_and_errors():
         ensemble.member_materials(stiff, setup.sim)
 
 
+@pytest.mark.slow
 def test_batch_equals_members_run_one_by_one():
     """float64: the vmapped batch reproduces each member's own rollout to round-off."""
     cfgs = ensemble.member_configs(_raw(), ensemble.parse_sweep(SWEEP))
@@ -115,6 +116,7 @@ def _converging(capacity):
     return pos, vel, scene
 
 
+@pytest.mark.slow
 def test_overflow_is_reported_by_member_and_grown():
     p = [creep.CreepParams(k, k, [2e3, 5e3], [20.0, 500.0]) for k in (1e3, 3e3)]
     mats = ensemble.stack([Material(normal=q) for q in p])
@@ -200,6 +202,7 @@ SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_over_4_host_devices_equals_members(tmp_path, n_members=6):
     """4 forced host devices: the sharded batch (6 members: padded to 8) equals the members run
     one by one with rollout.run, to round-off; so does a sharded seed ensemble from a CSV (one

@@ -305,6 +305,7 @@ def creep_recovery_curve(p, sigma=100.0, t1=1500.0, ramp=1.0):
     return t, strain, np.interp(t, knots_t, knots_s)
 
 
+@pytest.mark.slow
 def test_creep_recovery_fit_recovers_the_law_and_decorrelates_eta_n():
     """A synthetic creep (1500 s) + recovery (1500 s) curve: the bulk fit by superposition
     recovers every parameter within 1 %, and the correlation of eta_N with the slowest Kelvin

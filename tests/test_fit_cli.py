@@ -70,6 +70,7 @@ def test_bulk_fit_prints_progress_on_a_terminal(tmp_path, capsys, monkeypatch):
     assert json.loads(cap.out.strip().splitlines()[-1])["n_kelvin"] == 1
 
 
+@pytest.mark.slow
 def test_dem_fit_prints_progress_on_a_terminal(tmp_path, capsys, monkeypatch):
     as_terminal(monkeypatch)
     # a0e2cc9 handed the bulk printer (losses per N, a dict) to the DEM refinement, which

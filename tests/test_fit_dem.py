@@ -41,6 +41,7 @@ def synthetic(raw):
     return np.asarray(jax.jit(prob.simulate)(jnp.asarray(prob.theta_fixed)))
 
 
+@pytest.mark.slow
 def test_refinement_recovers_known_parameters_from_a_start_30_percent_off(raw, synthetic):
     """Levenberg-Marquardt through the rollout alone (no bulk fit, no calibration).
 
@@ -149,6 +150,7 @@ plot = false
         np.testing.assert_allclose(law[key], out["normal"][key], rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_iterates_stay_within_the_stable_step(raw):
     """Data 1.5x stiffer than a start that runs at 0.93 of its stable step: the least-squares
     answer (every k and c x 1.5, needing dt <= 2.64e-5 s by the engine's bound) lies beyond
@@ -182,6 +184,7 @@ H_T = np.union1d(np.linspace(0.0, 0.2, 41), H_KNOTS[0])
 H_S = np.interp(H_T, *H_KNOTS)
 
 
+@pytest.mark.slow
 def test_dem_fit_of_a_creep_recovery_curve_runs_the_data_history(raw):
     """The DEM fit of strain data under a stress history: the scene runs the data's history
     (its load.stress replaced), and the pipeline (bulk pre-fit by superposition -> guess ->
@@ -209,6 +212,7 @@ def _noisy(synthetic, noise: float, seed: int) -> np.ndarray:
     return synthetic * (1.0 + noise * np.random.default_rng(seed).standard_normal(synthetic.shape))
 
 
+@pytest.mark.slow
 def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
     """1 % relative noise on the synthetic curve, 8 seeds, LM from the true law over log
     k_maxwell and log c_kelvin (the other two held at the truth). The reported standard errors

@@ -301,7 +301,9 @@ def test_geometric_time_grid_follows_the_closed_form():
     assert np.max(np.abs(c["compliance"] / c["analytic_compliance"] - 1.0)[after]) < 1e-3
 
 
-@pytest.mark.parametrize("mode", ["compression", "shear"])
+@pytest.mark.parametrize(
+    "mode", ["compression", pytest.param("shear", marks=pytest.mark.slow)]
+)  # fmt: skip
 def test_creep_test_follows_the_correspondence_principle(mode):
     # The 60-disc 2D creep test without spin (spin needs time.inertia:
     # docs/quasistatic.md), quasi-statically at 1 ms (125x the shipped explicit step). Every
@@ -383,6 +385,7 @@ def test_line_search_stops_at_the_energy_minimum_across_a_contact_that_forms():
     assert abs(float(res(z0 + step)[0])) <= quasistatic.SLOPE * f
 
 
+@pytest.mark.slow
 def test_compression_creep_with_spin_converges_through_the_load_ramp():
     # 40 spheres, compression, spin and time.inertia (rolling particles have no static
     # equilibrium: docs/quasistatic.md), 1 ms steps through the first 20 ms of the 0.05 s
