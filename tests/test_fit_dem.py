@@ -2,7 +2,6 @@
 
 import json
 import re
-import tomllib
 
 import h5py
 import jax
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 
 from dem_jax import creep, scenes
+from dem_jax.config import load_toml
 from dem_jax_cli import main
 from fitting import dem
 from fitting.data import CreepCurve, save_curve
@@ -31,8 +31,7 @@ T_DATA = np.geomspace(0.02, 0.2, 25)
 
 @pytest.fixture(scope="module")
 def raw():
-    with open("configs/lattice_creep.toml", "rb") as fh:
-        return tomllib.load(fh)
+    return load_toml("configs/lattice_creep.toml")
 
 
 @pytest.fixture(scope="module")
@@ -340,8 +339,7 @@ def _values(p: creep.CreepParams) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def ct_raw():
-    with open("configs/creep_test.toml", "rb") as fh:
-        return tomllib.load(fh)
+    return load_toml("configs/creep_test.toml")
 
 
 @pytest.fixture(scope="module")
