@@ -346,7 +346,6 @@ def make_problem(
     n_rec = setup.steps // setup.record_every
     roll = make_rollout(setup.sim, setup.measure, setup.record_every, n_rec, checkpoint)
     t_query = jnp.asarray(t_data + 0.5 * ramp)
-    w = jnp.asarray(mask / max(mask.sum(), 1))
     # under a history: strain = compliance (strain / reference stress) x reference stress
     scale = 1.0 if stress is None else float(np.max(np.abs(stress)))
     problem = Problem(
@@ -369,7 +368,16 @@ def make_problem(
         d = jnp.interp(t_query, t_rec, d_rec)
         return d if stress is None else d * scale
 
-    sw = jnp.sqrt(w)
+    problem.simulate, problem.residuals_of = simulate, _residuals(simulate, d_data, mask, stress)
+    problem.check_step(theta0, "the starting contact law")
+    return problem
+
+
+def _residuals(simulate: Callable, d_data, mask, stress) -> Callable:
+    """(theta, d) -> the weighted residual vector of ``simulate`` against the curve ``d``:
+    relative, sqrt(1 / used points) on the used points (``mask``) and 0 elsewhere; under a
+    stress history absolute, times :func:`fitting.bulk.residual_weights` of ``d_data``."""
+    sw = jnp.sqrt(jnp.asarray(mask / max(mask.sum(), 1)))
     if stress is not None:
         from fitting.bulk import residual_weights
 
@@ -380,9 +388,7 @@ def make_problem(
             return sw * (simulate(theta) - d)
         return sw * (simulate(theta) / d - 1.0)
 
-    problem.simulate, problem.residuals_of = simulate, residuals_of
-    problem.check_step(theta0, "the starting contact law")
-    return problem
+    return residuals_of
 
 
 @dataclasses.dataclass
@@ -606,6 +612,7 @@ def calibrate(problem: Problem, theta, factor: float | None = None) -> tuple[np.
 # changes the network's response by ~INERTIA
 STIFF = 1e12
 INERTIA = 1e-5
+FACTOR_NEWTON = 100
 
 
 def elastic_law(k: float, n_kelvin: int, dt: float) -> creep.CreepParams:
@@ -632,7 +639,7 @@ def unit_response(problem: Problem, law: creep.CreepParams) -> np.ndarray:
         times, factors, smooth = (0.0,), (1.0,), False
     u = creep.history_response(law, times, factors, _query_times(problem), smooth)
     scale = 1.0 if problem.stress is None else float(np.max(np.abs(problem.stress)))
-    return np.asarray(u) * scale
+    return u * scale  # a JAX array: traceable in the law (correspondence_problem)
 
 
 def correspondence_curve(problem: Problem, theta, factor: float) -> np.ndarray:
@@ -647,7 +654,63 @@ def correspondence_curve(problem: Problem, theta, factor: float) -> np.ndarray:
                 for m, f in zip(problem.members, factor, strict=True)
             ]
         )
-    return factor * unit_response(problem, _params(jnp.asarray(theta), problem.n_kelvin))
+    law = _params(jnp.asarray(theta), problem.n_kelvin)
+    return factor * np.asarray(unit_response(problem, law))
+
+
+def correspondence_problem(problem: Problem, factor) -> Problem:
+    """``problem`` with its simulation replaced by :func:`correspondence_curve`: the curve of
+    ``theta`` is ``factor`` (the packing's :func:`geometry_factor`; a list, one per packing, for
+    a :class:`JointProblem`) times the law's closed-form response, differentiable in ``theta``
+    and compiled in a fraction of a second. The Levenberg–Marquardt fit, its standard errors and
+    each packing's own fit then run on it (``fit.method = "correspondence"``); the scene, data,
+    mask and law shape are ``problem``'s. Exact where :func:`correspondence_curve` is."""
+    if isinstance(problem, JointProblem):
+        members = [
+            correspondence_problem(m, f) for m, f in zip(problem.members, factor, strict=True)
+        ]
+        return make_joint_problem(members, problem.seeds)
+
+    def simulate(theta):
+        return factor * unit_response(problem, _params(theta, problem.n_kelvin))
+
+    res = _residuals(simulate, problem.d_data, problem.mask, problem.stress)
+    return dataclasses.replace(problem, simulate=simulate, residuals_of=res, jitted={})
+
+
+METHODS = ("simulation", "correspondence")
+
+
+def check_method(method: str, problem: Problem) -> None:
+    """``fit.method`` against the scene: ``"correspondence"`` needs the quasi-static
+    integrator (no inertia, so the principle is exact) and one law shape for every contact
+    (the shear law tied by ``fit.shear_ratio``, or no shear law)."""
+    if method not in METHODS:
+        raise ConfigError(f"fit.method must be one of {METHODS}, got {method!r}")
+    if method == "simulation":
+        return
+    sc = problem.setup.sim.scene
+    if sc.integrator != "quasistatic":
+        raise ConfigError(
+            "fit.method = 'correspondence' needs time.integrator = 'quasistatic' (add it to "
+            f"fit.scene_set): the scene steps {sc.integrator!r}, whose inertia the "
+            "correspondence principle leaves out; or use fit.method = 'simulation'"
+        )
+    if problem.setup.material.shear is not None and problem.shear_ratio is None:
+        raise ConfigError(
+            "fit.method = 'correspondence' needs one law shape for every contact: the scene has "
+            "a shear law and fit.shear_ratio = 0 leaves it free; set fit.shear_ratio > 0 or use "
+            "fit.method = 'simulation'"
+        )
+
+
+def correspondence_error(problem: Problem, theta, factor, d_sim) -> float:
+    """Largest relative difference, over the points the fit uses, between a simulated curve
+    ``d_sim`` of ``theta`` and its :func:`correspondence_curve`: how far the scene is from the
+    principle (inertia, time grid, geometric nonlinearity, contacts that open or slip)."""
+    corr = correspondence_curve(problem, theta, factor)
+    m = problem.mask & (corr != 0)
+    return float(np.max(np.abs(np.asarray(d_sim)[m] / corr[m] - 1.0)))
 
 
 def run_factor(problem: Problem, theta, d_sim):
@@ -659,7 +722,7 @@ def run_factor(problem: Problem, theta, d_sim):
     if isinstance(problem, JointProblem):
         curves = problem.curves(d_sim)
         return [run_factor(m, theta, c) for m, c in zip(problem.members, curves, strict=True)]
-    unit = unit_response(problem, _params(jnp.asarray(theta), problem.n_kelvin))
+    unit = np.asarray(unit_response(problem, _params(jnp.asarray(theta), problem.n_kelvin)))
     m = problem.mask & (unit != 0)
     return float(np.mean(np.asarray(d_sim)[m] / unit[m]))
 
@@ -720,6 +783,10 @@ def _factor_solve(problem: Problem, mass, inertia, dt: float) -> Callable:
         dt_max=math.inf,
         load_ramp=0.0,  # the whole reference load at the end of the step
         load_history=None,
+        # from rest to the whole load in one step, the active set (contacts closing, shear
+        # fading) takes more Newton systems than a warm-started creep step: measured 20 too
+        # few for a 250-sphere PEG packing (seed 1: 9.7e-6 of the load left), 100 enough
+        max_newton=max(sc.max_newton, FACTOR_NEWTON),
     )
     quasistatic.check_scene(scene)
     system = setup.system
@@ -1090,6 +1157,10 @@ class DemFit:
     geometry_factor_source: str = ""
     geometry_factor_run: float = math.nan
     seed_se: list = dataclasses.field(default_factory=list)  # per packing: its own fit's se_theta
+    method: str = "simulation"  # what the law was fitted on (fit.method)
+    # max relative difference of the fitted run(s) from the correspondence curve (None: no
+    # factor solved, an explicit scene without fit.method = "correspondence")
+    correspondence_error: float | None = None
 
     @property
     def param_names(self) -> list[str]:
@@ -1183,6 +1254,7 @@ def fit_dem(
     seeds=None,
     seed_key: str = "packing.seed",
     seed_iter: int = 3,
+    method: str = "simulation",
     **refine_kw,
 ) -> DemFit:
     """The whole pipeline of the module docstring: bulk fit -> lattice-scaled guess ->
@@ -1206,7 +1278,14 @@ def fit_dem(
     refinement iterations from the joint law (``DemFit.seed_fits``), whose relative standard
     deviation is ``DemFit.normal_spread``; ``DemFit.se_theta`` is then the root mean square of
     the packings' own Gauss–Newton errors (the data's part) and ``DemFit.normal_total_se``
-    adds the packings' spread (docs/fitting.md: why)."""
+    adds the packings' spread (docs/fitting.md: why).
+
+    ``method = "correspondence"`` (quasi-static scenes with one law shape,
+    :func:`check_method`): the refinement, the standard errors and each packing's own fit run
+    on :func:`correspondence_problem` (one equilibrium solve per packing, then closed forms);
+    the scene is run once per packing, with the fitted law, for the reported curves and
+    residual. ``DemFit.correspondence_error`` says how far those runs are from the closed form
+    (it is reported for every fit whose factor was solved)."""
     cache.enable()  # before the first compile: a later process loads it
     from fitting.bulk import fit_bulk
 
@@ -1245,16 +1324,22 @@ def fit_dem(
             for s in seeds
         ]
         prob = make_joint_problem(members, seeds)
+    check_method(method, prob)
     theta, rho, factor = prob.theta_fixed, 1.0, None
+    if method == "correspondence" or (
+        calibrate_first and prob.setup.sim.scene.integrator == "quasistatic"
+    ):  # one solve, not one run
+        factor = geometry_factor(prob, theta)
     if calibrate_first:
-        if prob.setup.sim.scene.integrator == "quasistatic":  # one solve, not one run
-            factor = geometry_factor(prob, theta)
         theta, rho = calibrate(prob, theta, factor)
         prob.theta_fixed = theta
         prob.check_step(theta, f"the calibrated first guess (contact law x {rho:.3g})")
-    thetas = start_points(prob, theta, starts, start_spread, seed)
+    # what the law is fitted on: the scene's rollout, or its closed form from the factor
+    work = prob if method == "simulation" else correspondence_problem(prob, factor)
+    work.theta_fixed = theta
+    thetas = start_points(work, theta, starts, start_spread, seed)
     kw = dict(progress=progress, **refine_kw)
-    best, results, losses = multi_start(prob, thetas, max_iter, optimizer, **kw)
+    best, results, losses = multi_start(work, thetas, max_iter, optimizer, **kw)
     res = results[best]
     report = [
         {
@@ -1266,18 +1351,19 @@ def fit_dem(
         }
         for th, r, v in zip(thetas, results, losses, strict=True)
     ]
-    d_fit = simulated(prob, res.theta)
-    se, corr, cond = uncertainty(prob, res.theta)
+    d_fit = simulated(prob, res.theta)  # the scene's own run(s) of the fitted law
+    se, corr, cond = uncertainty(work, res.theta)
     own, own_se = [], []
-    for m in getattr(prob, "members", []):  # each packing's own fit, from the joint law
+    for m in getattr(work, "members", []):  # each packing's own fit, from the joint law
         own.append(refine(m, res.theta, seed_iter, optimizer, **refine_kw))
         own_se.append(uncertainty(m, own[-1].theta)[0])
     if own:  # the data's part of the error: each packing's own fit to the data (DemFit.normal_se)
         se = np.sqrt(np.mean(np.square(own_se), axis=0))
     g_run = run_factor(prob, res.theta, d_fit)
     g, source = (factor, "solve") if factor is not None else (g_run, "run")
+    c_err = None if factor is None else correspondence_error(prob, res.theta, factor, d_fit)
     seconds = time.perf_counter() - t0
     return DemFit(
         prob, bulk, guess, rho, res, d_fit, seconds, report, best, se, corr, cond, own,
-        g, source, g_run, seed_se=own_se,
+        g, source, g_run, seed_se=own_se, method=method, correspondence_error=c_err,
     )  # fmt: skip

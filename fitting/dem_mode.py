@@ -11,6 +11,8 @@ Config (TOML, see configs/fit_dem_peg1500.toml):
     shear_ratio = 0.5               # shear law = ratio x normal law (k and c); 0: no tie
     free = ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]
     calibrate = true                # rescale the first guess (quasi-static: one solve; else a run)
+    method = "simulation"           # or "correspondence": fit on the packings' geometry
+                                    # factors (quasi-static scenes), one check run per packing
     optimizer = "lm"                # "lm" | "lbfgs" | "adam"
     max_iter = 8
     sensitivity = true              # per-particle d(loss)/d(parameter) into the HDF5
@@ -30,7 +32,10 @@ c_kelvin, SI), ``normal_se`` (their Gauss–Newton standard errors, :func:`fitti
 ``geometry_factor`` (m, the packing's bulk / contact compliance: :func:`fitting.dem.
 geometry_factor`, ``geometry_factor_source`` "solve" or "run"; ``geometry_factor_run``: the
 fitted run's ratio, :func:`fitting.dem.run_factor`),
-``dt`` (s) and ``scene_toml``, ``n_particles``; with several packings also ``seeds``,
+``method`` (``fit.method``), ``correspondence_error`` (the largest relative difference, over
+the fitted points, of the fitted run(s) from the correspondence principle's curve; null
+without a solved factor), ``dt`` (s), ``scene_toml`` and ``n_particles``; with several
+packings also ``seeds``,
 ``normal_spread`` (relative standard deviation of the packings' own fits), ``normal_total_se``
 (sqrt(normal_se^2 + s^2 / K)), ``seed_fits`` and ``geometry_factor`` as a list per seed; with
 ``fit.sizes`` ``size_convergence`` ({n_particles, normal, ...} per size), ``size_change`` and a
@@ -66,6 +71,12 @@ DEM_SCHEMA_FIT = {
     "shear_ratio": Field(float, 0.5, nonneg=True),
     "free": Field("any", ["k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"]),
     "calibrate": Field(bool, True),
+    "method": Field(
+        str,
+        "simulation",
+        choices=("simulation", "correspondence"),
+        doc="fit on the scene's rollout, or on its geometry factor (quasi-static scenes)",
+    ),
     "optimizer": Field(str, "lm", choices=("lm", "lbfgs", "adam")),
     "max_iter": Field(int, 8, positive=True),
     "learning_rate": Field(float, 0.05, positive=True),
@@ -165,6 +176,7 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         stress=history,
         seeds=seeds,
         seed_iter=f["seed_iter"],
+        method=f["method"],
         **(
             {"bound": f["bound"]}
             if f["optimizer"] == "lm"
@@ -208,6 +220,8 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "geometry_factor": json_safe(fit.geometry_factor),
         "geometry_factor_source": fit.geometry_factor_source,
         "geometry_factor_run": json_safe(fit.geometry_factor_run),
+        "method": fit.method,
+        "correspondence_error": json_safe(fit.correspondence_error),
         "iterations": len(res.grad_norm_history),
         "particles": prob.setup.sim.scene.n,
         "n_particles": int(prob.setup.sim.scene.n),
@@ -303,7 +317,8 @@ def write_dem_h5(
       the loss), loss_history, grad_norm_history, theta (log parameters), events (JSON attr),
       geometry_factor (m: bulk / contact compliance of the packing, attr source "solve" (the
       one-solve calibration) or "run" (the fitted run's ratio); several packings: one per
-      seed, (K,)), n_particles (the packing's particle count); several packings (fit.seeds /
+      seed, (K,)), n_particles (the packing's particle count), attrs method (fit.method) and
+      correspondence_error (NaN: no factor solved); several packings (fit.seeds /
       fit.n_seeds) also: attr seeds (K,), normal_spread/ and normal_total_se/ (k_maxwell,
       c_maxwell, k_kelvin, c_kelvin: relative standard deviation over the packings' own fits,
       and the combined standard error, SI), seeds/<seed>/ per packing: compliance_per_Pa (its
@@ -345,6 +360,9 @@ def write_dem_h5(
         g["geometry_factor"] = np.asarray(np.nan if gf is None else gf, float)
         g["geometry_factor"].attrs["source"] = summary["geometry_factor_source"]
         g["n_particles"] = summary["n_particles"]
+        g.attrs["method"] = summary["method"]
+        ce = summary["correspondence_error"]
+        g.attrs["correspondence_error"] = np.nan if ce is None else ce
         if summary.get("seeds"):  # several packings: the spread and every packing's curve
             g.attrs["seeds"] = np.asarray(summary["seeds"])
             for name in ("normal_spread", "normal_total_se"):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dem_jax import creep, scenes
-from dem_jax.config import load_toml
+from dem_jax.config import ConfigError, load_toml
 from dem_jax_cli import main
 from fitting import dem
 from fitting.data import CreepCurve, save_curve
@@ -310,6 +310,60 @@ def test_refinement_on_the_quasistatic_integrator_recovers_known_parameters(raw,
     err = np.exp(res.theta) / np.exp(dem._theta(TRUE)) - 1.0
     assert np.max(np.abs(err)) < 0.02, err
     assert not res.events
+
+
+def test_correspondence_method_fits_the_closed_form_and_runs_the_scene_once(
+    raw, qs_run, monkeypatch
+):
+    """fit.method = "correspondence" on the quasi-static lattice, data = the quasi-static run of
+    TRUE: the whole pipeline (bulk pre-fit, lattice guess, one factor solve, LM) gives back the
+    law within 2e-3 (measured: 9.6e-4, c_kelvin; the closed form is the run to 9.1e-5 at any
+    point, an error the one-decade curve amplifies ~10x), the LM and the standard errors run on the closed
+    form only, the scene is run exactly once (the check run of the fitted law), and the
+    reported correspondence_error is that run's distance from the closed form (< 5e-4)."""
+    d_run = qs_run[1]
+    seen, runs = [], []
+    jac, sim = dem._residual_jacobian, dem.simulated
+    monkeypatch.setattr(dem, "_residual_jacobian", lambda p, i: seen.append(p) or jac(p, i))
+    monkeypatch.setattr(dem, "simulated", lambda p, th: runs.append(p) or sim(p, th))
+    fit = dem.fit_dem(
+        raw, T_DATA, d_run, n_kelvin=1, shear_ratio=None, overrides=QS_OV, max_iter=10,
+        method="correspondence",
+    )  # fmt: skip
+    err = np.exp(fit.refine.theta) / np.exp(dem._theta(TRUE)) - 1.0
+    assert np.max(np.abs(err)) < 2e-3, err
+    assert seen and all("correspondence_problem" in p.simulate.__qualname__ for p in seen)
+    assert len(runs) == 1 and runs[0] is fit.problem  # the scene's own rollout, once
+    assert fit.method == "correspondence" and fit.geometry_factor_source == "solve"
+    curve = dem.correspondence_curve(fit.problem, fit.refine.theta, fit.geometry_factor)
+    m = fit.problem.mask
+    assert fit.correspondence_error == pytest.approx(np.max(np.abs(fit.d_fit[m] / curve[m] - 1)))
+    assert 0 < fit.correspondence_error < 5e-4
+    assert fit.rms_relative < 5e-4 and np.all(np.asarray(fit.se_theta)[fit.problem.free] > 0)
+
+
+@pytest.mark.parametrize(
+    "extra, ratio, match",
+    [
+        (
+            ["time.integrator=explicit", "time.dt=2e-5"],
+            None,
+            "needs time.integrator = 'quasistatic'",
+        ),
+        (
+            ["contact.shear={k_maxwell=1e3, c_maxwell=1e3, k_kelvin=[1e3], c_kelvin=[10.0]}"],
+            None,
+            "fit.shear_ratio = 0 leaves it free",
+        ),
+    ],
+    ids=["explicit", "untied-shear"],
+)
+def test_correspondence_method_refuses_scenes_it_does_not_hold_for(raw, extra, ratio, match):
+    prob = dem.make_problem(raw, T_DATA, np.ones_like(T_DATA), TRUE, ratio, overrides=QS_OV + extra)
+    with pytest.raises(ConfigError, match=re.escape(match)):
+        dem.check_method("correspondence", prob)
+    with pytest.raises(ConfigError, match="fit.method must be one of"):
+        dem.check_method("closed-form", prob)
 
 
 # --------------------------------------------------------------------------- several packings
