@@ -318,8 +318,8 @@ def test_correspondence_method_fits_the_closed_form_and_runs_the_scene_once(
     """fit.method = "correspondence" on the quasi-static lattice, data = the quasi-static run of
     TRUE: the whole pipeline (bulk pre-fit, lattice guess, one factor solve, LM) gives back the
     law within 2e-3 (measured: 9.6e-4, c_kelvin; the closed form is the run to 9.1e-5 at any
-    point, an error the one-decade curve amplifies ~10x), the LM and the standard errors run on the closed
-    form only, the scene is run exactly once (the check run of the fitted law), and the
+    point, an error the one-decade curve amplifies ~10x), the LM and the standard errors run on
+    the closed form only, the scene is run exactly once (the check run of the fitted law), and the
     reported correspondence_error is that run's distance from the closed form (< 5e-4)."""
     d_run = qs_run[1]
     seen, runs = [], []
