@@ -211,20 +211,14 @@ def _noisy(synthetic, noise: float, seed: int) -> np.ndarray:
     return synthetic * (1.0 + noise * np.random.default_rng(seed).standard_normal(synthetic.shape))
 
 
-@pytest.mark.slow
-def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
-    """1 % relative noise on the synthetic curve, 8 seeds, LM from the true law over log
-    k_maxwell and log c_kelvin (the other two held at the truth). The reported standard errors
-    agree with the scatter of the fitted values within a factor 1.8 (8 seeds: the sample
-    standard deviation is itself uncertain by ~27 %; measured ratios 1.28 and 1.22), the fits
-    lie within a few se of the truth, the residual rms is the noise put in, the correlation
-    matrix is a correlation matrix, and a parameter held fixed reports se = 0."""
-    free = ["k_maxwell", "c_kelvin"]
-    prob = dem.make_problem(raw, T_DATA, synthetic, TRUE, None, free=free, overrides=OV)
+def _noise_monte_carlo(prob, clean, seeds: int = 8):
+    """LM from the true law on ``seeds`` curves of ``clean`` with 1 % relative noise; returns
+    the fitted free log parameters and their reported standard errors, (seeds, f) each, after
+    checking each fit's se, correlation matrix and residual rms."""
     idx = np.nonzero(prob.free)[0]
     fits, ses = [], []
-    for seed in range(8):
-        p = prob.with_data(_noisy(synthetic, 0.01, seed))  # shares the compiled LM programs
+    for seed in range(seeds):
+        p = prob.with_data(_noisy(clean, 0.01, seed))  # shares the compiled LM programs
         res = dem.levenberg_marquardt(p, p.theta_fixed, max_iter=3)
         se, corr, cond = dem.uncertainty(p, res.theta)
         assert np.all(se[~prob.free] == 0.0) and np.all(se[idx] > 0) and np.isfinite(cond)
@@ -236,13 +230,30 @@ def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
         assert 0.006 < np.sqrt(res.loss_history[-1]) < 0.014
         fits.append(res.theta)
         ses.append(se)
-    fits, ses = np.array(fits)[:, idx], np.array(ses)[:, idx]
-    z = (fits - dem._theta(TRUE)[idx]) / ses
-    # 16 z-values, t-distributed with 23 dof: all within 4 and most within 2 (measured: max
-    # 3.15, 14 of 16 within 2); se off by 2x would put ~1/3 of them beyond 2
+    return np.array(fits)[:, idx], np.array(ses)[:, idx]
+
+
+def _check_coverage(prob, fits, ses):
+    """The reported standard errors against the scatter of the fits: 16 z-values (8 seeds x 2
+    parameters), t-distributed with 23 dof: all within 4 and most within 2 (se off by 2x would
+    put ~1/3 of them beyond 2); the scatter over the seeds within a factor 1.8 of the mean
+    reported se (8 seeds: the sample standard deviation is itself uncertain by ~27 %)."""
+    z = (fits - dem._theta(TRUE)[prob.free]) / ses
     assert np.all(np.abs(z) < 4.0) and np.mean(np.abs(z) < 2.0) >= 0.75, z
     ratio = np.std(fits, axis=0, ddof=1) / np.mean(ses, axis=0)
     assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
+
+
+@pytest.mark.slow
+def test_standard_errors_match_the_scatter_over_noise_seeds(raw, synthetic):
+    """1 % relative noise on the synthetic (explicit) curve, 8 seeds, LM from the true law over
+    log k_maxwell and log c_kelvin (the other two held at the truth): the reported standard
+    errors cover the scatter (:func:`_check_coverage`; measured: max |z| 3.15, 14 of 16 within
+    2, ratios 1.28 and 1.22), the residual rms is the noise put in, the correlation matrix is
+    a correlation matrix, and a parameter held fixed reports se = 0."""
+    free = ["k_maxwell", "c_kelvin"]
+    prob = dem.make_problem(raw, T_DATA, synthetic, TRUE, None, free=free, overrides=OV)
+    _check_coverage(prob, *_noise_monte_carlo(prob, synthetic))
 
 
 # --------------------------------------------------------------------------- one-solve calibration
@@ -364,6 +375,18 @@ def test_correspondence_method_refuses_scenes_it_does_not_hold_for(raw, extra, r
         dem.check_method("correspondence", prob)
     with pytest.raises(ConfigError, match="fit.method must be one of"):
         dem.check_method("closed-form", prob)
+
+
+@pytest.mark.slow
+def test_quasistatic_standard_errors_match_the_scatter_over_noise_seeds(raw, qs_run):
+    """The same Monte Carlo on the quasi-static lattice (issue 15): 1 % noise on its noise-free
+    run of TRUE, 8 seeds, LM by forward mode through every step's implicit derivative; the
+    reported standard errors cover the scatter (:func:`_check_coverage`; measured: max |z|
+    2.98, 14 of 16 within 2, ratios 1.04 and 1.02; 56 s)."""
+    free = ["k_maxwell", "c_kelvin"]
+    clean = qs_run[1]
+    prob = dem.make_problem(raw, T_DATA, clean, TRUE, None, free=free, overrides=QS_OV)
+    _check_coverage(prob, *_noise_monte_carlo(prob, clean))
 
 
 # --------------------------------------------------------------------------- several packings
