@@ -111,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[120, 250, 500, 1000])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     ap.add_argument("--out", default="benchmarks/results/size_study")
+    ap.add_argument("--set", nargs="*", default=[], help="more scene overrides (key=value)")
     args = ap.parse_args(argv)
 
     import jax
@@ -130,8 +131,8 @@ def main(argv=None) -> int:
     f = load_toml(cfg_path)["fit"]
     raw = load_toml(cfg_path.parent / f["scene"])
     curve = load_curve(data_path(f["data"], cfg_path.parent))
-    sets = [s for s in f["scene_set"] if not s.startswith("packing.")]
-    sets.append("load.mode=compression")
+    sets = [s for s in f["scene_set"] if not s.startswith("packing.n_particles")]
+    sets += ["load.mode=compression"] + args.set
     ramp = next((float(s.split("=")[1]) for s in sets if s.startswith("load.ramp=")), 0.0)
     keep = curve.time >= 2 * ramp
     bulk = fit_bulk((curve.time[keep], curve.compliance[keep]), f["n_kelvin"], starts=4)

@@ -15,7 +15,12 @@ along the first ``dim - 1`` axes and bounded by two plane walls normal to the la
    (prescribed velocity, set by the host between chunks of ``chunk`` steps) moves down at
    ``v_approach`` until both walls carry the load P A (A the lateral area), then holds while
    the packing relaxes (kinetic energy below 1e-2 of the elastic energy and the two wall forces
-   within 10%, or 10 chunks), pushing on slowly if the load drops below P A / 2. P is given as
+   within 10%, or 10 chunks), pushing on slowly if the load drops below P A / 2
+   (``equilibrium=True`` instead: the platen is servoed to P A until the packing is static,
+   kinetic energy below 1e-6 of the elastic one and both walls within 1 % of P A, or 300
+   chunks: a packing at its pressure whose contact network is complete, where the calm hold
+   leaves one that is still rearranging, its contact number and stiffness varying from seed
+   to seed; benchmarks/results/size_study.md). P is given as
    ``pressure`` = P d^(dim-2) / k (d the mean diameter), the typical relative contact overlap
    delta/d of the compressed packing: a larger P jams faster (rearrangements take ~ d sqrt(m /
    (P d^(dim-1)))), the overlaps scale with it.
@@ -80,6 +85,13 @@ __all__ = ["Packing", "make_packing", "slab_fraction", "pair_overlaps"]
 
 # Relative gap left by the overlap removal (pairs and walls), see module docstring, step 4.
 GAP = 1e-6
+# The equilibrium hold (``equilibrium=True``, :func:`_hold_equilibrium`): static when the
+# kinetic energy is below EQ_KINETIC x the elastic one and both walls carry the load within
+# EQ_FORCE; the platen moves by EQ_GAIN x the force error per chunk; at most EQ_HOLD chunks.
+EQ_KINETIC = 1e-6
+EQ_FORCE = 0.01
+EQ_GAIN = 0.5
+EQ_HOLD = 300
 _INSERT = {2: 0.45, 3: 0.30}  # default insertion fractions
 _GUESS = {2: 0.82, 3: 0.62}  # final fractions assumed to size the lateral box for ``aspect``
 
@@ -287,10 +299,11 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
         narrow=cfg["final_pressure"] * height,
         k_guess=f_high / (cfg["pressure"] * height),
         t_chunk=(chunk // n_rec) * n_rec * scene.dt,
+        equilibrium=cfg["equilibrium"],
     )
     ph = _Phase(v=-v_a)
     steps, grown, history = 0, 0, {}
-    while steps < max_steps and ph.name != "done":
+    while steps < max_steps and ph.name not in ("done", "unsettled"):
         wv = system.walls.velocity.at[1, -1].set(ph.v)
         system = system._replace(walls=system.walls._replace(velocity=wv))
         new, rec = roll(material, system)
@@ -309,6 +322,7 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
             f_mean=0.5 * float(np.mean(rec["f_top"]) + np.mean(rec["f_bottom"])),
             calm=last["kinetic"] < 1e-2 * max(last["elastic"], 1e-300),
             z=float(system.walls.origin[1, -1]),
+            still=last["kinetic"] < EQ_KINETIC * max(last["elastic"], 1e-300),
         )
         history[ph.name] = steps
         ph, quench = _advance(ph, rd, goal)
@@ -318,6 +332,7 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
     converged = ph.name == "done"
     info = {
         "steps": steps,
+        "hold_chunks": ph.held,
         "phase_steps": history,
         "unload_iterations": len(ph.points),
         "pressure_mean": rd.f_mean / f_high * cfg["pressure"],
@@ -328,7 +343,14 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
         "pressure_bottom": rd.f_bottom / f_high * cfg["pressure"],
         "residual_overlap": last["rho_max"],
     }
-    if not converged:
+    if ph.name == "unsettled":
+        warnings.warn(
+            f"packing: not in equilibrium after {EQ_HOLD} hold chunks (packing.equilibrium): "
+            f"walls at {info['pressure_top']:.3g} and {info['pressure_bottom']:.3g} of the "
+            f"pressure {cfg['pressure']:.3g}; raise packing.pressure (it jams faster)",
+            stacklevel=3,
+        )
+    elif not converged:
         warnings.warn(
             f"packing: compression did not finish within {max_steps} steps (phase {ph.name}); "
             "raise packing.max_steps",
@@ -350,6 +372,7 @@ class _Targets(NamedTuple):
     narrow: float
     k_guess: float
     t_chunk: float
+    equilibrium: bool = False
 
 
 class _Phase(NamedTuple):
@@ -374,6 +397,7 @@ class _Reading(NamedTuple):
     f_mean: float
     calm: bool
     z: float
+    still: bool = False  # kinetic < EQ_KINETIC x the elastic energy (the equilibrium hold)
 
 
 def _advance(ph: _Phase, rd: _Reading, goal: _Targets) -> tuple[_Phase, bool]:
@@ -392,6 +416,8 @@ def _advance(ph: _Phase, rd: _Reading, goal: _Targets) -> tuple[_Phase, bool]:
         if ft >= 1.0 and fb >= 0.5:
             return ph._replace(name="hold", v=0.0), False
         return ph, False
+    if ph.name == "hold" and goal.equilibrium:
+        return _hold_equilibrium(ph, rd, goal), False
     if ph.name == "hold":
         held, v = ph.held + 1, (-0.2 * goal.v_approach if ft < 0.5 else 0.0)
         settled = v == 0.0 and ((rd.calm and abs(fb / ft - 1.0) < 0.1) or held >= 10)
@@ -414,6 +440,22 @@ def _advance(ph: _Phase, rd: _Reading, goal: _Targets) -> tuple[_Phase, bool]:
         return ph._replace(name="done", points=points), False
     z_goal = _next_platen_z(points, f_low, goal.k_guess)
     return ph._replace(points=points, v=(z_goal - rd.z) / goal.t_chunk, relax=0), False
+
+
+def _hold_equilibrium(ph: _Phase, rd: _Reading, goal: _Targets) -> _Phase:
+    """The hold of ``equilibrium=True``: the platen servoed to the high load (each chunk it
+    moves by EQ_GAIN x the force error / the stiffness guess) until the packing is static
+    (kinetic < EQ_KINETIC x elastic energy) with both walls within EQ_FORCE of the load, or
+    EQ_HOLD chunks (then done, not converged: the caller warns)."""
+    held = ph.held + 1
+    err = (rd.f_mean - goal.f_high) / goal.f_high
+    both = max(abs(rd.f_top - goal.f_high), abs(rd.f_bottom - goal.f_high)) / goal.f_high
+    if rd.still and both < EQ_FORCE:
+        return ph._replace(name="done", held=held, v=0.0)
+    if held >= EQ_HOLD:
+        return ph._replace(name="unsettled", held=held, v=0.0)
+    dz = EQ_GAIN * err * goal.f_high / goal.k_guess  # loaded too much: dz > 0, the platen rises
+    return ph._replace(held=held, v=dz / goal.t_chunk)
 
 
 def _next_platen_z(points, f_target, k_guess):
@@ -457,6 +499,7 @@ def make_packing(
     v_approach: float = 0.05,
     chunk: int = 200,
     cache: bool = True,
+    equilibrium: bool = False,
 ) -> Packing:
     """A random dense packing at rest between two walls (see the module docstring).
 
@@ -477,6 +520,9 @@ def make_packing(
       v_approach: platen speed on the approach, mean radii per reduced time unit sqrt(m/k).
       chunk: steps per host check.
       cache: reuse a packing made earlier in this process with the same arguments.
+      equilibrium: hold the platen at the load ``pressure`` until the packing is static
+        (module docstring, step 3) instead of until calm: False (default) keeps the packings
+        of earlier versions.
 
     Returns:
       :class:`Packing` (copies of the cached arrays).
@@ -517,6 +563,7 @@ def make_packing(
         "max_steps": int(max_steps),
         "v_approach": float(v_approach),
         "chunk": int(chunk),
+        "equilibrium": bool(equilibrium),
     }
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     key = (

@@ -148,3 +148,56 @@ def test_compression_phases():
     assert ph.name == "done" and not quench and len(ph.points) == 2
     kept = pk._advance(pk._Phase("hold"), read(1.0), goal._replace(keep=True))[0]
     assert kept.name == "done" and kept.points == ()
+
+
+def test_equilibrium_hold_servoes_the_platen_to_the_load():
+    """packing.equilibrium: the hold moves the platen by EQ_GAIN x the force error / the
+    stiffness guess per chunk (up when overloaded, down when underloaded), ends when static
+    with both walls within EQ_FORCE of the load, and gives up (unsettled) after EQ_HOLD chunks."""
+    goal = pk._Targets(
+        v_approach=0.05, keep=True, f_high=1.0, f_low=0.01, narrow=1e-4, k_guess=0.5,
+        t_chunk=10.0, equilibrium=True,
+    )  # fmt: skip
+
+    def read(f, still=False):
+        return pk._Reading(f_top=f, f_bottom=f, f_mean=f, calm=True, z=20.0, still=still)
+
+    hold = pk._Phase("hold")
+    up = pk._advance(hold, read(1.2), goal)[0]
+    assert up.name == "hold" and up.v == pytest.approx(pk.EQ_GAIN * 0.2 / 0.5 / 10.0)
+    assert pk._advance(hold, read(0.9), goal)[0].v < 0.0
+    assert pk._advance(hold, read(1.005), goal)[0].name == "hold"  # balanced, still moving
+    assert pk._advance(hold, read(1.02, still=True), goal)[0].name == "hold"  # 2 % off
+    assert pk._advance(hold, read(1.005, still=True), goal)[0].name == "done"
+    late = hold._replace(held=pk.EQ_HOLD - 1)
+    assert pk._advance(late, read(1.3), goal)[0].name == "unsettled"
+
+
+def _constraint_ratio(p) -> float:
+    """Contacts (particle-particle and particle-wall, overlap > 0) over the degrees of freedom
+    dim x (non-rattlers): at least 1 for a frictionless packing in static equilibrium
+    (isostatic counting, Z >= 2 dim; O'Hern et al. 2003: the excess ~ sqrt(pressure))."""
+    n = len(p.radius)
+    i, j = np.triu_indices(n, 1)
+    touch = pk.pair_overlaps(p.pos, p.radius, p.box[:-1]) > 0
+    z_w = (p.pos[:, -1] - p.radius < p.bottom).astype(int)
+    z_w += (p.pos[:, -1] + p.radius > p.top).astype(int)
+    z = np.bincount(i[touch], minlength=n) + np.bincount(j[touch], minlength=n) + z_w
+    dim = p.pos.shape[1]
+    return (int(touch.sum()) + int(z_w.sum())) / (dim * int(np.sum(z > 0)))
+
+
+def test_equilibrium_packing_is_static_at_its_pressure_with_a_complete_network():
+    """A frictionless packing in static equilibrium under a load has at least the isostatic
+    contact number 2 dim on its non-rattlers (O'Hern et al. 2003: Z - Z_iso ~ sqrt(pressure)),
+    :func:`_constraint_ratio` >= 1. The equilibrium hold gets there, both walls within 1 % of
+    the load; the calm hold of the same seed stops while the packing still rearranges, below
+    it (measured, 150 spheres: 1.096 against 0.853; 2D relaxes faster: 80 discs 1.08 and
+    1.006)."""
+    kw = dict(seed=1, overlaps="keep", cache=False)
+    eq = pk.make_packing(3, 150, 1e-3, 0.2, equilibrium=True, **kw)
+    calm = pk.make_packing(3, 150, 1e-3, 0.2, **kw)
+    assert eq.info["converged"]
+    for side in ("pressure_top", "pressure_bottom"):
+        assert eq.info[side] == pytest.approx(3e-3, rel=pk.EQ_FORCE)
+    assert _constraint_ratio(eq) >= 1.0 > _constraint_ratio(calm)

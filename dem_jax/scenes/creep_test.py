@@ -123,6 +123,9 @@ def schema() -> dict:
             str, "keep", choices=("keep", "remove"), doc="force-free reference: see the module"
         ),
         "max_steps": Field(int, 60000, positive=True, doc="cap on the packing's engine steps"),
+        "equilibrium": Field(
+            bool, False, doc="hold at the pressure until static (else until calm: see packing)"
+        ),
     }
     s["load"] = {
         "mode": Field(str, "shear", choices=MODES),
@@ -153,6 +156,7 @@ def packing_from_cfg(cfg: dict) -> pk.Packing:
                 final_pressure=p["final_pressure"],
                 overlaps=p["overlaps"],
                 max_steps=p["max_steps"],
+                equilibrium=p["equilibrium"],
             )
     except ValueError as e:
         raise ConfigError(f"packing: {e}") from None
