@@ -202,3 +202,43 @@ def test_config_errors_name_the_key():
         scenes.build(config(2, "shear", "packing.overlaps=remove"))
     with pytest.raises(ConfigError, match="load.mode"):
         config(2, "torsion")
+
+
+@pytest.mark.parametrize("mode", ["compression", "shear"])
+def test_interior_strain_is_the_slab_gradient_of_an_affine_field(mode):
+    """load.strain = "interior": the recorded interior_strain of positions moved by an affine
+    field u = e z (along z in compression, x in shear) plus a rigid shift is e (the sign of
+    the plate strain: compressed positive), to round-off; the particles within a diameter of
+    a plate do not enter (moving them changes nothing), and a lateral shift across the
+    periodic side is seen through the minimum image."""
+    s = setup(2, mode, "load.strain=interior")
+    axis = 0 if mode == "shear" else 1
+    pos0 = np.asarray(s.system.pos)
+    z0, h0 = pos0[:, 1], s.sim.scene.box[-1]
+    d = 2 * np.mean(s.sim.scene.radius)
+    e = 1e-4
+    u = np.zeros_like(pos0)
+    u[:, axis] = (e if mode == "shear" else -e) * z0 + 3e-7
+    near = (z0 < d) | (z0 > h0 - d)
+    u[near, axis] += 1e-5  # the plates' layers: ignored
+    moved = pos0 + u
+    if mode == "shear":  # a particle carried across the periodic side
+        moved[0, 0] += s.sim.scene.box[0]
+    rec = s.measure(s.material, s.system._replace(pos=jax.numpy.asarray(moved)))
+    assert float(rec["interior_strain"]) == pytest.approx(e, rel=1e-9)
+    assert near.any() and (~near).sum() >= ctm.MIN_INTERIOR
+    rest = s.measure(s.material, s.system)
+    assert abs(float(rest["interior_strain"])) < 1e-15
+
+
+def test_interior_strain_runs_and_is_refused_on_a_thin_sample():
+    """The interior strain of a compression creep run: positive, and under the plate strain
+    (the plates' boundary layers, with fewer contacts, are the softer part of the gap); a
+    sample too thin for a central slab is refused naming the key."""
+    out = curves(2, "compression", "load.strain=interior")[0]
+    t = out["time"]
+    late = t >= 1.5 * RAMP
+    assert np.all(out["strain"][late] > 0)
+    assert np.all(out["strain"][late] < out["plate_strain"][late])
+    with pytest.raises(ConfigError, match="load.strain = 'interior'"):
+        scenes.build(config(2, "compression", "load.strain=interior", "packing.n_particles=12"))

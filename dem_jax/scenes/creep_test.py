@@ -89,10 +89,15 @@ from dem_jax.simulate import (
     check_dt,
     check_material,
     energies,
+    positions,
 )
+from dem_jax.space import displacement_fn
 from dem_jax.walls import PlaneWall
 
 MODES = ("compression", "shear")
+STRAINS = ("plates", "interior")
+# load.strain = "interior": the fewest particles in the central slab that define its strain
+MIN_INTERIOR = 8
 # default packing pressures (relative overlaps): the 2D packing, nearer isostatic, needs a
 # larger reference overlap for a linear shear response (25 -> 50 Pa: 2% at 5e-3, 8% at 3e-3)
 PRESSURE = {2: 5e-3, 3: 3e-3}
@@ -131,6 +136,12 @@ def schema() -> dict:
         "mode": Field(str, "shear", choices=MODES),
         **ld.schema("applied stress, Pa (shear or compressive)", 0.05),
         "platen_mass": Field(float, 0.0, nonneg=True, doc="kg (0: the mass of one layer)"),
+        "strain": Field(
+            str,
+            "plates",
+            choices=STRAINS,
+            doc="plates: from the plate gap; interior: the central slab's displacement gradient",
+        ),
     }
     return s
 
@@ -244,19 +255,50 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
         group = creep_group(rec, mode, history, area, h0, pack, ref_overlap)
         return {"creep": {**group, **quasistatic.creep_records(rec, every)}}
 
-    measure = make_measure(scene, mode, h0)
+    interior = None if load["strain"] == "plates" else (interior_weights(pack, h0), pos0)
+    measure = make_measure(scene, mode, h0, interior)
     every = cfg["time"]["record_every"]
 
     def compliance(rec):  # traceable: what fitting.dem differentiates (strain / reference stress)
-        return rec["plate_displacement"] / h0 / sigma
+        return strain_of(rec, h0) / sigma
 
     return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg, compliance)
 
 
-def make_measure(scene: Scene, mode: str, h0: float):
-    """``measure(material, system)``: time, plate displacement and forces, energies, overlap."""
+def interior_weights(pack: pk.Packing, h0: float) -> np.ndarray:
+    """(P,) weights c_i, sum c_i = 0, whose sum c_i u_i over the particles' displacements u_i
+    along one axis is the least-squares slope du/dz of the particles of the central slab (z0
+    at least one mean diameter from both plates; c_i = 0 outside it) at the packing's z0:
+    the strain of the sample's interior, free of the plates' boundary layers (``load.strain =
+    "interior"``). ConfigError when the slab holds fewer than MIN_INTERIOR particles."""
+    z0 = np.asarray(pack.pos, float)[:, -1]
+    d = 2.0 * float(np.mean(pack.radius))
+    inside = (z0 >= d) & (z0 <= h0 - d)
+    if inside.sum() < MIN_INTERIOR:
+        raise ConfigError(
+            f"load.strain = 'interior': only {int(inside.sum())} particles lie one mean "
+            f"diameter or more from both plates (plate gap {h0 / d:.3g} diameters; at least "
+            f"{MIN_INTERIOR} needed); raise packing.n_particles or use load.strain = 'plates'"
+        )
+    zc = np.where(inside, z0 - z0[inside].mean(), 0.0)
+    return zc / np.sum(zc**2)
+
+
+def strain_of(rec, h0: float):
+    """The recorded strain (traceable): ``interior_strain`` when the scene measures it
+    (``load.strain = "interior"``), else the plate displacement over the gap H0."""
+    return rec["interior_strain"] if "interior_strain" in rec else rec["plate_displacement"] / h0
+
+
+def make_measure(scene: Scene, mode: str, h0: float, interior=None):
+    """``measure(material, system)``: time, plate displacement and forces, energies, overlap;
+    with ``interior = (weights, pos0)`` (:func:`interior_weights`, the positions at t = 0
+    (P, dim) m) also ``interior_strain``: the central slab's displacement gradient from pos0
+    (compression: -du_z/dz, positive when compressed, as the plate strain; shear: du_x/dz)."""
     axis = 0 if mode == "shear" else scene.dim - 1
     m_w = scene.walls[1].mass
+    offset = displacement_fn(scene.box, scene.periodic)  # lateral axes: minimum image
+    sign = 1.0 if mode == "shear" else -1.0
 
     def measure(mat, s):
         r_mean = jnp.mean(s.particles.radius)
@@ -284,6 +326,10 @@ def make_measure(scene: Scene, mode: str, h0: float):
         }
         if s.solver is not None:
             out.update(quasistatic.measure(s))
+        if interior is not None:
+            weights, pos0 = interior
+            u = offset(jnp.asarray(pos0, s.pos.dtype), positions(s))[:, axis]
+            out["interior_strain"] = sign * jnp.sum(jnp.asarray(weights, u.dtype) * u)
         return out
 
     return measure
@@ -293,7 +339,7 @@ def creep_group(rec, mode, history, area, height, pack, ref_overlap) -> dict:
     """The ``/creep`` group from the records (NumPy); ``history``: the applied
     :class:`dem_jax.load_history.LoadHistory` (Pa)."""
     t = np.asarray(rec["time"])
-    strain = np.asarray(rec["plate_displacement"]) / height
+    strain = np.asarray(strain_of(rec, height))
     stress = np.asarray(ld.stress_at(history, t))
     ke, pe = np.asarray(rec["kinetic_energy"]), np.asarray(rec["elastic_energy"])
     ratio = np.divide(ke, pe, out=np.full_like(ke, np.inf), where=pe > 0)
@@ -302,6 +348,7 @@ def creep_group(rec, mode, history, area, height, pack, ref_overlap) -> dict:
         "strain": strain,
         "stress": stress,
         "compliance": ld.compliance(history, t, strain),
+        "plate_strain": np.asarray(rec["plate_displacement"]) / height,
         "measured_stress": np.asarray(rec["plate_force"]) / area,
         "normal_stress": np.asarray(rec["plate_normal_force"]) / area,
         "kinetic_to_elastic": ratio,
