@@ -17,7 +17,7 @@ along the first ``dim - 1`` axes and bounded by two plane walls normal to the la
    the packing relaxes (kinetic energy below 1e-2 of the elastic energy and the two wall forces
    within 10%, or 10 chunks), pushing on slowly if the load drops below P A / 2
    (``equilibrium=True`` instead: the platen is servoed to P A until the packing is static,
-   kinetic energy below 1e-6 of the elastic one and both walls within 1 % of P A, or 300
+   kinetic energy below 1e-6 of the elastic one and both walls within 1 % of P A, or 600
    chunks: a packing at its pressure whose contact network is complete, where the calm hold
    leaves one that is still rearranging, its contact number and stiffness varying from seed
    to seed; benchmarks/results/size_study.md). P is given as
@@ -91,7 +91,7 @@ GAP = 1e-6
 EQ_KINETIC = 1e-6
 EQ_FORCE = 0.01
 EQ_GAIN = 0.5
-EQ_HOLD = 300
+EQ_HOLD = 600
 _INSERT = {2: 0.45, 3: 0.30}  # default insertion fractions
 _GUESS = {2: 0.82, 3: 0.62}  # final fractions assumed to size the lateral box for ``aspect``
 
@@ -342,12 +342,15 @@ def _compress(pos, radius, lateral, height, cfg: dict, dtype):
         "pressure_top": rd.f_top / f_high * cfg["pressure"],
         "pressure_bottom": rd.f_bottom / f_high * cfg["pressure"],
         "residual_overlap": last["rho_max"],
+        "kinetic_to_elastic": last["kinetic"] / max(last["elastic"], 1e-300),
     }
     if ph.name == "unsettled":
         warnings.warn(
-            f"packing: not in equilibrium after {EQ_HOLD} hold chunks (packing.equilibrium): "
-            f"walls at {info['pressure_top']:.3g} and {info['pressure_bottom']:.3g} of the "
-            f"pressure {cfg['pressure']:.3g}; raise packing.pressure (it jams faster)",
+            f"packing: not static after {EQ_HOLD} hold chunks (packing.equilibrium): kinetic "
+            f"energy {info['kinetic_to_elastic']:.2g} of the elastic one (static: < "
+            f"{EQ_KINETIC:g}), walls at {info['pressure_top'] / cfg['pressure']:.3f} and "
+            f"{info['pressure_bottom'] / cfg['pressure']:.3f} x the pressure; the packing is "
+            "used as it is",
             stacklevel=3,
         )
     elif not converged:

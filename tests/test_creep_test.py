@@ -242,3 +242,19 @@ def test_interior_strain_runs_and_is_refused_on_a_thin_sample():
     assert np.all(out["strain"][late] < out["plate_strain"][late])
     with pytest.raises(ConfigError, match="load.strain = 'interior'"):
         scenes.build(config(2, "compression", "load.strain=interior", "packing.n_particles=12"))
+
+
+def test_interior_weights_leave_out_the_rattlers_and_the_plate_layers():
+    """The slab weights are a least-squares slope (sum c = 0, sum c z0 = 1) over the held
+    particles of the central slab only: a rattler (no contact at t = 0: no contact sets its
+    position) and the particles within a diameter of a plate get 0."""
+    s = setup(2, "compression")
+    pack = ctm.packing_from_cfg(config(2, "compression"))
+    h0 = s.sim.scene.box[-1]
+    held = ctm.held_particles(s.system)
+    held[np.argsort(np.abs(pack.pos[:, -1] - h0 / 2))[:2]] = False  # two mid-slab "rattlers"
+    c = ctm.interior_weights(pack, h0, held)
+    z0 = pack.pos[:, -1]
+    d = 2 * np.mean(pack.radius)
+    assert np.all(c[~held] == 0) and np.all(c[(z0 < d) | (z0 > h0 - d)] == 0)
+    assert abs(np.sum(c)) < 1e-9 * np.max(np.abs(c)) and np.sum(c * z0) == pytest.approx(1.0)

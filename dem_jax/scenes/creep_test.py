@@ -255,7 +255,10 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
         group = creep_group(rec, mode, history, area, h0, pack, ref_overlap)
         return {"creep": {**group, **quasistatic.creep_records(rec, every)}}
 
-    interior = None if load["strain"] == "plates" else (interior_weights(pack, h0), pos0)
+    interior = None
+    if load["strain"] == "interior":  # rattlers out: particles with no contact at t = 0
+        held = None if pack.overlaps == "remove" else held_particles(system)
+        interior = (interior_weights(pack, h0, held), pos0)
     measure = make_measure(scene, mode, h0, interior)
     every = cfg["time"]["record_every"]
 
@@ -265,23 +268,37 @@ def build(cfg: dict, dtype=np.float64, packing: pk.Packing | None = None) -> Set
     return Setup(sim, material, system, n_steps(cfg), every, measure, post, cfg, compliance)
 
 
-def interior_weights(pack: pk.Packing, h0: float) -> np.ndarray:
+def interior_weights(pack: pk.Packing, h0: float, held=None) -> np.ndarray:
     """(P,) weights c_i, sum c_i = 0, whose sum c_i u_i over the particles' displacements u_i
     along one axis is the least-squares slope du/dz of the particles of the central slab (z0
     at least one mean diameter from both plates; c_i = 0 outside it) at the packing's z0:
     the strain of the sample's interior, free of the plates' boundary layers (``load.strain =
-    "interior"``). ConfigError when the slab holds fewer than MIN_INTERIOR particles."""
+    "interior"``). ``held`` (P,) bool: the particles that take part (default all); the scene
+    leaves out the rattlers, whose position no contact sets (measured: one drifted 13x the
+    plate displacement in a 3000 s quasi-static creep, moving the slab's slope by 25 %).
+    ConfigError when the slab holds fewer than MIN_INTERIOR particles."""
     z0 = np.asarray(pack.pos, float)[:, -1]
     d = 2.0 * float(np.mean(pack.radius))
     inside = (z0 >= d) & (z0 <= h0 - d)
+    if held is not None:
+        inside &= np.asarray(held, bool)
     if inside.sum() < MIN_INTERIOR:
         raise ConfigError(
-            f"load.strain = 'interior': only {int(inside.sum())} particles lie one mean "
-            f"diameter or more from both plates (plate gap {h0 / d:.3g} diameters; at least "
-            f"{MIN_INTERIOR} needed); raise packing.n_particles or use load.strain = 'plates'"
+            f"load.strain = 'interior': only {int(inside.sum())} particles (with a contact) lie "
+            f"one mean diameter or more from both plates (plate gap {h0 / d:.3g} diameters; at "
+            f"least {MIN_INTERIOR} needed); raise packing.n_particles or use load.strain = "
+            "'plates'"
         )
     zc = np.where(inside, z0 - z0[inside].mean(), 0.0)
     return zc / np.sum(zc**2)
+
+
+def held_particles(system: System) -> np.ndarray:
+    """(P,) bool: the particles with at least one contact (another particle or a wall)."""
+    n = np.sum(np.asarray(system.contacts.delta) > 0, axis=0)
+    if system.wall_contacts is not None:
+        n = n + np.sum(np.asarray(system.wall_contacts.delta) > 0, axis=0)
+    return n > 0
 
 
 def strain_of(rec, h0: float):
