@@ -491,6 +491,30 @@ def test_reported_spread_is_the_std_of_the_packings_fitted_alone(ct_raw, joint, 
     assert np.all(se < 1e-3 * s)
 
 
+@pytest.mark.slow
+def test_correspondence_joint_fit_equals_the_simulation_joint_fit(ct_raw, joint, ct_data):
+    """fit.method = "correspondence" over the same two packings and data: the joint law is the
+    simulated joint fit's within 5e-3 (measured: 3.4e-3 on c_kelvin, 6e-4 or less on the
+    others), and CT_TRUE's: the data are quasi-static runs on a coarse time grid (dt up to the
+    Kelvin time), which the closed form leaves out (the runs differ from it by <= 5.0e-4, an
+    error the fit amplifies on its least determined parameter). The spread is the geometry
+    factors' relative spread exactly (each packing's own fit on the closed form scales every k
+    and c by its factor), and each packing is run once with the joint law."""
+    _, factors, data = ct_data
+    corr = dem.fit_dem(
+        ct_raw, CT_T, data, n_kelvin=1, overrides=CT_OV, max_iter=6, seeds=SEEDS, seed_iter=6,
+        method="correspondence",
+    )  # fmt: skip
+    np.testing.assert_allclose(_values(corr.normal), _values(joint.normal), rtol=5e-3)
+    np.testing.assert_allclose(_values(corr.normal), _values(CT_TRUE), rtol=5e-3)
+    g = np.asarray(corr.geometry_factor)
+    np.testing.assert_allclose(g, factors, rtol=1e-9)  # the solve's law: exact to ~1e-12
+    spread = np.std(g, ddof=1) / np.mean(g)
+    np.testing.assert_allclose(_values(corr.normal_spread), spread, rtol=1e-6)
+    assert corr.correspondence_error < 1e-3
+    np.testing.assert_allclose(corr.d_fit, joint.d_fit, rtol=2e-3)
+
+
 @pytest.mark.parametrize("seeds", [[0], [0, 0], [0, -1], [0, 1.5], "0,1", [True, 2], 3])
 def test_bad_seeds_name_the_key(seeds):
     with pytest.raises(dem.ConfigError, match=r"fit\.seeds"):
