@@ -35,8 +35,8 @@ earliest time that matters. For step data this first-order shift is how the scen
 accounted for; exactly, by superposition, the ramped response is the convolution of J with the
 ramp (:func:`dem_jax.creep.history_response`), which differs from J(t - t_r/2) by O(t_r^2 J'').
 Measured over t >= 2 t_r (max relative): 4.2e-4 for the PEG 1500 law with the 10 s ramp of
-configs/fit_dem_peg1500_explicit.toml, 4.8e-4 for configs/creep_test.toml's law with its 0.05 s ramp,
-1.8e-3 for configs/lattice_creep.toml (0.02 s ramp against its 0.01 s Kelvin unit).
+configs/fit_dem_peg1500_explicit.toml, 4.8e-4 for configs/creep_test.toml's law with its 0.05 s
+ramp, 1.8e-3 for configs/lattice_creep.toml (0.02 s ramp against its 0.01 s Kelvin unit).
 
 Data with a stress history (a ``stress_Pa`` column that changes: creep then recovery, stepped
 loads): the scene runs the data's own history (``load.history``, :func:`history_load`) in place

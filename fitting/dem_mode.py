@@ -29,6 +29,8 @@ again at every law the fit simulates (docs/stability.md).
 Output: one JSON line with ``normal`` and ``shear`` laws (k_maxwell, c_maxwell, k_kelvin,
 c_kelvin, SI), ``normal_se`` (their Gauss–Newton standard errors, :func:`fitting.dem.uncertainty`),
 ``correlation`` / ``param_names`` (free parameters), ``rms_residual`` (1/Pa) of the bulk curve,
+``rms_relative`` (relative; several packings: over every packing's points) and
+``rms_relative_mean`` (the packings' mean curve; one packing: = rms_relative),
 ``geometry_factor`` (m, the packing's bulk / contact compliance: :func:`fitting.dem.
 geometry_factor`, ``geometry_factor_source`` "solve" or "run"; ``geometry_factor_run``: the
 fitted run's ratio, :func:`fitting.dem.run_factor`),
@@ -124,6 +126,12 @@ def seeds_of(f: dict) -> list | None:
     return None if f["seeds"] is None else dem.check_seeds(f["seeds"])
 
 
+def _rms_relative(member, d_mean) -> float:
+    """Relative rms residual of the packings' mean curve over the points the fit uses."""
+    r = member.relative(d_mean)[member.mask]
+    return float(np.sqrt(np.mean(r**2)))
+
+
 def _law(p):
     from fitting import dem
 
@@ -215,6 +223,9 @@ def run_dem(cfg: dict, data: Path, out: Path, progress=None) -> dict:
         "param_names": fit.param_names,
         "rms_residual": fit.rms_residual,
         "rms_relative": fit.rms_relative,
+        # several packings: the mean curve's (fit/compliance_per_Pa); rms_relative is over every
+        # packing's points, their spread included
+        "rms_relative_mean": _rms_relative(prob.members[0], d_fit) if joint else fit.rms_relative,
         "n_kelvin": prob.n_kelvin,
         "calibration_factor": fit.calibration_factor,
         "geometry_factor": json_safe(fit.geometry_factor),

@@ -119,7 +119,9 @@ plot = false
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("k_maxwell", "c_maxwell", "k_kelvin", "c_kelvin"):
         assert key in out["normal"]
-    assert out["rms_relative"] < 0.01
+    assert out["rms_relative"] < 0.01 and out["rms_relative_mean"] == out["rms_relative"]
+    # an explicit scene: no factor solved, so no correspondence check
+    assert out["method"] == "simulation" and out["correspondence_error"] is None
     fitted = np.array([out["normal"]["k_maxwell"], *out["normal"]["k_kelvin"]])
     np.testing.assert_allclose(fitted, [1e3, 2e3], rtol=0.02)
     # uncertainty: same shape as the law, the CLI's numbers are the library's
@@ -582,6 +584,12 @@ def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
             np.testing.assert_allclose(np.exp(g[f"seeds/{s}/theta"][()]), own, rtol=1e-9)
         np.testing.assert_allclose(g["compliance_per_Pa"][()], curves.mean(axis=0), 1e-9)
         assert "size_convergence" not in g
+        assert g.attrs["method"] == "simulation"
+    m = joint.problem.members[0].mask
+    mean_rms = np.sqrt(np.mean((curves.mean(axis=0)[m] / data[m] - 1) ** 2))
+    assert out["rms_relative_mean"] == pytest.approx(mean_rms, rel=1e-6)
+    assert out["rms_relative_mean"] < 0.01 < out["rms_relative"]  # the spread is in the latter
+    assert 0 < out["correspondence_error"] < 1e-3  # quasi-static: the factor was solved
 
 
 @pytest.mark.slow
