@@ -588,7 +588,9 @@ def test_cli_joint_fit_reports_the_packings(tmp_path, joint, ct_data, capsys):
     m = joint.problem.members[0].mask
     mean_rms = np.sqrt(np.mean((curves.mean(axis=0)[m] / data[m] - 1) ** 2))
     assert out["rms_relative_mean"] == pytest.approx(mean_rms, rel=1e-6)
-    assert out["rms_relative_mean"] < 0.01 < out["rms_relative"]  # the spread is in the latter
+    # the data are the packings' contraharmonic mean (ct_data): the mean curve sits cv^2 ~ 3 %
+    # below it, each packing ~ +-18 % off it (the spread)
+    assert out["rms_relative_mean"] < 0.05 < 0.1 < out["rms_relative"]
     assert 0 < out["correspondence_error"] < 1e-3  # quasi-static: the factor was solved
 
 
