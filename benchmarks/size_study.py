@@ -14,8 +14,12 @@ solve (with its compile) per (size, seed).
 
 Writes OUT.csv (one row per packing) and OUT.md (command, machine, load, the table per size:
 mean, relative std (ddof = 1), min, max of alpha_eff, the change of the mean from the previous
-size, and the seconds per packing). The scene is the fit config's (default
+size, and the seconds per packing; and the contact law each packing's alpha_eff gives,
+``fitting.dem.contact_from_bulk(bulk fit, alpha_eff)``, averaged per size: what the fit returns
+to the ramp's first-order shift, docs/fitting.md). The scene is the fit config's (default
 configs/fit_dem_peg1500_qs.toml: its scene and fit.scene_set, the data's compression test).
+``--report``: rewrite OUT.md from OUT.csv (keeping OUT.md's command, date and machine lines),
+no packing built.
 """
 
 from __future__ import annotations
@@ -77,7 +81,37 @@ def table(rows: list[dict]) -> list[dict]:
     return out
 
 
-def write_md(path: Path, cmd: str, info: dict, load: tuple, start: str, rows, config) -> None:
+def law_table(rows: list[dict], bulk) -> list[str]:
+    """Markdown rows: per size, the mean over seeds of the law contact_from_bulk(bulk, alpha)."""
+    from fitting import dem
+
+    out = [
+        "| N | k_maxwell (N/m) | c_maxwell (N s/m) | k_kelvin (N/m) | c_kelvin (N s/m) |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for n in sorted({r["n_particles"] for r in rows}):
+        laws = [
+            dem.law_dict(dem.contact_from_bulk(bulk, r["geometry_factor_m"]))
+            for r in rows
+            if r["n_particles"] == n
+        ]
+        mean = {k: np.mean([law[k] for law in laws], axis=0) for k in laws[0]}
+        kk = ", ".join(f"{x:.4g}" for x in mean["k_kelvin"])
+        ck = ", ".join(f"{x:.4g}" for x in mean["c_kelvin"])
+        out.append(f"| {n} | {mean['k_maxwell']:.4g} | {mean['c_maxwell']:.4g} | {kk} | {ck} |")
+    return out
+
+
+def header(cmd: str, info: dict, load: tuple, start: str) -> list[str]:
+    return [
+        f"- command: `{cmd}`",
+        f"- date: {start}; load average at start {load[0]}, at end {load[1]}",
+        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']} "
+        f"({info['backend']}), Python {info['python']}",
+    ]
+
+
+def write_md(path: Path, head: list[str], rows, config, bulk) -> None:
     lines = [
         "# Size study: the geometry factor of the fit's packings",
         "",
@@ -85,11 +119,8 @@ def write_md(path: Path, cmd: str, info: dict, load: tuple, start: str, rows, co
         "principle every fitted k and c of a packing is the bulk law / alpha_eff, so the spread",
         "and the size trend of alpha_eff are those of the fitted normal law). Real measurements.",
         "",
-        f"- command: `{cmd}`",
+        *head,
         f"- scene: {config} (its scene and fit.scene_set; compression)",
-        f"- date: {start}; load average at start {load[0]}, at end {load[1]}",
-        f"- machine: nproc = {info['nproc']}, CPU: {info['cpu']}; jax {info['jax']} "
-        f"({info['backend']}), Python {info['python']}",
         "",
         "| N | seeds | mean alpha_eff (m) | spread (rel. std) | min (m) | max (m) "
         "| mean vs previous N | s per packing |",
@@ -102,6 +133,11 @@ def write_md(path: Path, cmd: str, info: dict, load: tuple, start: str, rows, co
             f"{100 * r['spread']:.1f} % | {r['min_m']:.4e} | {r['max_m']:.4e} | {change} | "
             f"{r['seconds']:.0f} |"
         )
+    lines += [
+        "",
+        "The contact law per size (mean over the seeds; every k and c has alpha's spread):",
+    ]
+    lines += ["", *law_table(rows, bulk)]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -112,6 +148,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     ap.add_argument("--out", default="benchmarks/results/size_study")
     ap.add_argument("--set", nargs="*", default=[], help="more scene overrides (key=value)")
+    ap.add_argument("--report", action="store_true", help="rewrite OUT.md from OUT.csv")
     args = ap.parse_args(argv)
 
     import jax
@@ -135,11 +172,28 @@ def main(argv=None) -> int:
     sets += ["load.mode=compression"] + args.set
     ramp = next((float(s.split("=")[1]) for s in sets if s.startswith("load.ramp=")), 0.0)
     keep = curve.time >= 2 * ramp
-    bulk = fit_bulk((curve.time[keep], curve.compliance[keep]), f["n_kelvin"], starts=4)
+    bulk = fit_bulk(
+        (curve.time[keep], curve.compliance[keep]), f["n_kelvin"], starts=16
+    )  # as fit_dem
     guess = dem.contact_from_bulk(bulk, 2e-3)  # any law: alpha_eff does not depend on it
     ratio = f.get("shear_ratio", 0.5) or None
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    md = out.with_suffix(".md")
+    if args.report:  # the measured rows, the run's own header lines
+        with out.with_suffix(".csv").open() as fh:
+            rows = [
+                {
+                    k: (float(v) if k != "n_particles" and k != "seed" else int(v))
+                    for k, v in r.items()
+                }
+                for r in csv.DictReader(fh)
+            ]
+        keep = ("- command:", "- date:", "- machine:")
+        head = [ln for ln in md.read_text().splitlines() if ln.startswith(keep)]
+        write_md(md, head, rows, cfg_path, bulk)
+        print(md.read_text())
+        return 0
     rows = []
     for n in args.sizes:
         for s in args.seeds:
@@ -150,8 +204,8 @@ def main(argv=None) -> int:
                 w.writeheader()
                 w.writerows(rows)
     cmd = "python benchmarks/size_study.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_md(out.with_suffix(".md"), cmd, machine_info(), (load0, loadavg()), start, rows, cfg_path)
-    print(out.with_suffix(".md").read_text())
+    write_md(md, header(cmd, machine_info(), (load0, loadavg()), start), rows, cfg_path, bulk)
+    print(md.read_text())
     return 0
 
 
