@@ -613,6 +613,11 @@ def calibrate(problem: Problem, theta, factor: float | None = None) -> tuple[np.
 STIFF = 1e12
 INERTIA = 1e-5
 FACTOR_NEWTON = 100
+# the load of the factor solve in 1 step, else (a stalled Newton) along a smoothstep of 4, then
+# 16 steps: measured, a 1000-sphere PEG packing (seed 0) stalls at 3.5e-4 of the load in 1 or 2
+# steps, whatever the Newton count, and converges in 4; where 1 step converges, 4 give the
+# factor within 1.5e-4 (500 spheres, seed 0: the path of the contacts' active set)
+FACTOR_STEPS = (1, 4, 16)
 
 
 def elastic_law(k: float, n_kelvin: int, dt: float) -> creep.CreepParams:
@@ -738,8 +743,9 @@ def geometry_factor(problem: Problem, theta=None):
     alpha_eff = k D. Mass scaling and an explicit scene's drag do not enter. With particle spin
     the step carries the real particle inertia at a step where m / dt^2 is :data:`INERTIA` x
     the softest contact spring (module constants); without spin, no inertia and a step of the
-    scene's duration. Raises :class:`dem_jax.quasistatic.ConvergenceError` when the solve does
-    not converge."""
+    scene's duration. Where the one step's Newton stalls, the load is applied along a
+    smoothstep of :data:`FACTOR_STEPS` steps. Raises
+    :class:`dem_jax.quasistatic.ConvergenceError` when the last of them does not converge."""
     if isinstance(problem, JointProblem):  # one solve per packing
         return [geometry_factor(m, theta) for m in problem.members]
     from dem_jax import quasistatic
@@ -755,18 +761,24 @@ def geometry_factor(problem: Problem, theta=None):
         dt = math.sqrt(float(np.max(mass)) / (INERTIA * k_soft))
     else:
         dt = float(setup.cfg["time"]["duration"])
-    key = ("geometry_factor", dt)  # compiled once per problem (the law is an argument)
-    if key not in problem.jitted:
-        problem.jitted[key] = _factor_solve(problem, mass, inertia, dt)
-    final, rec = problem.jitted[key](
-        problem.material(jnp.asarray(_theta(elastic_law(k, problem.n_kelvin, dt))))
-    )
-    quasistatic.check(final)
+    material = problem.material(jnp.asarray(_theta(elastic_law(k, problem.n_kelvin, dt))))
+    for steps in FACTOR_STEPS:  # the whole load at once; loaded in steps where that stalls
+        key = ("geometry_factor", dt, steps)  # compiled once per problem (the law is an argument)
+        if key not in problem.jitted:
+            problem.jitted[key] = _factor_solve(problem, mass, inertia, dt, steps)
+        final, rec = problem.jitted[key](material)
+        try:
+            quasistatic.check(final)
+            break
+        except quasistatic.ConvergenceError:
+            if steps == FACTOR_STEPS[-1]:
+                raise
     return float(np.asarray(setup.compliance(rec))[0]) * k
 
 
-def _factor_solve(problem: Problem, mass, inertia, dt: float) -> Callable:
-    """Compiled material -> (system, record) of :func:`geometry_factor`'s one quasi-static step."""
+def _factor_solve(problem: Problem, mass, inertia, dt: float, steps: int = 1) -> Callable:
+    """Compiled material -> (system, record) of :func:`geometry_factor`'s quasi-static solve:
+    one step under the whole load, or ``steps`` steps loading it along a smoothstep."""
     from dem_jax import quasistatic
     from dem_jax.simulate import make_simulation, particles_of
 
@@ -781,7 +793,8 @@ def _factor_solve(problem: Problem, mass, inertia, dt: float) -> Callable:
         dt=dt,
         dt_growth=1.0,
         dt_max=math.inf,
-        load_ramp=0.0,  # the whole reference load at the end of the step
+        # the whole reference load at the end of the first step, or a smoothstep over steps
+        load_ramp=0.0 if steps == 1 else steps * dt,
         load_history=None,
         # from rest to the whole load in one step, the active set (contacts closing, shear
         # fading) takes more Newton systems than a warm-started creep step: measured 20 too
@@ -795,7 +808,7 @@ def _factor_solve(problem: Problem, mass, inertia, dt: float) -> Callable:
         system = system._replace(solver=solver)
     # the step reads masses from the state (simulate.Particles): the unscaled ones of the scene
     system = system._replace(particles=particles_of(scene, system.pos.dtype))
-    roll = jax.jit(make_rollout(make_simulation(scene), setup.measure, 1, 1))
+    roll = jax.jit(make_rollout(make_simulation(scene), setup.measure, steps, 1))
     return lambda material: roll(material, system)
 
 

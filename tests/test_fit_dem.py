@@ -1,5 +1,6 @@
 """DEM fit: recovery of known contact parameters, calibration, gradients, the command line."""
 
+import dataclasses
 import json
 import re
 
@@ -290,6 +291,40 @@ def test_geometry_factor_of_one_solve_is_the_full_runs_ratio(qs_run):
     assert dem.run_factor(prob, prob.theta_fixed, d_run) == pytest.approx(g, rel=2e-4)
     curve = dem.correspondence_curve(prob, prob.theta_fixed, g)
     np.testing.assert_allclose(curve[prob.mask], d_run[prob.mask], rtol=5e-4)
+
+
+def test_geometry_factor_loads_in_steps_where_the_one_step_stalls(qs_run, monkeypatch):
+    """A factor solve whose single step does not converge (forced here) is repeated with the
+    load along a smoothstep of 4 steps (dem.FACTOR_STEPS), which gives the same factor: the
+    elastic network's equilibrium does not depend on the path (no spin, no inertia): equal to
+    the solves' tolerance (1e-6 of the load; measured 1.2e-6); a failure of the last is raised."""
+    from dem_jax import quasistatic
+
+    prob = qs_run[0]
+    g1 = dem.geometry_factor(prob)
+    steps, calls = [], []
+    solve, check = dem._factor_solve, quasistatic.check
+
+    def stall_first(final):
+        calls.append(1)
+        if len(calls) == 1:
+            raise quasistatic.ConvergenceError("forced")
+        check(final)
+
+    monkeypatch.setattr(dem, "_factor_solve", lambda *a: steps.append(a[-1]) or solve(*a))
+    monkeypatch.setattr(quasistatic, "check", stall_first)
+    fresh = dataclasses.replace(prob, jitted={})
+    assert dem.geometry_factor(fresh) == pytest.approx(g1, rel=5e-6)
+    assert steps == [1, 4]
+    monkeypatch.setattr(quasistatic, "check", _always_stall)
+    with pytest.raises(quasistatic.ConvergenceError):
+        dem.geometry_factor(dataclasses.replace(prob, jitted={}))
+
+
+def _always_stall(final):
+    from dem_jax import quasistatic
+
+    raise quasistatic.ConvergenceError("forced")
 
 
 def test_one_solve_calibration_recovers_a_known_law(qs_run, monkeypatch):
