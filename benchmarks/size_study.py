@@ -19,7 +19,7 @@ size, and the seconds per packing; and the contact law each packing's alpha_eff 
 to the ramp's first-order shift, docs/fitting.md). The scene is the fit config's (default
 configs/fit_dem_peg1500_qs.toml: its scene and fit.scene_set, the data's compression test).
 ``--report``: rewrite OUT.md from OUT.csv (keeping OUT.md's command, date and machine lines),
-no packing built.
+no packing built; ``--append``: add this run's rows (and header lines) to OUT's.
 """
 
 from __future__ import annotations
@@ -180,21 +180,21 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     md = out.with_suffix(".md")
-    if args.report:  # the measured rows, the run's own header lines
+    keep = ("- command:", "- date:", "- machine:")
+    old_rows, old_head = [], []
+    if args.report or args.append:  # the measured rows, their runs' own header lines
         with out.with_suffix(".csv").open() as fh:
-            rows = [
-                {
-                    k: (float(v) if k != "n_particles" and k != "seed" else int(v))
-                    for k, v in r.items()
-                }
+            old_rows = [
+                {k: (int(v) if k in ("n_particles", "seed") else float(v)) for k, v in r.items()}
                 for r in csv.DictReader(fh)
             ]
-        keep = ("- command:", "- date:", "- machine:")
-        head = [ln for ln in md.read_text().splitlines() if ln.startswith(keep)]
-        write_md(md, head, rows, cfg_path, bulk)
+        text = md.read_text() if md.exists() else ""
+        old_head = [ln for ln in text.splitlines() if ln.startswith(keep)]
+    if args.report:
+        write_md(md, old_head, old_rows, cfg_path, bulk)
         print(md.read_text())
         return 0
-    rows = []
+    rows = list(old_rows)
     for n in args.sizes:
         for s in args.seeds:
             rows.append(factor_of(raw, sets, curve.time, curve.compliance, guess, ratio, n, s))
@@ -204,7 +204,8 @@ def main(argv=None) -> int:
                 w.writeheader()
                 w.writerows(rows)
     cmd = "python benchmarks/size_study.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_md(md, header(cmd, machine_info(), (load0, loadavg()), start), rows, cfg_path, bulk)
+    head = old_head + header(cmd, machine_info(), (load0, loadavg()), start)
+    write_md(md, head, rows, cfg_path, bulk)
     print(md.read_text())
     return 0
 
