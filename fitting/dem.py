@@ -686,22 +686,23 @@ def correspondence_problem(problem: Problem, factor) -> Problem:
 METHODS = ("simulation", "correspondence")
 
 
-def check_method(method: str, problem: Problem) -> None:
-    """``fit.method`` against the scene: ``"correspondence"`` needs the quasi-static
-    integrator (no inertia, so the principle is exact) and one law shape for every contact
-    (the shear law tied by ``fit.shear_ratio``, or no shear law)."""
+def check_method(method: str, cfg: dict, shear_ratio: float | None) -> None:
+    """``fit.method`` against the resolved scene config ``cfg`` (before any packing is made):
+    ``"correspondence"`` needs the quasi-static integrator (no inertia, so the principle is
+    exact) and one law shape for every contact (the shear law tied by ``fit.shear_ratio``, or
+    no shear law)."""
     if method not in METHODS:
         raise ConfigError(f"fit.method must be one of {METHODS}, got {method!r}")
     if method == "simulation":
         return
-    sc = problem.setup.sim.scene
-    if sc.integrator != "quasistatic":
+    integrator = cfg["time"]["integrator"]
+    if integrator != "quasistatic":
         raise ConfigError(
             "fit.method = 'correspondence' needs time.integrator = 'quasistatic' (add it to "
-            f"fit.scene_set): the scene steps {sc.integrator!r}, whose inertia the "
+            f"fit.scene_set): the scene steps {integrator!r}, whose inertia the "
             "correspondence principle leaves out; or use fit.method = 'simulation'"
         )
-    if problem.setup.material.shear is not None and problem.shear_ratio is None:
+    if cfg["contact"].get("shear") is not None and shear_ratio is None:
         raise ConfigError(
             "fit.method = 'correspondence' needs one law shape for every contact: the scene has "
             "a shear law and fit.shear_ratio = 0 leaves it free; set fit.shear_ratio > 0 or use "
@@ -1309,6 +1310,7 @@ def fit_dem(
     # the preflight's softest-law bound wants a compliance: under a history, strain / peak stress
     d_check = d_data if stress is None else d_data / np.max(np.abs(np.asarray(stress, float)))
     cfg = preflight(scene_raw, t_data, d_check, n_kelvin, shear_ratio, free, overrides)
+    check_method(method, cfg, shear_ratio)
     if stress is not None:  # the data's own history: every point, no ramp shift
         bulk = fit_bulk((t_data, d_data, np.asarray(stress, float)), n_kelvin, starts=16)
     else:
@@ -1337,7 +1339,6 @@ def fit_dem(
             for s in seeds
         ]
         prob = make_joint_problem(members, seeds)
-    check_method(method, prob)
     theta, rho, factor = prob.theta_fixed, 1.0, None
     if method == "correspondence" or (
         calibrate_first and prob.setup.sim.scene.integrator == "quasistatic"

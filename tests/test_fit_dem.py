@@ -406,12 +406,18 @@ def test_correspondence_method_fits_the_closed_form_and_runs_the_scene_once(
     ],
     ids=["explicit", "untied-shear"],
 )
-def test_correspondence_method_refuses_scenes_it_does_not_hold_for(raw, extra, ratio, match):
-    prob = dem.make_problem(raw, T_DATA, np.ones_like(T_DATA), TRUE, ratio, overrides=QS_OV + extra)
+def test_correspondence_method_refuses_scenes_it_does_not_hold_for(
+    raw, qs_run, monkeypatch, extra, ratio, match
+):
+    """Refused before any work (after the preflight, before the bulk fit and the packing)."""
+    data = qs_run[1]
+    monkeypatch.setattr(scenes, "build", lambda *a, **k: pytest.fail("built the scene"))
     with pytest.raises(ConfigError, match=re.escape(match)):
-        dem.check_method("correspondence", prob)
+        over = QS_OV + extra
+        dem.fit_dem(raw, T_DATA, data, 1, ratio, overrides=over, method="correspondence")
+    cfg = dem.preflight(raw, T_DATA, data, 1, ratio, dem.NAMES, QS_OV)
     with pytest.raises(ConfigError, match="fit.method must be one of"):
-        dem.check_method("closed-form", prob)
+        dem.check_method("closed-form", cfg, ratio)
 
 
 @pytest.mark.slow
