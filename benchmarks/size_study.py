@@ -149,6 +149,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results/size_study")
     ap.add_argument("--set", nargs="*", default=[], help="more scene overrides (key=value)")
     ap.add_argument("--report", action="store_true", help="rewrite OUT.md from OUT.csv")
+    ap.add_argument("--append", action="store_true", help="add to OUT.csv's rows (and header)")
     args = ap.parse_args(argv)
 
     import jax
