@@ -19,6 +19,13 @@ Two modes (``load.mode``):
   stress sigma = ``load.stress`` (its lateral velocity held at zero), the lateral axes are
   periodic. Strain eps(t) = (H0 - H(t)) / H0 (H the plate gap); D(t) = eps(t) / sigma.
 
+``load.strain = "interior"`` (default ``"plates"``): the strain is instead the central slab's
+least-squares displacement gradient (:func:`interior_weights`: particles one mean diameter or
+more from both plates, rattlers left out; compression -du_z/dz, shear du_x/dz), the strain of a
+thick sample without the plates' boundary layers (docs/fitting.md: in the PEG scene those add
+14-20 % to the plates' compliance at 250-1000 spheres); ``/creep/plate_strain`` keeps the
+plates' strain.
+
 **No stored force at t = 0.** ``packing.overlaps`` chooses how the packing's compression
 overlaps are made force-free:
 
@@ -43,7 +50,8 @@ Stress: force on the plate / area, the area being the product of the lateral sid
 lateral side times the disc thickness (2D, ``particles.thickness``, 0 meaning the mean
 diameter; see :func:`dem_jax.scenes.common.bodies`).
 
-Records (``/frames``) and derived outputs (``/creep``): ``time`` s; ``strain``; ``stress`` (the
+Records (``/frames``) and derived outputs (``/creep``): ``time`` s; ``strain`` (``load.strain``);
+``plate_strain`` (the plates'); ``stress`` (the
 applied stress, Pa, ramp included: the load history); ``compliance`` (strain / target stress,
 1/Pa; under a history strain / stress where the stress is held and non-zero, NaN elsewhere);
 ``measured_stress`` (the particles' force on the top plate along the load / area, Pa; equals
