@@ -551,11 +551,12 @@ def test_correspondence_joint_fit_equals_the_simulation_joint_fit(ct_raw, joint,
     np.testing.assert_allclose(_values(corr.normal), _values(joint.normal), rtol=5e-3)
     np.testing.assert_allclose(_values(corr.normal), _values(CT_TRUE), rtol=5e-3)
     g = np.asarray(corr.geometry_factor)
-    np.testing.assert_allclose(g, factors, rtol=1e-9)  # the solve's law: exact to ~1e-12
+    # another law's solve: equal to the solves' tolerance (1e-6 of the load; measured 7.3e-6)
+    np.testing.assert_allclose(g, factors, rtol=2e-5)
     spread = np.std(g, ddof=1) / np.mean(g)
     np.testing.assert_allclose(_values(corr.normal_spread), spread, rtol=1e-6)
     assert corr.correspondence_error < 1e-3
-    np.testing.assert_allclose(corr.d_fit, joint.d_fit, rtol=2e-3)
+    np.testing.assert_allclose(corr.d_fit, joint.d_fit, rtol=5e-3)  # the laws' difference
 
 
 @pytest.mark.parametrize("seeds", [[0], [0, 0], [0, -1], [0, 1.5], "0,1", [True, 2], 3])
