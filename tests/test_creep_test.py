@@ -231,16 +231,20 @@ def test_interior_strain_is_the_slab_gradient_of_an_affine_field(mode):
     assert abs(float(rest["interior_strain"])) < 1e-15
 
 
-def test_interior_strain_runs_and_is_refused_on_a_thin_sample():
+@pytest.mark.slow
+def test_interior_strain_of_a_creep_run_is_under_the_plate_strain():
     """The interior strain of a compression creep run: positive, and under the plate strain
-    (the plates' boundary layers, with fewer contacts, are the softer part of the gap); a
-    sample too thin for a central slab is refused naming the key."""
+    (the plates' boundary layers, with fewer contacts, are the softer part of the gap)."""
     out = curves(2, "compression", "load.strain=interior")[0]
     t = out["time"]
     late = t >= 1.5 * RAMP
     assert np.all(out["strain"][late] > 0)
     assert np.all(out["strain"][late] < out["plate_strain"][late])
-    with pytest.raises(ConfigError, match="load.strain = 'interior'"):
+
+
+def test_interior_strain_is_refused_on_a_thin_sample():
+    """A sample too thin for a central slab is refused naming the key and what to do."""
+    with pytest.raises(ConfigError, match="load.strain = 'interior'.*raise packing.n_particles"):
         scenes.build(config(2, "compression", "load.strain=interior", "packing.n_particles=12"))
 
 

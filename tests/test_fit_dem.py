@@ -293,6 +293,7 @@ def test_geometry_factor_of_one_solve_is_the_full_runs_ratio(qs_run):
     np.testing.assert_allclose(curve[prob.mask], d_run[prob.mask], rtol=5e-4)
 
 
+@pytest.mark.slow
 def test_geometry_factor_loads_in_steps_where_the_one_step_stalls(qs_run, monkeypatch):
     """A factor solve whose single step does not converge (forced here) is repeated with the
     load along a smoothstep of 4 steps (dem.FACTOR_STEPS), which gives the same factor: the
