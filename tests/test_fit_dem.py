@@ -555,7 +555,8 @@ def test_correspondence_joint_fit_equals_the_simulation_joint_fit(ct_raw, joint,
     # another law's solve: equal to the solves' tolerance (1e-6 of the load; measured 7.3e-6)
     np.testing.assert_allclose(g, factors, rtol=2e-5)
     spread = np.std(g, ddof=1) / np.mean(g)
-    np.testing.assert_allclose(_values(corr.normal_spread), spread, rtol=1e-6)
+    # to the packings' own LM fits' convergence (measured 1.3e-6)
+    np.testing.assert_allclose(_values(corr.normal_spread), spread, rtol=1e-5)
     assert corr.correspondence_error < 1e-3
     np.testing.assert_allclose(corr.d_fit, joint.d_fit, rtol=5e-3)  # the laws' difference
 
