@@ -285,6 +285,7 @@ def test_compensated_runs_do_not_warn_of_unresolved_creep():
     assert np.max(err) < 5e-4
 
 
+@pytest.mark.slow
 def test_gradients_and_vmap_through_the_compensated_step():
     """float64 with compensation forced on: the gradient of the column's final platen
     displacement with respect to the Maxwell dashpot equals the uncompensated one (the low

@@ -396,6 +396,7 @@ MULTI_PROCESS = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_processes_jax_distributed_shard_and_write_once(tmp_path, member_2e3):
     """jax.distributed on the CPU: 2 processes x 2 host devices, the ensemble sharded over the
     4 global devices; every process gathers the same records, process 0 alone writes the HDF5,
