@@ -1350,7 +1350,6 @@ def fit_dem(
         prob.check_step(theta, f"the calibrated first guess (contact law x {rho:.3g})")
     # what the law is fitted on: the scene's rollout, or its closed form from the factor
     work = prob if method == "simulation" else correspondence_problem(prob, factor)
-    work.theta_fixed = theta
     thetas = start_points(work, theta, starts, start_spread, seed)
     kw = dict(progress=progress, **refine_kw)
     best, results, losses = multi_start(work, thetas, max_iter, optimizer, **kw)
