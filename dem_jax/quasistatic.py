@@ -265,7 +265,10 @@ def pcg(matvec, b, minv, atol, maxiter):
 
 def bicgstab(matvec, b, minv, atol, maxiter, best=False):
     """Right-preconditioned BiCGStab for a general ``matvec`` from x = 0: (x, iterations,
-    |r|_2); same stopping rule as :func:`pcg`. Two operator products per iteration.
+    |r|_2); same stopping rule as :func:`pcg`. Two operator products per iteration, made as two
+    passes of one loop body (phase 0: v = A M p; phase 1: t = A M s), so that the program holds
+    one copy of the operator (the linearised residual: the largest piece of the step to
+    compile).
 
     ``best``: return the iterate of smallest residual seen (and that residual) instead of the
     last. BiCGStab's residual is not monotone; on a nearly singular operator that it cannot
@@ -273,69 +276,58 @@ def bicgstab(matvec, b, minv, atol, maxiter, best=False):
     the backward-Euler inertia no longer holds the rolling modes) it can grow without bound
     (measured: 340 x |b| after 1000 iterations on the PEG 1500 fit's scene at 1e-12)."""
     one = jnp.ones((), b.dtype)
-    init = (jnp.zeros_like(b), b, b, jnp.zeros_like(b), jnp.zeros_like(b), one, one, one)
-    init = init + (jnp.zeros((), jnp.int32),)
-    if best:
-        init = init + (jnp.zeros_like(b), jnp.sqrt(_dot(b, b)))
+    zero = jnp.zeros_like(b)
+    i0 = jnp.zeros((), jnp.int32)
+    # x, r, r_hat, p, v, s, M s, rho, alpha, omega, iterations, phase, best x, best |r|
+    init = (zero, b, b, zero, zero, zero, zero, one, one, one, i0, i0, zero, jnp.sqrt(_dot(b, b)))
 
     def safe(num, den):
         ok = den != 0
         return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
     def cond(c):
-        return (jnp.sqrt(_dot(c[1], c[1])) > atol) & (c[8] < maxiter)
+        return (c[11] == 1) | ((jnp.sqrt(_dot(c[1], c[1])) > atol) & (c[10] < maxiter))
 
     def body(c):
-        x, r, r_hat, p, v, rho, alpha, omega, k = c[:9]  # best: c[9], c[10] = best x, |r|
+        x, r, r_hat, p, v, s, sh, rho, alpha, omega, k, phase, x_best, rn_best = c
+        first = phase == 0
         rho_new = _dot(r_hat, r)
-        beta = safe(rho_new, rho) * safe(alpha, omega)
-        p = r + beta * (p - omega * v)
-        ph = minv * p
-        v = matvec(ph)
-        alpha = safe(rho_new, _dot(r_hat, v))
-        s = r - alpha * v
-        sh = minv * s
-        t = matvec(sh)
-        omega = safe(_dot(t, s), _dot(t, t))
-        x = x + alpha * ph + omega * sh
-        r = s - omega * t
-        if not best:
-            return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1
-        rn = jnp.sqrt(_dot(r, r))
-        better = rn < c[10]
-        x_best = jnp.where(better, x, c[9])
-        rn_best = jnp.where(better, rn, c[10])
-        return x, r, r_hat, p, v, rho_new, alpha, omega, k + 1, x_best, rn_best
+        p_new = r + safe(rho_new, rho) * safe(alpha, omega) * (p - omega * v)
+        u = jnp.where(first, minv * p_new, sh)
+        w = matvec(u)
+        # phase 0: w = v
+        alpha_n = safe(rho_new, _dot(r_hat, w))
+        s_n = r - alpha_n * w
+        # phase 1: w = t
+        omega_n = safe(_dot(w, s), _dot(w, w))
+        r_n = s - omega_n * w
+        x_n = jnp.where(first, x + alpha_n * u, x + omega_n * sh)
+        rn = jnp.sqrt(_dot(r_n, r_n))
+        better = ~first & (rn < rn_best)
+        return (
+            x_n,
+            jnp.where(first, r, r_n),
+            r_hat,
+            jnp.where(first, p_new, p),
+            jnp.where(first, w, v),
+            jnp.where(first, s_n, s),
+            jnp.where(first, minv * s_n, sh),
+            jnp.where(first, rho_new, rho),
+            jnp.where(first, alpha_n, alpha),
+            jnp.where(first, omega, omega_n),
+            k + (~first).astype(jnp.int32),
+            1 - phase,
+            jnp.where(better, x_n, x_best) if best else x_best,
+            jnp.where(better, rn, rn_best) if best else rn_best,
+        )
 
     out = jax.lax.while_loop(cond, body, init)
     if best:
-        return out[9], out[8], out[10]
-    return out[0], out[8], jnp.sqrt(_dot(out[1], out[1]))
+        return out[12], out[10], out[13]
+    return out[0], out[10], jnp.sqrt(_dot(out[1], out[1]))
 
 
 # --------------------------------------------------------------------------- the step
-
-
-def backtrack(res, z, dz, r2):
-    """(alpha dz, R(z + alpha dz)), alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH), the first
-    to lower |R|_2 by the Armijo margin (the last tried otherwise): the fallback of
-    :func:`line_search` when dz is not a descent direction of the step's energy."""
-
-    def norm(a):
-        r = res(z + a * dz)
-        return jnp.sqrt(_dot(r, r)), r
-
-    def cond(c):
-        a, n, _, i = c
-        return ~(n < (1.0 - 1e-4 * a) * r2) & (i < LINE_SEARCH)
-
-    def body(c):
-        a, _, _, i = c
-        return (0.5 * a,) + norm(0.5 * a) + (i + 1,)
-
-    one = jnp.ones((), z.dtype)
-    a, _, r, _ = jax.lax.while_loop(cond, body, (one,) + norm(one) + (jnp.zeros((), jnp.int32),))
-    return a * dz, r
 
 
 def line_search(res, z, dz, r, max_move=jnp.inf):
@@ -354,10 +346,14 @@ def search(res, z, dz, r, max_move=jnp.inf):
     LINE_SEARCH evaluations. A search on |R|_2 instead (the earlier rule) stalls where a step
     crosses a kink: |R|_2 jumps there although E decreases (measured: the 100-sphere compression
     test with spin, Newton stuck at 1e-5 of the load while the full step changed two contacts).
-    Falls back to :func:`backtrack` when dz is not a descent direction (phi'(0) >= 0: an inexact
-    BiCGStab solve of a non-symmetric tangent). The residual at the accepted point is the last
-    one evaluated: Newton's next convergence check reuses it (one residual fewer per Newton
-    iteration).
+    Where dz is not a descent direction (phi'(0) >= 0: an inexact BiCGStab solve of a
+    non-symmetric tangent) it backtracks instead: alpha = 1, 1/2, ... (at most 2^-LINE_SEARCH),
+    the first to lower |R|_2 by the Armijo margin (the last tried otherwise). The residual at
+    the accepted point is the last one evaluated: Newton's next convergence check reuses it (one
+    residual fewer per Newton iteration).
+
+    Both rules run in one loop with one residual evaluation in its body (the residual is the
+    bulk of the step's program: every copy of it is compiled again).
 
     ``max_move`` (m): the search runs on [0, a_max], a_max = min(1, max_move / max|dz|), so no
     unknown moves more than that per Newton iteration. Where a contact is about to form (or
@@ -367,47 +363,44 @@ def search(res, z, dz, r, max_move=jnp.inf):
     dtype = z.dtype
     big = jnp.max(jnp.abs(dz))
     dz = dz * jnp.minimum(1.0, max_move / jnp.where(big > 0, big, 1.0))
-
-    def slope(a):
-        ra = res(z + a * dz)
-        s = -_dot(ra, dz)
-        return jnp.where(jnp.isfinite(s), s, jnp.inf), ra  # a non-finite residual: overshoot
-
     g0 = -_dot(r, dz)
-    one = jnp.ones((), dtype)
-    g1, r1 = slope(one)
+    r2 = jnp.sqrt(_dot(r, r))
+    descent = g0 < 0
 
     def cond(c):
-        _, _, _, _, _, g, _, i, _ = c
+        _, _, _, _, a, g, _, i, _, n = c
         full = (i == 1) & (g <= 0)  # the full step stays short of the minimum: take it
-        return ~full & (jnp.abs(g) > SLOPE * jnp.abs(g0)) & (i < LINE_SEARCH)
+        falsi = ~full & (jnp.abs(g) > SLOPE * jnp.abs(g0)) & (i < LINE_SEARCH)
+        armijo = ~(n < (1.0 - 1e-4 * a) * r2) & (i <= LINE_SEARCH)
+        return (i == 0) | jnp.where(descent, falsi, armijo)
 
     def body(c):
-        lo, g_lo, hi, g_hi, a, g, _, i, side = c
+        lo, g_lo, hi, g_hi, a, _, _, i, side, _ = c
         w = hi - lo
-        a = lo - g_lo * w / jnp.where(jnp.isfinite(g_hi), g_hi - g_lo, jnp.inf)
-        a = jnp.where(jnp.isfinite(g_hi), a, 0.5 * (lo + hi))
-        a = jnp.clip(a, lo + 0.01 * w, hi - 0.01 * w)
-        g, ra = slope(a)
+        a_f = lo - g_lo * w / jnp.where(jnp.isfinite(g_hi), g_hi - g_lo, jnp.inf)
+        a_f = jnp.where(jnp.isfinite(g_hi), a_f, 0.5 * (lo + hi))
+        a_f = jnp.clip(a_f, lo + 0.01 * w, hi - 0.01 * w)
+        a = jnp.where(i == 0, 1.0, jnp.where(descent, a_f, 0.5 * a))
+        ra = res(z + a * dz)
+        s = -_dot(ra, dz)
+        g = jnp.where(jnp.isfinite(s), s, jnp.inf)  # a non-finite residual: overshoot
         right = g > 0
         # Illinois: halve the kept end's slope when the same end moved twice in a row
         g_lo_n = jnp.where(right & (side > 0), 0.5 * g_lo, g)
         g_hi_n = jnp.where(~right & (side < 0), 0.5 * g_hi, g)
-        lo, g_lo = jnp.where(right, lo, a), jnp.where(right, g_lo_n, g)
-        hi, g_hi = jnp.where(right, a, hi), jnp.where(right, g, g_hi_n)
-        side = jnp.where(right, 1, -1).astype(jnp.int32)
-        return lo, g_lo, hi, g_hi, a, g, ra, i + 1, side
+        first = i == 0  # the full step: the bracket's right end
+        lo = jnp.where(right | first, lo, a)
+        g_lo = jnp.where(first, g_lo, jnp.where(right, g_lo_n, g))
+        hi = jnp.where(right | first, a, hi)
+        g_hi = jnp.where(right | first, g, g_hi_n)
+        side = jnp.where(first, 0, jnp.where(right, 1, -1)).astype(jnp.int32)
+        return lo, g_lo, hi, g_hi, a, g, ra, i + 1, side, jnp.sqrt(_dot(ra, ra))
 
-    zero = jnp.zeros((), dtype)
-    i1 = jnp.ones((), jnp.int32)
-    init = (zero, g0, one, g1, one, g1, r1, i1, jnp.zeros((), jnp.int32))
-    _, _, _, _, a, g, ra, _, _ = jax.lax.while_loop(cond, body, init)
-    return jax.lax.cond(
-        g0 < 0,
-        lambda _: (a * dz, ra),
-        lambda _: backtrack(res, z, dz, jnp.sqrt(_dot(r, r))),
-        None,
-    )
+    zero, one, inf = (jnp.asarray(v, dtype) for v in (0.0, 1.0, jnp.inf))
+    i0 = jnp.zeros((), jnp.int32)
+    init = (zero, g0, one, inf, one, inf, r, i0, i0, inf)
+    _, _, _, _, a, _, ra, _, _, _ = jax.lax.while_loop(cond, body, init)
+    return a * dz, ra
 
 
 def _step_coeffs(scene, prep, dt_n):
@@ -697,13 +690,14 @@ def make_step(scene, parts):
             aux = jnp.stack([evals - 1, kry, conv]).astype(dtype)
             return z, (aux, rn)
 
-        # preconditioner and regularisation of the implicit derivative (exact tangent): the
-        # Newton preconditioner at the warm start (its contacts about to form count: at the
-        # lattice's first step every contact is touching and the exact diagonal is zero)
-        _, minv_t, reg_t = operator_at(z0, lambda v: v)
-        reg_t = reg_t * (tangent_reg / REG)
-
         def tangent_solve(g, y):
+            # preconditioner and regularisation of the implicit derivative (exact tangent): the
+            # Newton preconditioner at the warm start (its contacts about to form count: at the
+            # lattice's first step every contact is touching and the exact diagonal is zero);
+            # built here, so that only a differentiated program carries it
+            _, minv_t, reg_t = operator_at(z0, lambda v: v)
+            reg_t = reg_t * (tangent_reg / REG)
+
             def sol(mv, b):
                 atol = tangent_rtol * jnp.sqrt(_dot(b, b))
                 op = lambda v: reg_t * v - mv(v)  # noqa: E731
