@@ -70,6 +70,7 @@ ETA = 1e-3  # Krylov tolerance of a Newton system relative to its right-hand sid
 LINE_SEARCH = 8  # most residual evaluations of a line search (:func:`line_search`)
 MOVE = 0.25  # line search: most distance an unknown moves per Newton iteration, x skin
 SLOPE = 0.1  # line search: stop at |energy slope| <= SLOPE x its value at the Newton iterate
+REBUILD_MARGIN = 0.25  # the list is rebuilt where the warm start moved a particle 0.25 skin
 FADE = 1e-6  # shear force faded over overlaps below FADE * mean radius (docs: the 1000-sphere fix)
 TANGENT_REG = 1e-12  # the same for the implicit-derivative solves: O(TANGENT_REG) error there,
 TANGENT_REG_TOL = 100.0  # ... or this times time.tolerance, at most REG, where that is larger:
@@ -614,7 +615,14 @@ def make_step(scene, parts):
         t_new = sys.time + dt_n
         z0 = st.increment * (dt_n / st.dt)  # warm start: the last increment, rescaled
         pos_pred = parts.wrap(sys.pos + split(z0)[0])
-        nbrs, cs = parts.maybe_rebuild(pos_pred, sys.nbrs, sys.contacts, sys.particles.radius)
+        # rebuilt at the prediction with a margin: the solution may move REBUILD_MARGIN x skin
+        # beyond it before it leaves the list (failure 3); at the explicit engine's 0.5 x skin
+        # a prediction just short of the trigger and a solution just past it fail the step
+        # (measured with a linearly extrapolated warm start, not kept: the 100-sphere test at
+        # step 236)
+        nbrs, cs = parts.maybe_rebuild(
+            pos_pred, sys.nbrs, sys.contacts, sys.particles.radius, 0.5 - REBUILD_MARGIN
+        )
         touch = touching(prep_n, sys, nbrs, cs, dt_n)
 
         def residual(z):
