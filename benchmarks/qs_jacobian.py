@@ -60,6 +60,7 @@ def main(argv=None):
     ap.add_argument("--step", type=float, nargs=2, default=[1e-3, 1e-2])
     ap.add_argument("--n", type=int, default=120)
     ap.add_argument("--max-newton", type=int, default=40)
+    ap.add_argument("--save", help="write the curves and Jacobians to this .npz (per tolerance)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dem_jax import cache
@@ -83,6 +84,12 @@ def main(argv=None):
                 e[p] = h
                 cols.append((np.asarray(sim(theta + e)) - np.asarray(sim(theta - e))) / (2 * h))
             fds.append(np.stack(cols, axis=1))
+        if args.save:
+            np.savez(
+                f"{args.save.removesuffix('.npz')}_tol{tol:g}.npz",
+                t=prob.t_data, d=d0, mask=keep, jacfwd=jac, central=np.stack(fds),
+                steps=np.asarray(args.step),
+            )  # fmt: skip
         for p, name in enumerate(NAMES):
             scale = np.max(np.abs(fds[0][keep, p]))
             row = {

@@ -354,9 +354,13 @@ def largest_dt(scene: Scene) -> float:
 def check_dt(scene: Scene, material: Material, allow_unstable: bool = False) -> float:
     """Reject a dt above :func:`stable_dt` (unless ``allow_unstable``) and warn about trapezoid
     ringing (dt > 2 tau of a unit; at the largest step of a quasi-static grid). Returns the
-    stable limit (the quasi-static integrator is not bound by it: only the ringing is checked)."""
-    limit = stable_dt(scene, material)
-    if scene.dt > limit and not allow_unstable and scene.integrator == "explicit":
+    stable limit (inf for the quasi-static integrator, which is not bound by it: only the ringing
+    is checked, and the bound is not computed: its coefficients cost seconds of eager dispatch)."""
+    if scene.integrator == "quasistatic":
+        limit = math.inf
+    else:
+        limit = stable_dt(scene, material)
+    if scene.dt > limit and not allow_unstable:
         raise ValueError(
             f"time.dt = {scene.dt:.4g} s is above the stable explicit step {limit:.4g} s for this "
             "scene (contact stiffness and smallest particle mass); lower time.dt, raise the "
