@@ -385,6 +385,34 @@ def test_line_search_stops_at_the_energy_minimum_across_a_contact_that_forms():
     assert abs(float(res(z0 + step)[0])) <= quasistatic.SLOPE * f
 
 
+def test_line_search_backtracks_on_the_residual_where_dz_is_not_a_descent_direction():
+    # E = (z1^2 + 100 z2^2) / 2, R = -grad E; at z = (1, 0.01), R = (-1, -1). dz = (1, -0.02)
+    # climbs E (phi'(0) = -R . dz = 0.98 >= 0: an inexact solve of a non-symmetric tangent), so
+    # the search halves alpha until |R| drops by the Armijo margin: |R| = 2.24, 1.50, 1.35 at
+    # alpha = 1, 1/2, 1/4 against |R(z)| = 1.414, so alpha = 1/4, and the residual it hands
+    # back is R at that point
+    res = lambda z: -jnp.asarray([1.0, 100.0]) * z  # noqa: E731
+    z0, dz = jnp.asarray([1.0, 0.01]), jnp.asarray([1.0, -0.02])
+    step, r = quasistatic.search(res, z0, dz, res(z0))
+    np.testing.assert_allclose(np.asarray(step), 0.25 * np.asarray(dz), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(res(z0 + step)), rtol=1e-15)
+
+
+def test_bicgstab_solves_a_nonsymmetric_system_to_its_tolerance():
+    # a well-conditioned nonsymmetric 40 x 40 system (eigenvalues 1-10, a strict upper part):
+    # the Jacobi-preconditioned solve stops at |b - A x| <= 1e-10 |b| (the recursive residual
+    # it reports is the true one to 1e-3 of that) in fewer than n iterations
+    rng = np.random.default_rng(1)
+    n = 40
+    a = np.diag(np.linspace(1.0, 10.0, n)) + 0.3 * np.triu(rng.normal(size=(n, n)), 1)
+    a, b = jnp.asarray(a), jnp.asarray(rng.normal(size=n))
+    bn = float(jnp.linalg.norm(b))
+    x, k, r = quasistatic.bicgstab(lambda v: a @ v, b, 1.0 / jnp.diag(a), 1e-10 * bn, 200)
+    true = float(jnp.linalg.norm(b - a @ x))
+    assert true <= 1.001e-10 * bn and 0 < int(k) < n
+    assert true == pytest.approx(float(r), abs=1e-13 * bn)
+
+
 @pytest.mark.slow
 def test_compression_creep_with_spin_converges_through_the_load_ramp():
     # 40 spheres, compression, spin and time.inertia (rolling particles have no static
