@@ -64,6 +64,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from dem_jax import cache
+    from dem_jax.output import atomic_path
 
     cache.enable()
     for tol in args.tolerance:
@@ -84,12 +85,12 @@ def main(argv=None):
                 e[p] = h
                 cols.append((np.asarray(sim(theta + e)) - np.asarray(sim(theta - e))) / (2 * h))
             fds.append(np.stack(cols, axis=1))
-        if args.save:
-            np.savez(
-                f"{args.save.removesuffix('.npz')}_tol{tol:g}.npz",
-                t=prob.t_data, d=d0, mask=keep, jacfwd=jac, central=np.stack(fds),
-                steps=np.asarray(args.step),
-            )  # fmt: skip
+        if args.save:  # written whole or not at all (an interrupted run leaves no file)
+            with atomic_path(f"{args.save.removesuffix('.npz')}_tol{tol:g}.npz", ".npz") as tmp:
+                np.savez(
+                    tmp, t=prob.t_data, d=d0, mask=keep, jacfwd=jac, central=np.stack(fds),
+                    steps=np.asarray(args.step),
+                )  # fmt: skip
         for p, name in enumerate(NAMES):
             scale = np.max(np.abs(fds[0][keep, p]))
             row = {
