@@ -5,8 +5,10 @@ Where: ``$DEM_JAX_CACHE_DIR`` if set (the value ``off`` disables the cache), els
 ``$XDG_CACHE_HOME/dem-jax/xla`` (``~/.cache/dem-jax/xla``). The CLI and the library's drivers
 (:func:`dem_jax.driver.run_config`, the ensemble runner, the fits) call :func:`enable` before
 they compile; a cache directory the user set in JAX's own config (``jax_compilation_cache_dir``)
-is kept. Only programs whose compile takes longer than
-``jax_persistent_cache_min_compile_time_secs`` (JAX's default, 1 s) are written.
+is kept. Every program is written (``jax_persistent_cache_min_compile_time_secs`` is set to
+:data:`MIN_COMPILE_S`, 0, where JAX's default is 1 s), the small eager ones of a scene's build
+included; a value the user set (``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` or JAX's config)
+is kept.
 
 A folder that cannot be created or written turns the cache off with one warning; a corrupt
 entry is JAX's business: it warns and compiles (and writes the entry anew). The cache is
@@ -21,6 +23,8 @@ import warnings
 from pathlib import Path
 
 ENV = "DEM_JAX_CACHE_DIR"
+MIN_COMPILE_S = 0.0  # programs compiling faster than this are not written
+JAX_DEFAULT_MIN_COMPILE_S = 1.0  # JAX's own default: kept off a value the user set
 
 _state: dict = {"done": False, "dir": None}
 
@@ -50,6 +54,12 @@ def _writable(path: Path) -> str | None:
     return None
 
 
+def _user_threshold(jax) -> bool:
+    """Whether the user set JAX's minimum compile time for caching (environment or config)."""
+    name = "jax_persistent_cache_min_compile_time_secs"
+    return name.upper() in os.environ or getattr(jax.config, name) != JAX_DEFAULT_MIN_COMPILE_S
+
+
 def enable() -> Path | None:
     """Turn the persistent cache on (once per process); return its folder or None (off).
 
@@ -76,6 +86,11 @@ def enable() -> Path | None:
         )
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
+    # Every program, not only those over JAX's 1 s default: a scene's build and a fit's setup
+    # run ~50-100 small eager programs whose compiles add up to seconds in every process
+    # (benchmarks/results/compile_times_cli.md); loading one from the cache takes milliseconds.
+    if not _user_threshold(jax):
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     # A compile before this call has already decided "no cache" for the process: ask again.
     from jax.experimental.compilation_cache import compilation_cache
 

@@ -19,7 +19,6 @@ CHILD = textwrap.dedent(
     import jax, jax.numpy as jnp
     events = []
     jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     from dem_jax import cache
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
@@ -65,6 +64,16 @@ def test_second_process_loads_the_compiled_program(tmp_path):
     second = _child(str(folder))
     assert second["hits"] >= 1 and second["misses"] == 0
     assert second["y"] == first["y"]
+
+
+def test_programs_under_a_second_are_cached_unless_the_user_says_otherwise(tmp_path):
+    # the child's program compiles in milliseconds, under JAX's own 1 s threshold: enable()
+    # lowers it to 0 (the test above shows the entry is written and loaded) ...
+    folder = tmp_path / "xla"
+    res = _child(str(folder), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="100")
+    # ... but keeps a threshold the user set: nothing compiles for 100 s, nothing is written
+    assert res["dir"] == str(folder) and res["hits"] == 0
+    assert not folder.exists() or not [p for p in folder.iterdir() if p.is_file()]
 
 
 def test_off_writes_nothing(tmp_path):
