@@ -55,8 +55,10 @@ SHORT = {
     "creep_recovery.toml": ["time.duration=0.12"],
     "pin_machine.toml": ["time.duration=0.05"],
     "pin_machine_2d.toml": ["time.duration=0.05"],
-    "fit_dem_peg1500_explicit.toml": ["fit.max_iter=1"],
-    "fit_dem_peg1500_qs.toml": ["fit.max_iter=1"],
+    # the LM fits through the rollout: one iteration, no reverse-mode sensitivity run (that
+    # program's compile is then not counted: these rows are the forward and jacfwd programs)
+    "fit_dem_peg1500_explicit.toml": ["fit.max_iter=1", "fit.sensitivity=false"],
+    "fit_dem_peg1500_qs.toml": ["fit.max_iter=1", "fit.sensitivity=false"],
 }
 THRESHOLD_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
 FIELDS = [

@@ -11,22 +11,33 @@ included; a value the user set (``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` o
 is kept.
 
 A folder that cannot be created or written turns the cache off with one warning; a corrupt
-entry is JAX's business: it warns and compiles (and writes the entry anew). The cache is
-trusted code: keep it in a folder only you can write (JAX's own warning).
+entry is JAX's business: it warns and compiles (and writes the entry anew).
+
+Data entries (:func:`entry`, :func:`load`, :func:`store`): results that cost minutes to make and
+are fixed by their arguments, the random packings (:func:`dem_jax.packing.make_packing`), in a
+subfolder per kind (``packings/``). The key is hashed with a fingerprint of the installed
+package's source, jax and numpy, so a code change never reuses an old result. A file is written
+whole or not at all (a temporary file renamed); an unreadable one warns and is made again.
+
+The cache is trusted code: keep it in a folder only you can write (JAX's own warning).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import tempfile
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 ENV = "DEM_JAX_CACHE_DIR"
 MIN_COMPILE_S = 0.0  # programs compiling faster than this are not written
 JAX_DEFAULT_MIN_COMPILE_S = 1.0  # JAX's own default: kept off a value the user set
 
-_state: dict = {"done": False, "dir": None}
+_state: dict = {"done": False, "dir": None, "code": None, "warned": False}
 
 
 def default_dir() -> Path:
@@ -97,3 +108,66 @@ def enable() -> Path | None:
     compilation_cache.reset_cache()
     _state["dir"] = path
     return path
+
+
+def _code() -> str:
+    """Fingerprint of the code a data entry depends on: every ``dem_jax`` source file, the jax
+    and numpy versions and the backend (computed once per process)."""
+    if _state["code"] is None:
+        import jax
+
+        h = hashlib.sha256(f"{jax.__version__} {np.__version__} {jax.default_backend()}".encode())
+        for f in sorted(Path(__file__).parent.rglob("*.py")):
+            h.update(f.relative_to(Path(__file__).parent).as_posix().encode())
+            h.update(f.read_bytes())
+        _state["code"] = h.hexdigest()
+    return _state["code"]
+
+
+def entry(kind: str, key) -> Path | None:
+    """The file of the data entry of ``kind`` (a subfolder: ``"packings"``) for ``key`` (a
+    value with a stable ``repr``), or None when :func:`enable` has not turned the cache on in
+    this process (the library alone writes nothing)."""
+    if _state["dir"] is None:
+        return None
+    digest = hashlib.sha256(repr((key, _code())).encode()).hexdigest()[:40]
+    return _state["dir"] / kind / f"{digest}.npz"
+
+
+def load(path: Path | None) -> tuple[dict, dict] | None:
+    """The arrays and the JSON metadata stored at ``path`` by :func:`store`, or None (no such
+    file; an unreadable one warns and counts as none)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+            meta = json.loads(str(z["__meta__"]))
+        return arrays, meta
+    except Exception as e:  # any damage to the file: make the result again
+        warnings.warn(
+            f"cache entry {path} is unreadable ({type(e).__name__}: {e}); making it again",
+            stacklevel=2,
+        )
+        return None
+
+
+def store(path: Path | None, arrays: dict, meta: dict) -> None:
+    """Write ``arrays`` (name -> NumPy array) and ``meta`` (JSON-able) to ``path``, whole or not
+    at all; a folder that cannot be written warns once and the result is just not kept."""
+    if path is None:
+        return
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}.npz")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(tmp, __meta__=np.asarray(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if not _state["warned"]:
+            _state["warned"] = True
+            warnings.warn(
+                f"cache entry not written: {path.parent} ({e}); results are made "
+                "again in every process",
+                stacklevel=2,
+            )

@@ -49,7 +49,9 @@ along the first ``dim - 1`` axes and bounded by two plane walls normal to the la
 
 Everything is deterministic for a given seed and arguments (NumPy ``default_rng`` for the
 insertion; the engine's step is deterministic on a given machine). Packings are cached in
-memory per process (never on disk) by their arguments; :func:`make_packing` returns copies.
+memory per process by their arguments, and on disk where the persistent cache is on
+(:mod:`dem_jax.cache`: the CLI and the drivers), so a second run of the same scene does not
+make its packings again; :func:`make_packing` returns copies.
 
 Units: SI (lengths in m) for the results; the compression runs in the reduced units above and
 is scaled by the mean radius at the end.
@@ -67,6 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax import cache as cache_store
 from dem_jax import creep
 from dem_jax.capacity import GROWTH, Overflow
 from dem_jax.geometry import pair_geometry, slot_partners
@@ -522,7 +525,10 @@ def make_packing(
       max_steps: cap on the engine steps.
       v_approach: platen speed on the approach, mean radii per reduced time unit sqrt(m/k).
       chunk: steps per host check.
-      cache: reuse a packing made earlier in this process with the same arguments.
+      cache: reuse a packing made earlier with the same arguments: in this process, or, where
+        the persistent cache is on (:func:`dem_jax.cache.enable`, as the CLI and the drivers
+        turn it on), by an earlier process with the same code (``packings/`` in the cache
+        folder).
       equilibrium: hold the platen at the load ``pressure`` until the packing is static
         (module docstring, step 3) instead of until calm: False (default) keeps the packings
         of earlier versions.
@@ -582,6 +588,11 @@ def make_packing(
     )
     if cache and key in _CACHE:
         return _copy(_CACHE[key])
+    disk = cache_store.entry("packings", key) if cache else None
+    stored = cache_store.load(disk)
+    if stored is not None:
+        _CACHE[key] = _from_stored(*stored)
+        return _copy(_CACHE[key])
 
     rng = np.random.default_rng(seed)
     rad = 1.0 + polydispersity * (rng.random(int(n_particles)) - 0.5)  # reduced units
@@ -629,7 +640,19 @@ def make_packing(
     )
     if cache:
         _CACHE[key] = pk
+        cache_store.store(disk, {"pos": pk.pos, "radius": pk.radius}, _meta(pk))
     return _copy(pk)
+
+
+def _meta(p: Packing) -> dict:
+    """The scalar fields of a packing, for the disk cache (:mod:`dem_jax.cache`)."""
+    return {
+        f.name: getattr(p, f.name) for f in dataclasses.fields(p) if f.name not in ("pos", "radius")
+    }
+
+
+def _from_stored(arrays: dict, meta: dict) -> Packing:
+    return Packing(pos=arrays["pos"], radius=arrays["radius"], **dict(meta, box=tuple(meta["box"])))
 
 
 def _copy(p: Packing) -> Packing:

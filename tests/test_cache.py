@@ -104,3 +104,69 @@ def test_corrupt_entry_warns_and_compiles(tmp_path):
     res = _child(str(folder))
     assert res["y"] == good["y"]
     assert any("cache" in m.lower() for m in res["warnings"]), res
+
+
+# One process: the cache enabled as the drivers do, one small packing made (or loaded); reports
+# whether the engine ran (the compression phase called) and the packing's bytes.
+PACKING_CHILD = textwrap.dedent(
+    """
+    import hashlib, json, warnings
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from dem_jax import cache, packing
+    calls = []
+    compress = packing._compress
+    packing._compress = lambda *a, **k: calls.append(1) or compress(*a, **k)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        cache.enable()
+        p = packing.make_packing(2, 24, 1e-3, polydispersity=0.2, seed=3, max_steps=4000)
+    print(json.dumps({
+        "made": len(calls),
+        "pos": hashlib.sha256(p.pos.tobytes() + p.radius.tobytes()).hexdigest(),
+        "box": list(p.box), "fraction": p.fraction, "steps": p.info["steps"],
+        "warnings": [str(x.message) for x in w],
+    }))
+    """
+)
+
+
+def _packing_child(env_value):
+    env = {**os.environ, "DEM_JAX_CACHE_DIR": env_value}
+    p = subprocess.run(
+        [sys.executable, "-c", PACKING_CHILD], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_second_process_loads_the_packing_bit_for_bit(tmp_path):
+    folder = tmp_path / "xla"
+    first = _packing_child(str(folder))
+    assert first["made"] == 1
+    assert len(list((folder / "packings").glob("*.npz"))) == 1
+    second = _packing_child(str(folder))
+    assert second["made"] == 0, "the second process made the packing again"
+    for k in ("pos", "box", "fraction", "steps"):
+        assert second[k] == first[k], k
+    # a damaged entry: a warning naming it, the packing made again (the same one)
+    for p in (folder / "packings").glob("*.npz"):
+        p.write_bytes(b"PK not a zip")
+    third = _packing_child(str(folder))
+    assert third["made"] == 1 and third["pos"] == first["pos"]
+    assert any("unreadable" in m for m in third["warnings"]), third["warnings"]
+    # off: made in every process
+    off = _packing_child("off")
+    assert off["made"] == 1 and off["pos"] == first["pos"]
+
+
+def test_packing_entries_are_keyed_by_the_code(monkeypatch, tmp_path):
+    monkeypatch.setitem(cache._state, "dir", tmp_path)
+    monkeypatch.setitem(cache._state, "code", "a")
+    a = cache.entry("packings", (2, 24))
+    assert a.parent == tmp_path / "packings" and a == cache.entry("packings", (2, 24))
+    assert a != cache.entry("packings", (2, 25))
+    monkeypatch.setitem(cache._state, "code", "b")  # another version of the package
+    assert cache.entry("packings", (2, 24)) != a
+    monkeypatch.setitem(cache._state, "dir", None)  # not enabled: nothing on disk
+    assert cache.entry("packings", (2, 24)) is None
