@@ -155,7 +155,8 @@ def schema() -> dict:
 
 
 def packing_from_cfg(cfg: dict) -> pk.Packing:
-    """The packing of a resolved config (cached in memory per process). Always made in float64
+    """The packing of a resolved config (cached per process, and on disk where the persistent
+    cache is on: :func:`dem_jax.packing.make_packing`). Always made in float64
     (``jax.enable_x64`` around the packing only), whatever the run's dtype, so that a float32
     run creeps the same sample as a float64 one (made in float32, the random compression ends
     in another packing: 15 % stiffer in the trade study, benchmarks/results/
