@@ -15,6 +15,10 @@ registered, and reports:
   program); ``wall_s``: the whole command in-process (build, compile, run, output).
 
 ``warm / cold`` is the row's compile_s ratio (issue 14's goal: <= 0.3 for every shipped config).
+``--thresholds`` runs each command's cold/warm pair under several settings, one after the
+other: as shipped; with JAX's own rule of caching only programs that compile for over a given
+number of seconds (the setting before dem-jax lowered it to 0); without the packing disk cache
+(:func:`dem_jax.packing.make_packing`), switched off in the child only.
 Programs whose compile takes under ``jax_persistent_cache_min_compile_time_secs`` (1 s) are not
 written to the cache, so a warm process still compiles those small ones.
 
@@ -24,7 +28,7 @@ changing what is compiled; each row names its overrides.
 Usage:
     python benchmarks/bench_cli_compile.py                  # every shipped config
     python benchmarks/bench_cli_compile.py --only creep_test.toml lattice_bench
-    python benchmarks/bench_cli_compile.py --thresholds dem-jax 1   # also JAX's own default
+    python benchmarks/bench_cli_compile.py --thresholds dem-jax 1 no-packings   # and without
 
 Writes ``benchmarks/results/compile_times_cli.csv`` and ``.md`` (``--out`` for another folder).
 """
@@ -61,6 +65,7 @@ SHORT = {
     "fit_dem_peg1500_qs.toml": ["fit.max_iter=1", "fit.sensitivity=false"],
 }
 THRESHOLD_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
+NO_PACKINGS = "DEM_JAX_BENCH_NO_PACKING_CACHE"  # this script's child only
 FIELDS = [
     "command",
     "threshold",
@@ -107,6 +112,11 @@ def _child(argv: list[str]) -> None:
 
     jax.monitoring.register_event_duration_secs_listener(duration)
     jax.monitoring.register_event_listener(event)
+    if os.environ.get(NO_PACKINGS):  # the setting "no-packings": the packing disk cache off
+        from dem_jax import cache
+
+        entry = cache.entry
+        cache.entry = lambda kind, key: None if kind == "packings" else entry(kind, key)
     from dem_jax_cli.main import main
 
     t0 = time.perf_counter()
@@ -133,7 +143,10 @@ def _child(argv: list[str]) -> None:
 def run_child(argv: list[str], cache_dir: str, cwd: str, threshold: str) -> dict:
     env = {**os.environ, "DEM_JAX_CACHE_DIR": cache_dir, "MPLBACKEND": "Agg"}
     env.pop(THRESHOLD_ENV, None)
-    if threshold != "dem-jax":
+    env.pop(NO_PACKINGS, None)
+    if threshold == "no-packings":
+        env[NO_PACKINGS] = "1"
+    elif threshold != "dem-jax":
         env[THRESHOLD_ENV] = threshold
     p = subprocess.run(
         [sys.executable, __file__, "--child", "--", *argv],
@@ -157,8 +170,9 @@ def main(args=None):
         "--thresholds",
         nargs="+",
         default=["dem-jax"],
-        help="minimum compile time (s) for a program to be cached, per cold/warm pair: "
-        "'dem-jax' (the cache module's own, 0) and/or seconds given to JAX (its default: 1)",
+        help="settings, a cold/warm pair each: 'dem-jax' (as shipped: every program cached, "
+        "packings on disk), seconds (JAX's minimum compile time for caching; its default: 1), "
+        "'no-packings' (as shipped but the packing disk cache off)",
     )
     ap.add_argument("--note", default="", help="a line on the machine's load, for the record")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -211,7 +225,7 @@ def write(rows, a, start, load0, load1, info) -> None:
         lines.append(f"- {a.note}")
     lines += [
         "",
-        "| command | cached from (s) | cache | XLA compile s | programs compiled | cache hits "
+        "| command | setting | cache | XLA compile s | programs compiled | cache hits "
         "| trace + lower s | wall s | warm / cold compile | error |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
@@ -223,7 +237,9 @@ def write(rows, a, start, load0, load1, info) -> None:
             cold[key] = r.get("compile_s")
         elif isinstance(cold.get(key), float) and isinstance(r.get("compile_s"), float):
             ratio = f"{r['compile_s'] / max(cold[key], 1e-9):.3f}"
-        t = "0 (dem-jax)" if r["threshold"] == "dem-jax" else f"{r['threshold']} (JAX)"
+        t = {"dem-jax": "as shipped", "no-packings": "no packing cache"}.get(
+            r["threshold"], f"programs over {r['threshold']} s (JAX's threshold)"
+        )
         lines.append(
             f"| `{r['command']}` | {t} | {r['cache']} | {f(r.get('compile_s'))} | "
             f"{f(r.get('compiles'))} | {f(r.get('hits'))} | {f(r.get('lower_s'))} | "
