@@ -24,6 +24,7 @@ The cache is trusted code: keep it in a folder only you can write (JAX's own war
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -152,6 +153,13 @@ def load(path: Path | None) -> tuple[dict, dict] | None:
         return None
 
 
+def _plain(x):
+    """NumPy scalars as the Python numbers they hold (anything else is not JSON: TypeError)."""
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not JSON-serialisable")
+
+
 def store(path: Path | None, arrays: dict, meta: dict) -> None:
     """Write ``arrays`` (name -> NumPy array) and ``meta`` (JSON-able) to ``path``, whole or not
     at all; a folder that cannot be written warns once and the result is just not kept."""
@@ -160,10 +168,10 @@ def store(path: Path | None, arrays: dict, meta: dict) -> None:
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}.npz")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(tmp, __meta__=np.asarray(json.dumps(meta)), **arrays)
+        text = json.dumps(meta, default=_plain)  # a type JSON lacks is a bug: raises
+        np.savez(tmp, __meta__=np.asarray(text), **arrays)
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         if not _state["warned"]:
             _state["warned"] = True
             warnings.warn(
@@ -171,3 +179,6 @@ def store(path: Path | None, arrays: dict, meta: dict) -> None:
                 "again in every process",
                 stacklevel=2,
             )
+    finally:  # an exception or an interrupt before the rename leaves no partial file
+        with contextlib.suppress(OSError):  # none made, or its folder is not one
+            tmp.unlink()

@@ -6,7 +6,9 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
+import numpy as np
 import pytest
 
 from dem_jax import cache
@@ -170,3 +172,22 @@ def test_packing_entries_are_keyed_by_the_code(monkeypatch, tmp_path):
     assert cache.entry("packings", (2, 24)) != a
     monkeypatch.setitem(cache._state, "dir", None)  # not enabled: nothing on disk
     assert cache.entry("packings", (2, 24)) is None
+
+
+def test_an_unwritable_packing_folder_warns_once_and_keeps_nothing(monkeypatch, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setitem(cache._state, "dir", blocker)  # packings/ would be under a file
+    monkeypatch.setitem(cache._state, "warned", False)
+    path = cache.entry("packings", ("key",))
+    arrays = {"pos": np.zeros((2, 3))}
+    with pytest.warns(UserWarning, match="cache entry not written"):
+        cache.store(path, arrays, {"box": [1.0, 2.0]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once per process
+        cache.store(path, arrays, {"box": [1.0, 2.0]})
+    assert cache.load(path) is None and blocker.read_text() == "not a folder"
+    # and a value JSON cannot hold is a bug, with its traceback
+    with pytest.raises(TypeError, match="object is not JSON"):
+        cache.store(tmp_path / "x.npz", arrays, {"bad": object()})
+    assert not list(tmp_path.glob("x.npz*"))
