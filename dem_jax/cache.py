@@ -24,7 +24,6 @@ The cache is trusted code: keep it in a folder only you can write (JAX's own war
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -165,12 +164,12 @@ def store(path: Path | None, arrays: dict, meta: dict) -> None:
     at all; a folder that cannot be written warns once and the result is just not kept."""
     if path is None:
         return
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}.npz")
+    from dem_jax.output import atomic_path  # the one temporary-then-rename writer
+
+    text = json.dumps(meta, default=_plain)  # a type JSON lacks is a bug: raises
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(meta, default=_plain)  # a type JSON lacks is a bug: raises
-        np.savez(tmp, __meta__=np.asarray(text), **arrays)
-        os.replace(tmp, path)
+        with atomic_path(path, ".npz") as tmp:
+            np.savez(tmp, __meta__=np.asarray(text), **arrays)
     except OSError as e:
         if not _state["warned"]:
             _state["warned"] = True
@@ -179,6 +178,3 @@ def store(path: Path | None, arrays: dict, meta: dict) -> None:
                 "again in every process",
                 stacklevel=2,
             )
-    finally:  # an exception or an interrupt before the rename leaves no partial file
-        with contextlib.suppress(OSError):  # none made, or its folder is not one
-            tmp.unlink()
