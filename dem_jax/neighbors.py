@@ -70,7 +70,15 @@ from dem_jax.capacity import CapacityError, Overflow
 from dem_jax.fusion import materialize
 from dem_jax.space import check_geometry, displacement_fn, min_image, wrap_fn
 
-__all__ = ["METHODS", "NeighborFns", "NeighborList", "match_slots", "neighbor_list"]
+__all__ = [
+    "METHODS",
+    "NeighborFns",
+    "NeighborList",
+    "halve",
+    "match_slots",
+    "neighbor_list",
+    "partner_sum",
+]
 
 METHODS = ("cell", "all_pairs")
 
@@ -106,6 +114,11 @@ class NeighborList:
         build (a lower bound when a strip overflowed).
       max_cell_count: int32 scalar, the most particles any strip (5 cells along the last
         axis, see the module docstring) held at the last build (0 for ``all_pairs``).
+      rev: None (a full list), or for a *half* list (``half=True`` in :func:`neighbor_list`)
+        int32 ``(P, W)``: the pairs of particle ``i`` that its partner owns, each as the flat
+        index ``s * P + j`` of its slot ``s`` in the owner ``j``'s row of ``idx`` (slot-major
+        ``(W, P)`` arrays flattened), the sentinel ``W * P`` in empty slots; ``idx`` is then
+        ``(P, W)`` and lists the partners ``i`` owns only (:func:`owns`), ascending.
       cell_capacity: static int, particles read per strip (0 for ``all_pairs``).
       grid: static tuple of ints, cells per axis (empty for ``all_pairs``).
     """
@@ -116,13 +129,14 @@ class NeighborList:
     n_builds: jax.Array
     max_count: jax.Array
     max_cell_count: jax.Array
+    rev: jax.Array | None = None
     cell_capacity: int = dataclasses.field(default=0, metadata=dict(static=True))
     grid: tuple[int, ...] = dataclasses.field(default=(), metadata=dict(static=True))
 
     @property
     def capacity(self) -> int:
-        """Slots per particle ``S`` (static)."""
-        return self.idx.shape[1]
+        """Slots per particle of the search: ``S`` (full list), ``2 W`` (half list)."""
+        return self.idx.shape[1] * (1 if self.rev is None else 2)
 
 
 class NeighborFns(NamedTuple):
@@ -180,6 +194,63 @@ def _sort_rows(x: jax.Array) -> jax.Array:
     )
     rank = materialize(jnp.sum(before, axis=2, dtype=jnp.int32))  # (P, S), a permutation per row
     return jnp.sum(jnp.where(rank[:, None, :] == s[None, :, None], x[:, None, :], 0), axis=2)
+
+
+def _upper(d: jax.Array) -> jax.Array:
+    """``d`` (..., dim) lies in the upper half space, lexicographically from the last axis
+    (z > 0, or z = 0 and y > 0, ...); for ``d = 0`` False. Exactly one of ``d``, ``-d`` is
+    upper when ``d != 0``."""
+    up = jnp.zeros(d.shape[:-1], bool)
+    for a in range(d.shape[-1]):  # the last axis decides last: it overrides
+        up = jnp.where(d[..., a] != 0, d[..., a] > 0, up)
+    return up
+
+
+def halve(
+    idx: jax.Array, d: jax.Array, width: int, previous: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A full list ``idx`` (P, S) as a half list of ``width`` W slots: ``(owned, rev, count)``.
+
+    Ownership: a pair listed in ``previous`` (an earlier half list's ``idx``, (P, W'); None:
+    none) keeps its owner, so that its contact history stays in its row
+    (:func:`match_slots`); a new pair goes to the particle that sees its partner in the upper
+    half space (``d`` (P, S, dim), the minimum-image ``x_j - x_i`` of every slot; on a lattice
+    exactly half of each particle's pairs; coincident particles: the smaller id). ``owned``
+    (P, W): the partners each particle owns, ascending, sentinel ``P``; ``rev`` (P, W): the
+    others, as the flat slot index ``s * P + j`` of the pair in its owner's row
+    (:class:`NeighborList`), sentinel ``W * P``; ``count``: the most owned or reverse pairs of
+    one particle, times 2 (the full capacity the half list needs).
+    """
+    n_part = idx.shape[0]
+    i = jnp.arange(n_part, dtype=jnp.int32)[:, None]
+    valid = idx < n_part
+    j = jnp.where(valid, idx, 0)
+    up = _upper(d) | (jnp.all(d == 0, axis=-1) & (i < j))
+    if previous is not None:
+        mine = jnp.any(previous[:, None, :] == idx[:, :, None], axis=-1)
+        theirs = jnp.any(_take(previous, j) == i[:, :, None], axis=-1)
+        up = mine | (~theirs & up)
+    own = valid & up
+    other = valid & ~own
+    owned = _sort_rows(jnp.where(own, idx, n_part))[:, :width]
+    hit = _take(owned, j) == i[:, :, None]  # (P, S, W): i in the owner's row
+    slot = jnp.argmax(hit, axis=-1).astype(jnp.int32)
+    flat = jnp.where(other & jnp.any(hit, axis=-1), slot * n_part + j, width * n_part)
+    rev = _sort_rows(flat)[:, :width]
+    count = 2 * jnp.maximum(jnp.max(jnp.sum(own, axis=1)), jnp.max(jnp.sum(other, axis=1)))
+    return owned, rev, count.astype(jnp.int32)
+
+
+def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
+    """For each particle, the sum of the slot values ``x`` ((...,) + (W, P), slot-major, in the
+    layout of ``nl.idx.T``) that its partners hold for it: the other side of a half list
+    (:class:`NeighborList`), (...,) + (P,). Zero for a full list (every pair is in both rows)."""
+    if nl.rev is None:
+        return jnp.zeros(x.shape[:-2] + x.shape[-1:], x.dtype)
+    lead = x.shape[:-2]
+    flat = x.reshape(lead + (-1,))
+    flat = jnp.concatenate([flat, jnp.zeros(lead + (1,), x.dtype)], axis=-1)  # the sentinel
+    return jnp.sum(flat[..., nl.rev.T], axis=-2)
 
 
 def _stencil(grid: tuple[int, ...], periodic: tuple[bool, ...]) -> np.ndarray:
@@ -503,9 +574,12 @@ def build_cell(
     periodic,
     cutoff_pad: float,
     r_max: float,
+    slots: int | None = None,
 ):
-    """The cell build: the five stages. Returns (max_count, max_strip, overflow, idx)."""
-    grid, width, slots = nl.grid, nl.cell_capacity, nl.idx.shape[1]
+    """The cell build: the five stages, ``slots`` partners per row (default the width of
+    ``nl.idx``). Returns (max_count, max_strip, overflow, idx)."""
+    grid, width = nl.grid, nl.cell_capacity
+    slots = nl.idx.shape[1] if slots is None else slots
     mode = _strip_mode(grid[-1], periodic[-1])
     co = cell_order(pos, grid, box, periodic)
     source, table = strip_table(pos, radius, co, mode, width)
@@ -529,6 +603,7 @@ def neighbor_list(
     r_max: float,
     method: str = "cell",
     cell_capacity: int | None = None,
+    half: bool = False,
 ) -> NeighborFns:
     """Neighbour-list factory: returns ``NeighborFns(allocate, update, build)``.
 
@@ -544,6 +619,9 @@ def neighbor_list(
       cell_capacity: for ``"cell"``, the most particles read from one strip of 5 cells along
         the last axis (module docstring); None: sized by ``allocate`` from the data as the
         largest strip occupancy + 2 + 25%.
+      half: build *half* lists (each pair once, in the row of the particle that owns it,
+        :func:`owns`; ``NeighborList.rev`` says where a particle's other pairs are), of
+        ``W = ceil(capacity / 2)`` slots: the search still takes ``2 W`` partners per row.
 
     Raises:
       ValueError: bad arguments, or a periodic side shorter than ``2 (2 r_max + cutoff_pad)``
@@ -588,7 +666,7 @@ def neighbor_list(
 
     def _build_all_pairs(pos, radius, nl):
         n_part = pos.shape[0]
-        slots = nl.idx.shape[1]
+        slots = nl.capacity
         d = disp(pos[:, None, :], pos[None, :, :])
         d2 = jnp.sum(d * d, axis=-1)
         pad = jnp.asarray(cutoff_pad, pos.dtype)
@@ -603,17 +681,19 @@ def neighbor_list(
         return max_count, jnp.int32(0), max_count > slots, key[:, :slots]
 
     def _build_cell(pos, radius, nl):
-        return build_cell(pos, radius, nl, box_np, periodic, cutoff_pad, r_max)
+        return build_cell(pos, radius, nl, box_np, periodic, cutoff_pad, r_max, nl.capacity)
 
     _impl = _build_cell if method == "cell" else _build_all_pairs
 
-    def build(pos: jax.Array, radius: jax.Array, nl: NeighborList) -> NeighborList:
+    def build(pos: jax.Array, radius: jax.Array, nl: NeighborList, previous=None) -> NeighborList:
         """Rebuild the list unconditionally (jit-able).
 
         Args:
           pos: positions, m, ``(P, dim)``.
           radius: radii, m, ``(P,)``.
           nl: the current list (its static capacities and ``P`` must match).
+          previous: half lists: the ``idx`` whose pairs keep their owner (:func:`halve`);
+            default ``nl.idx``.
 
         Returns:
           The new list; ``overflow`` is the old flag OR this build's overflow.
@@ -624,9 +704,18 @@ def neighbor_list(
                 f"pos has shape {pos.shape}, the list was allocated for {nl.ref_pos.shape}"
             )
         max_count, max_cell, over, idx = _impl(pos, radius, nl)
+        idx, rev = idx.astype(jnp.int32), None
+        if half:
+            width = nl.idx.shape[1]
+            j = jnp.where(idx < pos.shape[0], idx, 0)
+            d = disp(pos[:, None, :], pos[j])  # (P, S, dim)
+            idx, rev, count = halve(idx, d, width, nl.idx if previous is None else previous)
+            max_count = jnp.maximum(max_count, count)
+            over = over | (count > 2 * width)
         return dataclasses.replace(
             nl,
-            idx=idx.astype(jnp.int32),
+            idx=idx,
+            rev=rev,
             ref_pos=pos.astype(nl.ref_pos.dtype),
             overflow=nl.overflow | over,
             n_builds=nl.n_builds + jnp.int32(1),
@@ -659,7 +748,11 @@ def neighbor_list(
     update = jax.jit(update)
 
     def allocate(
-        pos, radius, capacity: int | None = None, cell_capacity: int | None = None
+        pos,
+        radius,
+        capacity: int | None = None,
+        cell_capacity: int | None = None,
+        previous: NeighborList | None = None,
     ) -> NeighborList:
         """Allocate and build a list on the host (not jit-able).
 
@@ -669,6 +762,9 @@ def neighbor_list(
           capacity: slots per particle; default: the factory's ``capacity``.
           cell_capacity: particles read per strip (``"cell"``); default: the factory's, else
             the largest strip occupancy of ``pos`` + 2 + 25%.
+          previous: half lists: the list this one replaces (any width), whose pairs keep their
+            owner (:func:`halve`), so that a contact state moved over by
+            :func:`dem_jax.simulate.remap_contacts` keeps every history. Ignored by full lists.
 
         Returns:
           A built :class:`NeighborList` (``n_builds == 1``).
@@ -710,8 +806,10 @@ def neighbor_list(
         else:
             grid, ccap = (), 0
 
+        width = -(-cap // 2) if half else cap
         empty = NeighborList(
-            idx=jnp.full((n_part, cap), n_part, dtype=jnp.int32),
+            idx=jnp.full((n_part, width), n_part, dtype=jnp.int32),
+            rev=jnp.full((n_part, width), width * n_part, dtype=jnp.int32) if half else None,
             ref_pos=pos,
             overflow=jnp.zeros((), dtype=bool),  # not weak-typed: same avals as after a build
             n_builds=jnp.zeros((), dtype=jnp.int32),
@@ -720,7 +818,8 @@ def neighbor_list(
             cell_capacity=ccap,
             grid=grid,
         )
-        nl = build(pos, radius, empty)
+        prev = None if previous is None or previous.rev is None else previous.idx
+        nl = build(pos, radius, empty, prev)
         if bool(nl.overflow):
             over = Overflow.of(nl, cap)
             raise CapacityError(f"neighbour list overflows at allocation: {over.need()}", over)

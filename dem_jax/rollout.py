@@ -74,7 +74,7 @@ def grow(
 def move_to(sim: Simulation, system: System) -> System:
     """``system`` moved onto the neighbour buffers of ``sim`` (a fresh allocation at its
     positions), every contact's history carried to the slot of its partner."""
-    nbrs = sim.neighbor_fns.allocate(system.pos, system.particles.radius)
+    nbrs = sim.neighbor_fns.allocate(system.pos, system.particles.radius, previous=system.nbrs)
     cs = remap_contacts(system.nbrs.idx, nbrs.idx, system.contacts, sim.scene.n)
     return system._replace(nbrs=nbrs, contacts=cs)
 

@@ -40,7 +40,7 @@ from dem_jax import contacts as ct
 from dem_jax import creep
 from dem_jax import walls as wl
 from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
-from dem_jax.neighbors import NeighborList, match_slots, neighbor_list
+from dem_jax.neighbors import NeighborList, match_slots, neighbor_list, partner_sum
 from dem_jax.space import displacement_fn, two_sum, wrap_fn
 
 
@@ -81,7 +81,10 @@ class Scene:
     load_history: None, or a normalized :class:`dem_jax.load_history.LoadHistory` that replaces the
     ramp: the controlled walls' loads times ``load.stress_at(load_history, t)``.
     capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
-    parameters. neighbor_method: "cell" | "all_pairs".
+    parameters. neighbor_method: "cell" | "all_pairs". half_list: each pair once (the explicit
+    step; ``neighbors.pairs = "half"``): the contact law runs on the ``ceil(capacity / 2)``
+    slots of the pairs a particle owns (:func:`dem_jax.neighbors.owns`) and the reaction is
+    gathered by the partner; contact state and ``nbrs.idx`` then hold each pair once.
     damping: background viscous damping rate gamma, 1/s (0: none, compiled away): a drag
     -gamma m v on every particle (and -gamma I omega, and on load-controlled walls), integrated
     implicitly (trapezoidal) in the two kicks, so it never limits the step. For quasi-static
@@ -126,6 +129,7 @@ class Scene:
     heterogeneous: bool = False
     neighbor_method: str = "cell"
     cell_capacity: int | None = None
+    half_list: bool = False
     damping: float = 0.0
     ensemble_axis: str | None = None
     compensated: bool = False
@@ -464,6 +468,7 @@ def make_simulation(scene: Scene) -> Simulation:
         r_max,
         method=scene.neighbor_method,
         cell_capacity=scene.cell_capacity,
+        half=scene.half_list,
     )
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity)
     walls = scene.walls
@@ -478,7 +483,8 @@ def make_simulation(scene: Scene) -> Simulation:
         bodies = Particles(*(jnp.asarray(a, dtype) for a in bodies))
         nbrs = nfns.allocate(pos, bodies.radius)
         n_t = _n_units(material.shear) if scene.shear else None
-        cs = ct.init_contacts((scene.capacity, p_count), _n_units(material.normal), n_t, dim, dtype)
+        slots = (nbrs.idx.shape[1], p_count)
+        cs = ct.init_contacts(slots, _n_units(material.normal), n_t, dim, dtype)
         omega_v, torque = None, None
         if scene.rotation:
             rot_shape = (p_count, 3) if dim == 3 else (p_count,)
@@ -597,6 +603,10 @@ def make_simulation(scene: Scene) -> Simulation:
         torque = None
         if scene.rotation:
             torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
+        if scene.half_list:  # the pairs partners hold: the reaction, and its torque
+            force = force - partner_sum(res.force, nbrs)
+            if scene.rotation:  # the partner's arm is (r_j - overlap / 2) n: torque arm_j x f_t
+                torque = torque + partner_sum(ct.cross(g.arm_j, res.f_t), nbrs)
         return ParticleForces(
             force, torque, res, pos_t, vel_t, lo_t, g.spin_i, n, overlap, active, j, cn, ctt, rad
         )
@@ -719,9 +729,10 @@ def _spring_energy(params, state: creep.CreepState, vector: bool):
 
 
 def energies(scene: Scene, material: Material, sys: System) -> dict:
-    """Kinetic (translation + rotation) and elastic (spring) energy, J. Particle pairs are stored
-    from both sides, so their spring energy is halved. Per-particle fields are mixed per slot
-    as in the step (empty slots hold zero state, so their mixed values do not matter)."""
+    """Kinetic (translation + rotation) and elastic (spring) energy, J. Particle pairs of a full
+    list are stored from both sides, so their spring energy is halved (a half list: once).
+    Per-particle fields are mixed per slot as in the step (empty slots hold zero state, so
+    their mixed values do not matter)."""
     mass = sys.particles.mass
     ke = 0.5 * jnp.sum(mass[:, None] * sys.vel**2)
     if scene.rotation:
@@ -738,9 +749,10 @@ def energies(scene: Scene, material: Material, sys: System) -> dict:
 
         normal = mix(normal)
         shear = mix(shear) if scene.shear else None
-    pe = 0.5 * _spring_energy(normal, sys.contacts.normal, False)
+    half = 1.0 if scene.half_list else 0.5
+    pe = half * _spring_energy(normal, sys.contacts.normal, False)
     if scene.shear:
-        pe = pe + 0.5 * _spring_energy(shear, sys.contacts.shear, True)
+        pe = pe + half * _spring_energy(shear, sys.contacts.shear, True)
     if scene.walls:
         pe = pe + _spring_energy(material.wall_normal, sys.wall_contacts.normal, False)
         if scene.shear:

@@ -100,6 +100,12 @@ def base_schema() -> dict:
             "method": Field(str, "cell", choices=("cell", "all_pairs")),
             "cell_capacity": Field(int, 0, nonneg=True, doc="0: sized from the data"),
             "on_overflow": Field(str, "grow", choices=("grow", "error")),
+            "pairs": Field(
+                str,
+                "full",
+                choices=("full", "half"),
+                doc="half: each pair once, the reaction gathered (explicit lattice scenes)",
+            ),
         },
         "output": {
             "chunk_records": Field(int, 100, positive=True),
@@ -324,6 +330,7 @@ def scene_from_cfg(
         skin=nb["skin"] * float(np.mean(b.radius)),
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
+        half_list=nb["pairs"] == "half",
         damping=cfg["time"]["damping"],
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,

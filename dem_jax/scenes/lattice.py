@@ -233,13 +233,15 @@ def build_bench(cfg: dict, dtype=np.float64) -> Setup:
     sim, system = init_system(scene, material, pos.astype(dtype), vel.astype(dtype), on_overflow)
     check_dt(sim.scene, material, cfg["time"]["allow_unstable_dt"])
 
+    sides = 2 if sim.scene.half_list else 1  # a half list holds each pair in one slot
+
     def measure(mat, st):
         act = st.contacts.delta > 0
         f_n = jnp.where(act, jnp.maximum(st.contacts.normal.f, 0.0), 0.0)
         return {
             "time": st.time,
             "mean_normal_force": jnp.sum(f_n) / jnp.maximum(jnp.sum(act), 1),
-            "contacts": jnp.sum(act),
+            "contacts": sides * jnp.sum(act),
         }
 
     return Setup(

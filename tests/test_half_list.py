@@ -1,0 +1,209 @@
+"""Half neighbour lists (``neighbors.pairs = "half"``): each pair once, the reaction gathered.
+
+The list is checked against the full list of the same positions (every pair in exactly one row,
+``rev`` pointing at the slot that holds it, ownership kept over rebuilds); the engine against
+the full-list engine on the same scenes: the pair forces of a full list are exact negatives
+of each other (the same subtractions with the operands swapped), so the two differ only in the
+order of the slot sums, round-off that the chaotic dynamics of a gas amplifies slowly.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dem_jax import creep
+from dem_jax.neighbors import neighbor_list, partner_sum
+from dem_jax.rollout import make_rollout, run
+from dem_jax.simulate import Material, Scene, energies, make_simulation
+
+R, RHO = 1e-3, 1000.0
+P_N = creep.CreepParams(k_maxwell=1e3, c_maxwell=1e3, k_kelvin=[2e3, 5e3], c_kelvin=[20.0, 500.0])
+P_T = creep.CreepParams(k_maxwell=5e2, c_maxwell=5e2, k_kelvin=[1e3, 2.5e3], c_kelvin=[10.0, 250.0])
+
+
+def _random(seed, box, n, r=(0.1, 0.3)):
+    rng = np.random.default_rng(seed)
+    box = np.asarray(box, float)
+    return rng.uniform(0, 1, (n, box.size)) * box, rng.uniform(*r, n)
+
+
+def _pairs(idx):
+    idx = np.asarray(idx)
+    n = idx.shape[0]
+    return {(i, int(j)) for i in range(n) for j in idx[i] if j < n}
+
+
+def _check_half(full, half):
+    """Every pair of the full list ``full`` in exactly one row of ``half``, and ``rev`` of the
+    other particle pointing at that slot."""
+    n, width = half.idx.shape
+    pairs, owned = _pairs(full.idx), _pairs(half.idx)
+    assert owned <= pairs
+    assert {(j, i) for i, j in owned} | owned == pairs  # every pair, from one side
+    assert not owned & {(j, i) for i, j in owned}  # and only from one
+    idx, rev = np.asarray(half.idx), np.asarray(half.rev)
+    held = set()
+    for i in range(n):
+        for f in rev[i]:
+            if f == width * n:
+                continue
+            s, j = divmod(int(f), n)
+            assert idx[j, s] == i  # the slot of i in its owner's row
+            held.add((i, j))
+    assert held == {(j, i) for i, j in owned}
+    assert np.all(np.diff(idx, axis=1) >= 0)  # rows ascending, sentinel last
+
+
+@pytest.mark.parametrize(
+    "box,periodic,n",
+    [((6.0, 5.0, 7.0), (True,) * 3, 400), ((9.0, 8.0), (True, False), 300)],
+    ids=["3d-periodic", "2d-mixed"],
+)
+def test_half_list_holds_every_pair_once(box, periodic, n):
+    box = np.asarray(box)
+    pos, rad = _random(0, box, n)
+    full = neighbor_list(box, periodic, 40, 0.05, 0.3).allocate(pos, rad)
+    fns = neighbor_list(box, periodic, 40, 0.05, 0.3, half=True)
+    half = fns.allocate(pos, rad)
+    assert half.idx.shape == half.rev.shape == (n, 20) and not bool(half.overflow)
+    _check_half(full, half)
+    # moved and rebuilt: the pairs of both lists keep their owner, new ones are shared out
+    moved = pos + np.random.default_rng(1).normal(0, 0.05, pos.shape)
+    full2 = neighbor_list(box, periodic, 40, 0.05, 0.3).allocate(moved, rad)
+    half2 = fns.build(jnp.asarray(moved), jnp.asarray(rad), half)
+    _check_half(full2, half2)
+    before, after = _pairs(half.idx), _pairs(half2.idx)
+    both = _pairs(full.idx) & _pairs(full2.idx)
+    assert len(both) > 0.5 * len(_pairs(full2.idx))
+    assert {p for p in both if p in before} == {p for p in both if p in after}
+
+
+def test_half_list_of_a_lattice_is_balanced_and_overflows_honestly():
+    """On a periodic simple-cubic lattice every particle owns 3 of its 6 pairs (the upper
+    half space); a capacity below the 6 the search needs sets overflow with the count."""
+    n, a = 6, 2.0 * R * 0.99
+    g = (np.arange(n) + 0.5) * a
+    pos = np.stack([x.ravel() for x in np.meshgrid(g, g, g, indexing="ij")], axis=-1)
+    rad = np.full(len(pos), R)
+    box = (n * a,) * 3
+    half = neighbor_list(box, (True,) * 3, 6, 0.1 * R, R, half=True).allocate(pos, rad)
+    counts = np.sum(np.asarray(half.idx) < len(pos), axis=1)
+    assert np.all(counts == 3) and int(half.max_count) == 6
+    low = neighbor_list(box, (True,) * 3, 8, 0.1 * R, R, half=True)
+    tight = low.build(jnp.asarray(pos), jnp.asarray(rad), low.allocate(pos, rad))
+    assert not bool(tight.overflow)
+    with pytest.raises(ValueError, match="neighbors.capacity to at least 6"):
+        neighbor_list(box, (True,) * 3, 4, 0.1 * R, R, half=True).allocate(pos, rad)
+
+
+def test_partner_sum_is_zero_for_full_lists():
+    box = np.array([6.0, 5.0, 7.0])
+    pos, rad = _random(2, box, 100)
+    full = neighbor_list(box, (True,) * 3, 40, 0.05, 0.3).allocate(pos, rad)
+    x = jnp.ones((3,) + full.idx.T.shape)
+    np.testing.assert_array_equal(partner_sum(x, full), np.zeros((3, 100)))
+
+
+def _gas(seed=0, n_side=5, spacing=2.02 * R, v=0.3, dim=3):
+    g = (np.arange(n_side) + 0.5) * spacing
+    pos = np.stack([x.ravel() for x in np.meshgrid(*([g] * dim), indexing="ij")], axis=-1)
+    vel = np.random.default_rng(seed).normal(0, v, pos.shape)
+    return pos, vel - vel.mean(axis=0), n_side * spacing
+
+
+def _scene(pos, side, dim, **kw):
+    r = np.full(len(pos), R)
+    m = RHO * 4 / 3 * np.pi * r**3
+    kw.setdefault("dt", 5e-6)
+    kw.setdefault("capacity", 12)
+    kw.setdefault("skin", 0.3 * R)
+    box, periodic = (side,) * dim, (True,) * dim
+    return Scene(
+        dim=dim, box=box, periodic=periodic, radius=r, mass=m, inertia=0.4 * m * R**2, **kw
+    )
+
+
+def _both(scene, mat, pos, vel, steps, every, measure):
+    out = []
+    for half in (False, True):
+        sim = make_simulation(scene.replace(half_list=half))
+        s0 = sim.init(pos, vel, mat)
+        out.append(jax.jit(make_rollout(sim, measure, every, steps // every))(mat, s0))
+    return out
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+def test_half_list_runs_the_full_list_physics(dim):
+    """A creeping, frictional, spinning gas through several rebuilds: the same trajectory,
+    forces, torques, contact counts and energies as with the full list, to round-off. The two
+    differ first in the last bit of a slot sum (step 10: 2e-16 of the largest force) and the
+    collisions amplify that ~10x per 100 steps (positions 2e-15 R at step 100, 8e-14 R at
+    300, 7e-12 R at 1000): 300 steps, tolerances 100x what was measured."""
+    pos, vel, side = _gas(dim=dim, n_side=5 if dim == 3 else 8)
+    scene = _scene(pos, side, dim, friction=True)
+    mat = Material(normal=P_N, shear=P_T, mu=0.3)
+
+    def measure(m, s):
+        e = energies(scene.replace(half_list=s.nbrs.rev is not None), m, s)
+        touch = s.contacts.delta > 0
+        count = jnp.sum(touch, axis=0) + partner_sum(touch.astype(jnp.int32), s.nbrs)
+        return {"count": count, "builds": s.nbrs.n_builds, **e}
+
+    (sf, rf), (sh, rh) = _both(scene, mat, pos, vel, 300, 50, measure)
+    assert rf["builds"][-1] > 3 and np.max(rf["count"]) > 1  # rebuilt, and contacts formed
+    np.testing.assert_array_equal(rh["count"], rf["count"])
+    np.testing.assert_array_equal(rh["builds"], rf["builds"])
+    for k in ("kinetic", "elastic"):
+        np.testing.assert_allclose(rh[k], rf[k], rtol=0, atol=1e-12 * np.max(rf[k]))
+    np.testing.assert_allclose(sh.pos, sf.pos, rtol=0, atol=1e-11 * R)
+    np.testing.assert_allclose(sh.vel, sf.vel, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(sf.vel))))
+    np.testing.assert_allclose(
+        sh.force, sf.force, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(sf.force)))
+    )
+    np.testing.assert_allclose(
+        sh.torque, sf.torque, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(sf.torque)))
+    )
+
+
+def test_half_list_grows_and_keeps_the_history():
+    """Particles converging on the centre overflow a small capacity; the grown run (history
+    moved to the new buffers, owners kept) matches a run that had room from the start."""
+    pos, _, side = _gas(n_side=4, spacing=2.6 * R, v=0.0)
+    vel = -60.0 * (pos - pos.mean(axis=0))
+    mat = Material(normal=P_N)
+    common = dict(skin=0.4 * R, shear=False, rotation=False, half_list=True)
+
+    def measure(m, s):
+        return {"f": jnp.sum(jnp.maximum(s.contacts.normal.f, 0))}
+
+    sim = make_simulation(_scene(pos, side, 3, capacity=2, **common))
+    _, rec, grown = run(sim, mat, sim.init(pos, vel, mat), 800, 100, measure)
+    assert grown.scene.capacity > 2 and rec["f"][-1] > 0
+    big = make_simulation(_scene(pos, side, 3, capacity=16, **common))
+    _, ref, _ = run(big, mat, big.init(pos, vel, mat), 800, 100, measure)
+    np.testing.assert_allclose(rec["f"], ref["f"], rtol=1e-12)
+
+
+def test_half_list_gradients_match_the_full_list():
+    pos, vel, side = _gas(n_side=3, v=0.2)
+    scene = _scene(pos, side, 3, friction=True)
+
+    def loss(half):
+        sim = make_simulation(scene.replace(half_list=half))
+        s0 = sim.init(pos, vel, Material(normal=P_N, shear=P_T, mu=0.3))
+
+        def f(log_k):
+            normal = dataclasses.replace(P_N, k_maxwell=jnp.exp(log_k))
+            mat = Material(normal=normal, shear=P_T, mu=0.3)
+            s, _ = make_rollout(sim, lambda m, s: {}, 50, 4)(mat, s0)
+            return jnp.sum(s.vel**2)
+
+        return jax.value_and_grad(f)(jnp.log(1e3))
+
+    (vf, gf), (vh, gh) = loss(False), loss(True)
+    assert abs(float(gf)) > 0
+    np.testing.assert_allclose(vh, vf, rtol=1e-10)
+    np.testing.assert_allclose(gh, gf, rtol=1e-8)
