@@ -201,9 +201,12 @@ def read_dump(path: Path) -> dict:
 # --------------------------------------------------------------------------- the JAX side
 
 
-def jax_command(n: int, steps: int, dtype: str, one_core: bool = False) -> list[str]:
+def jax_command(
+    n: int, steps: int, dtype: str, one_core: bool = False, pairs: str | None = None
+) -> list[str]:
     """The JAX bench command; ``one_core``: pinned to CPU 0 with ``taskset`` (Linux), the same
-    single core the C reference uses (XLA:CPU otherwise spreads a step over all cores)."""
+    single core the C reference uses (XLA:CPU otherwise spreads a step over all cores);
+    ``pairs``: ``neighbors.pairs`` (None: the shipped config's)."""
     exe = shutil.which("dem-jax")
     base = (
         [exe]
@@ -211,12 +214,15 @@ def jax_command(n: int, steps: int, dtype: str, one_core: bool = False) -> list[
         else [sys.executable, "-c", "import sys; from dem_jax_cli import main; sys.exit(main())"]
     )
     pin = ["taskset", "-c", "0"] if one_core else []
-    return pin + base + ["bench", "lattice", "--n", str(n), "--steps", str(steps), "--dtype", dtype]
+    cmd = ["bench", "lattice", "--n", str(n), "--steps", str(steps), "--dtype", dtype]
+    return pin + base + cmd + ([] if pairs is None else ["--set", f"neighbors.pairs={pairs}"])
 
 
-def run_jax(n: int, steps: int, dtype: str, one_core: bool = False) -> dict:
+def run_jax(
+    n: int, steps: int, dtype: str, one_core: bool = False, pairs: str | None = None
+) -> dict:
     """One ``dem-jax bench lattice`` in a fresh process (its timing excludes compilation)."""
-    cmd = jax_command(n, steps, dtype, one_core)
+    cmd = jax_command(n, steps, dtype, one_core, pairs)
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr[-2000:]}")
@@ -282,7 +288,9 @@ def table(rows) -> str:
     for r in rows:
         ratio = r["particle_steps_per_s"] / base[r["n"]] if r["n"] in base else float("nan")
         what = r["build"] if r["engine"] == "c-reference" else f"jax {r['dtype']}"
-        what += " (1 core)" if r["build"] == "jit-1core" else ""
+        what += " (1 core)" if r["build"].startswith("jit-1core") else ""
+        for p in ("full", "half"):
+            what += f", {p} list" if r["build"].endswith("-" + p) else ""
         rel = r["rel_diff_vs_c"]
         cpu = r["particle_steps_per_cpu_s"]
         lines.append(
@@ -307,6 +315,13 @@ def main(argv=None):
         "--one-core",
         action="store_true",
         help="also run the JAX bench pinned to one core (taskset -c 0), like the C reference",
+    )
+    ap.add_argument(
+        "--pairs",
+        nargs="+",
+        choices=["full", "half"],
+        default=None,
+        help="neighbors.pairs of the JAX runs, one row each (default: the shipped config's)",
     )
     ap.add_argument("--cc", default="gcc")
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder for the .csv and .md")
@@ -334,9 +349,10 @@ def main(argv=None):
         # machine does not land on one configuration only
         confs = [("c-reference", b, "float64") for b in args.builds]
         if not args.no_jax:
-            confs += [("dem-jax", "jit", dt) for dt in args.dtypes]
+            tags = [""] if args.pairs is None else [f"-{p}" for p in args.pairs]
+            confs += [("dem-jax", "jit" + t, dt) for t in tags for dt in args.dtypes]
             if args.one_core:
-                confs += [("dem-jax", "jit-1core", dt) for dt in args.dtypes]
+                confs += [("dem-jax", "jit-1core" + t, dt) for t in tags for dt in args.dtypes]
         runs = {c: [] for c in confs}
         for rep in range(args.repeats):
             for c in confs:
@@ -344,7 +360,8 @@ def main(argv=None):
                 if engine == "c-reference":
                     r = run_reference(exes[build], inp, args.steps)
                 else:
-                    r = run_jax(n, args.steps, dtype, one_core=build == "jit-1core")
+                    pairs = build.rsplit("-", 1)[1] if build.endswith(("-full", "-half")) else None
+                    r = run_jax(n, args.steps, dtype, build.startswith("jit-1core"), pairs)
                 runs[c].append(r)
                 print(
                     f"n={n} rep={rep} {engine:12s} {build:18s} {dtype:8s} "

@@ -818,8 +818,10 @@ def neighbor_list(
             cell_capacity=ccap,
             grid=grid,
         )
-        prev = None if previous is None or previous.rev is None else previous.idx
-        nl = build(pos, radius, empty, prev)
+        if previous is None or previous.rev is None:
+            nl = build(pos, radius, empty)  # the users' signature: one compiled build
+        else:
+            nl = build(pos, radius, empty, previous.idx)
         if bool(nl.overflow):
             over = Overflow.of(nl, cap)
             raise CapacityError(f"neighbour list overflows at allocation: {over.need()}", over)

@@ -104,7 +104,7 @@ def base_schema() -> dict:
                 str,
                 "full",
                 choices=("full", "half"),
-                doc="half: each pair once, the reaction gathered (explicit lattice scenes)",
+                doc="half: each pair once, the reaction gathered (explicit step; docs/engine.md)",
             ),
         },
         "output": {
@@ -309,6 +309,12 @@ def scene_from_cfg(
     set at its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
     the step as it was; any other history is handed to the walls normalized."""
     nb = cfg["neighbors"]
+    if nb["pairs"] == "half" and cfg["time"]["integrator"] != "explicit":
+        raise ConfigError(
+            f"neighbors.pairs = 'half' is not supported by time.integrator = "
+            f"{cfg['time']['integrator']!r} (its tangent stiffness is assembled from both sides "
+            "of every contact); use neighbors.pairs = 'full'"
+        )
     shear = material.shear is not None
     return Scene(
         dim=dim,

@@ -321,6 +321,11 @@ def _tags(split, pos, machine) -> np.ndarray:
 def build(cfg: dict, dtype=np.float64) -> Setup:
     dim = check_dim(cfg)
     require_explicit(cfg, "the kneading flow is driven by the rotor's inertia and large strain")
+    if cfg["neighbors"]["pairs"] != "full":
+        raise ConfigError(
+            "neighbors.pairs = 'half' is not supported by scene 'pin_machine' (its stress and "
+            "shear-rate fields read every particle's own contacts); use neighbors.pairs = 'full'"
+        )
     cfg_laws = _with_fit_laws(cfg)
     machine = build_machine(cfg, dim)
     fl = cfg["filling"]
