@@ -1,10 +1,14 @@
-"""Verlet neighbour lists with fixed per-particle slots (full lists), cell-list or all-pairs search.
+"""Verlet neighbour lists with fixed per-particle slots (full or half), cell or all-pairs search.
 
 A :class:`NeighborList` holds, for each of the ``P`` particles, ``S`` slots of partner ids
-(``idx``, shape ``(P, S)``, int32). The list is *full*: a pair ``(i, j)`` appears in row ``i``
-and in row ``j``, so a force loop over the slots needs no scatter. Empty slots hold the sentinel
-``P``. Within a row the partners are in ascending id order, empty slots last, so the result is
-deterministic and does not depend on the search method.
+(``idx``, shape ``(P, S)``, int32). A *full* list (the default) has a pair ``(i, j)`` in row
+``i`` and in row ``j``, so a force loop over the slots needs no scatter. A *half* list
+(``half=True``) has it once, in the row of its owner (:func:`halve`: the particle that saw its
+partner in the upper half space when the pair was first listed; the owner is kept over
+rebuilds), on ``W = ceil(capacity / 2)`` slots, and ``rev`` (P, W) tells every particle where
+its other pairs are held, so the reaction is a gather (:func:`partner_sum`), not a scatter.
+Empty slots hold the sentinel ``P``. Within a row the partners are in ascending id order, empty
+slots last, so the result is deterministic and does not depend on the search method.
 
 Two particles are neighbours when (eq. N1)
 
@@ -78,6 +82,7 @@ __all__ = [
     "match_slots",
     "neighbor_list",
     "partner_sum",
+    "slot_sum",
 ]
 
 METHODS = ("cell", "all_pairs")
@@ -251,6 +256,14 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
     flat = x.reshape(lead + (-1,))
     flat = jnp.concatenate([flat, jnp.zeros(lead + (1,), x.dtype)], axis=-1)  # the sentinel
     return jnp.sum(flat[..., nl.rev.T], axis=-2)
+
+
+def slot_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
+    """Per particle, the sum over all its pairs of a quantity the same from both sides
+    (a count, a stiffness, ``n n``): its own slots plus, in a half list, the slots its partners
+    hold (:func:`partner_sum`). ``x`` (...,) + (W, P) -> (...,) + (P,)."""
+    own = jnp.sum(x, axis=-2)
+    return own if nl.rev is None else own + partner_sum(x, nl)
 
 
 def _stencil(grid: tuple[int, ...], periodic: tuple[bool, ...]) -> np.ndarray:

@@ -63,6 +63,7 @@ import numpy as np
 from dem_jax import creep
 from dem_jax import walls as wl
 from dem_jax.load_history import load_factor
+from dem_jax.neighbors import slot_sum
 
 GAP = 1e-6  # contacts within GAP * mean radius of touching count in the Newton operator
 REG = 1e-4  # operator regularisation relative to the mean Jacobi diagonal (module docstring)
@@ -542,10 +543,11 @@ def make_step(scene, parts):
             near_w = ((ov <= 0) & (ov > gap)).astype(dtype) * kw
         return jax.lax.stop_gradient(near), jax.lax.stop_gradient(near_w)
 
-    def jacobi(prep, pf, wall, near, near_w, dt_n, bodies):
+    def jacobi(prep, pf, wall, near, near_w, dt_n, bodies, nbrs):
         """Diagonal (flat, N/m) of -J from the contacts' step stiffnesses and normals (the
         contacts about to form counted with their normal stiffness); ``bodies``: the state's
-        :class:`dem_jax.simulate.Particles` (the inertia terms)."""
+        :class:`dem_jax.simulate.Particles` (the inertia terms); ``nbrs``: the list, whose
+        half list's pairs count for the partners too (:func:`dem_jax.neighbors.slot_sum`)."""
         dtype = pf.force.dtype
         kn = creep.step_stiffness(pf.coeffs_n)
         kt = creep.step_stiffness(pf.coeffs_t) if scene.shear else 0.0
@@ -553,7 +555,7 @@ def make_step(scene, parts):
         n = pf.normal  # (dim, S, P)
         d_x = jnp.stack(
             [
-                jnp.sum(act * (kn * n[c] ** 2 + kt * (1 - n[c] ** 2)) + near * n[c] ** 2, 0)
+                slot_sum(act * (kn * n[c] ** 2 + kt * (1 - n[c] ** 2)) + near * n[c] ** 2, nbrs)
                 for c in range(dim)
             ]
         )
@@ -561,9 +563,11 @@ def make_step(scene, parts):
         if n_r:
             arm2 = (pf.radius / r_ref) ** 2
             if dim == 3:
-                d_r = jnp.stack([jnp.sum(act * kt * (1 - n[c] ** 2), 0) * arm2 for c in range(3)])
+                d_r = jnp.stack(
+                    [slot_sum(act * kt * (1 - n[c] ** 2), nbrs) * arm2 for c in range(3)]
+                )
             else:
-                d_r = jnp.sum(act * kt, 0) * arm2
+                d_r = slot_sum(act * kt, nbrs) * arm2
         d_w = None
         if walls:
             rw = wall[2]
@@ -634,7 +638,7 @@ def make_step(scene, parts):
             (:func:`near_contacts`) enter the preconditioner only."""
             _, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
             near, near_w = near_contacts(prep_n, pf, wall)  # preconditioner only
-            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles, nbrs)
 
             def op(v):
                 return reg * v - lin(v)
@@ -650,7 +654,7 @@ def make_step(scene, parts):
             one residual per Newton system instead of two)."""
             r, pf, _, _, wall, _, _ = evaluate(prep_n, sys, nbrs, cs, touch, z, dt_n, t_new)
             near, near_w = near_contacts(prep_n, pf, wall)
-            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles)
+            diag, reg = jacobi(prep_n, pf, wall, near, near_w, dt_n, sys.particles, nbrs)
             return r, (1.0 / diag, reg)
 
         return Problem(

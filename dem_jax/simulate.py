@@ -81,10 +81,11 @@ class Scene:
     load_history: None, or a normalized :class:`dem_jax.load_history.LoadHistory` that replaces the
     ramp: the controlled walls' loads times ``load.stress_at(load_history, t)``.
     capacity: neighbour slots per particle. skin: Verlet skin, m. heterogeneous: per-particle
-    parameters. neighbor_method: "cell" | "all_pairs". half_list: each pair once (the explicit
-    step; ``neighbors.pairs = "half"``): the contact law runs on the ``ceil(capacity / 2)``
-    slots of the pairs a particle owns (:func:`dem_jax.neighbors.owns`) and the reaction is
-    gathered by the partner; contact state and ``nbrs.idx`` then hold each pair once.
+    parameters. neighbor_method: "cell" | "all_pairs". half_list: each pair once
+    (``neighbors.pairs``): the contact law runs on the ``ceil(capacity / 2)`` slots of the pairs
+    a particle owns (:func:`dem_jax.neighbors.halve`) and the partner gathers the reaction
+    (:func:`dem_jax.neighbors.partner_sum`); contact state and ``nbrs.idx`` then hold each pair
+    once.
     damping: background viscous damping rate gamma, 1/s (0: none, compiled away): a drag
     -gamma m v on every particle (and -gamma I omega, and on load-controlled walls), integrated
     implicitly (trapezoidal) in the two kicks, so it never limits the step. For quasi-static

@@ -102,9 +102,9 @@ def base_schema() -> dict:
             "on_overflow": Field(str, "grow", choices=("grow", "error")),
             "pairs": Field(
                 str,
-                "full",
-                choices=("full", "half"),
-                doc="half: each pair once, the reaction gathered (explicit step; docs/engine.md)",
+                "auto",
+                choices=("auto", "full", "half"),
+                doc="half: each pair once, the reaction gathered; auto: half where a scene can",
             ),
         },
         "output": {
@@ -299,7 +299,17 @@ def n_steps(cfg: dict) -> int:
 
 
 def scene_from_cfg(
-    cfg, dim, box, periodic, b, walls, material, heterogeneous=False, dtype=None, history=None
+    cfg,
+    dim,
+    box,
+    periodic,
+    b,
+    walls,
+    material,
+    heterogeneous=False,
+    dtype=None,
+    history=None,
+    half_list_ok=True,
 ) -> Scene:
     """The static :class:`Scene` of a resolved config: features from the material (shear,
     friction), neighbour settings, time step, damping, gravity, the load ramp, and the
@@ -307,14 +317,12 @@ def scene_from_cfg(
 
     ``history``: the scene's :class:`dem_jax.load_history.LoadHistory` (Pa), its platens' loads
     set at its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
-    the step as it was; any other history is handed to the walls normalized."""
+    the step as it was; any other history is handed to the walls normalized.
+
+    ``half_list_ok``: the scene's measures take a half list (``neighbors.pairs = "auto"`` is
+    then half, else full)."""
     nb = cfg["neighbors"]
-    if nb["pairs"] == "half" and cfg["time"]["integrator"] != "explicit":
-        raise ConfigError(
-            f"neighbors.pairs = 'half' is not supported by time.integrator = "
-            f"{cfg['time']['integrator']!r} (its tangent stiffness is assembled from both sides "
-            "of every contact); use neighbors.pairs = 'full'"
-        )
+    half = nb["pairs"] == "half" or (nb["pairs"] == "auto" and half_list_ok)
     shear = material.shear is not None
     return Scene(
         dim=dim,
@@ -336,7 +344,7 @@ def scene_from_cfg(
         skin=nb["skin"] * float(np.mean(b.radius)),
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
-        half_list=nb["pairs"] == "half",
+        half_list=half,
         damping=cfg["time"]["damping"],
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,

@@ -321,10 +321,11 @@ def _tags(split, pos, machine) -> np.ndarray:
 def build(cfg: dict, dtype=np.float64) -> Setup:
     dim = check_dim(cfg)
     require_explicit(cfg, "the kneading flow is driven by the rotor's inertia and large strain")
-    if cfg["neighbors"]["pairs"] != "full":
+    if cfg["neighbors"]["pairs"] == "half":
         raise ConfigError(
             "neighbors.pairs = 'half' is not supported by scene 'pin_machine' (its stress and "
-            "shear-rate fields read every particle's own contacts); use neighbors.pairs = 'full'"
+            "shear-rate fields read every particle's own contacts); use neighbors.pairs = "
+            "'full' or 'auto'"
         )
     cfg_laws = _with_fit_laws(cfg)
     machine = build_machine(cfg, dim)
@@ -354,7 +355,16 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         material = apply_zones(material, keys, factor, cfg["contact"]["scheme"], hetero)
         hetero = True
     scene = scene_from_cfg(
-        cfg_laws, dim, machine.box, machine.periodic, b, machine.walls, material, hetero, dtype
+        cfg_laws,
+        dim,
+        machine.box,
+        machine.periodic,
+        b,
+        machine.walls,
+        material,
+        hetero,
+        dtype,
+        half_list_ok=False,  # the stress and shear-rate fields read each particle's contacts
     )
     r_mean = float(np.mean(fill.radius))
     check_material(scene, material)
