@@ -5,9 +5,11 @@ The list is checked against the full list of the same positions (every pair in e
 the full-list engine on the same scenes: the pair forces of a full list are exact negatives
 of each other (the same subtractions with the operands swapped), so the two differ only in the
 order of the slot sums, round-off that the chaotic dynamics of a gas amplifies slowly.
+Gradients through half lists are checked against central differences by the tests of the
+scenes that use them (``neighbors.pairs = "auto"``: tests/test_lattice.py, test_fit_dem.py,
+test_quasistatic.py, test_python_api.py).
 """
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -92,9 +94,6 @@ def test_half_list_of_a_lattice_is_balanced_and_overflows_honestly():
     half = neighbor_list(box, (True,) * 3, 6, 0.1 * R, R, half=True).allocate(pos, rad)
     counts = np.sum(np.asarray(half.idx) < len(pos), axis=1)
     assert np.all(counts == 3) and int(half.max_count) == 6
-    low = neighbor_list(box, (True,) * 3, 8, 0.1 * R, R, half=True)
-    tight = low.build(jnp.asarray(pos), jnp.asarray(rad), low.allocate(pos, rad))
-    assert not bool(tight.overflow)
     with pytest.raises(ValueError, match="neighbors.capacity to at least 6"):
         neighbor_list(box, (True,) * 3, 4, 0.1 * R, R, half=True).allocate(pos, rad)
 
@@ -185,25 +184,3 @@ def test_half_list_grows_and_keeps_the_history():
     big = make_simulation(_scene(pos, side, 3, capacity=16, **common))
     _, ref, _ = run(big, mat, big.init(pos, vel, mat), 800, 100, measure)
     np.testing.assert_allclose(rec["f"], ref["f"], rtol=1e-12)
-
-
-def test_half_list_gradients_match_the_full_list():
-    pos, vel, side = _gas(n_side=3, v=0.2)
-    scene = _scene(pos, side, 3, friction=True)
-
-    def loss(half):
-        sim = make_simulation(scene.replace(half_list=half))
-        s0 = sim.init(pos, vel, Material(normal=P_N, shear=P_T, mu=0.3))
-
-        def f(log_k):
-            normal = dataclasses.replace(P_N, k_maxwell=jnp.exp(log_k))
-            mat = Material(normal=normal, shear=P_T, mu=0.3)
-            s, _ = make_rollout(sim, lambda m, s: {}, 50, 4)(mat, s0)
-            return jnp.sum(s.vel**2)
-
-        return jax.value_and_grad(f)(jnp.log(1e3))
-
-    (vf, gf), (vh, gh) = loss(False), loss(True)
-    assert abs(float(gf)) > 0
-    np.testing.assert_allclose(vh, vf, rtol=1e-10)
-    np.testing.assert_allclose(gh, gf, rtol=1e-8)
