@@ -10,7 +10,6 @@ scenes that use them (``neighbors.pairs = "auto"``: tests/test_lattice.py, test_
 test_quasistatic.py, test_python_api.py).
 """
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -184,3 +183,14 @@ def test_half_list_grows_and_keeps_the_history():
     big = make_simulation(_scene(pos, side, 3, capacity=16, **common))
     _, ref, _ = run(big, mat, big.init(pos, vel, mat), 800, 100, measure)
     np.testing.assert_allclose(rec["f"], ref["f"], rtol=1e-12)
+
+
+def test_pairs_key_is_checked_and_the_pin_machine_refuses_half():
+    from dem_jax import scenes
+    from dem_jax.config import ConfigError, shipped_files
+
+    pin = next(f for f in shipped_files() if str(f).endswith("pin_machine_2d.toml"))
+    with pytest.raises(ConfigError, match="neighbors.pairs = 'half' is not supported by scene"):
+        scenes.build(scenes.load_config(pin, ["neighbors.pairs=half"]))
+    with pytest.raises(ConfigError, match="neighbors.pairs"):
+        scenes.load_config(pin, ["neighbors.pairs=quarter"])
