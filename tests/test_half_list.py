@@ -194,3 +194,29 @@ def test_pairs_key_is_checked_and_the_pin_machine_refuses_half():
         scenes.build(scenes.load_config(pin, ["neighbors.pairs=half"]))
     with pytest.raises(ConfigError, match="neighbors.pairs"):
         scenes.load_config(pin, ["neighbors.pairs=quarter"])
+
+
+def test_quasistatic_half_list_converges_to_the_full_list_solution():
+    """The quasi-static step on a random 2D packing (contacts forming in the ramp) with both
+    lists: the same compliance to the solver's tolerance and the same Krylov work, the Jacobi
+    preconditioner counting a half list's pairs for both partners (neighbors.slot_sum)."""
+    from dem_jax import scenes
+    from dem_jax.scenes import creep_test as ctm
+
+    out = {}
+    for pairs in ("full", "half"):
+        cfg = scenes.load_config(
+            "configs/creep_test.toml",
+            ["time.integrator=quasistatic", "scene.dim=2", "packing.n_particles=60"]
+            + ["load.stress=25", "contact.rotation=false", "time.dt=1e-3"]
+            + ["time.duration=0.03", "load.ramp=0.02", "time.record_every=1"]
+            + ["time.tolerance=1e-10", f"neighbors.pairs={pairs}"],
+        )
+        setup = scenes.build(cfg)
+        assert setup.sim.scene.half_list == (pairs == "half")
+        out[pairs] = ctm.make_runner(setup)()
+    full, half = out["full"], out["half"]
+    assert np.max(half["residual"]) <= 1e-10
+    np.testing.assert_allclose(half["compliance"], full["compliance"], rtol=1e-7)
+    work = np.sum(full["solver_iterations"])
+    assert abs(np.sum(half["solver_iterations"]) - work) <= 0.05 * work

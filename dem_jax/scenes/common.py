@@ -104,7 +104,7 @@ def base_schema() -> dict:
                 str,
                 "auto",
                 choices=("auto", "full", "half"),
-                doc="half: each pair once, the reaction gathered; auto: half where a scene can",
+                doc="half: each pair once, the reaction gathered; auto: half on explicit scenes",
             ),
         },
         "output": {
@@ -319,10 +319,13 @@ def scene_from_cfg(
     set at its reference stress. The ``load.stress`` shorthand keeps the smoothstep ``load_ramp`` of
     the step as it was; any other history is handed to the walls normalized.
 
-    ``half_list_ok``: the scene's measures take a half list (``neighbors.pairs = "auto"`` is
-    then half, else full)."""
+    ``half_list_ok``: the scene's measures take a half list. ``neighbors.pairs = "auto"`` is
+    then half on the explicit integrator; full on the quasi-static one, where the half list
+    measured slower (the default DEM fit, warm: 53.0 s against 50.3 s, two runs each:
+    benchmarks/results/half_list.md)."""
     nb = cfg["neighbors"]
-    half = nb["pairs"] == "half" or (nb["pairs"] == "auto" and half_list_ok)
+    explicit = cfg["time"]["integrator"] == "explicit"
+    half = nb["pairs"] == "half" or (nb["pairs"] == "auto" and half_list_ok and explicit)
     shear = material.shear is not None
     return Scene(
         dim=dim,
