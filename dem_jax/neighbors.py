@@ -123,7 +123,7 @@ class NeighborList:
         int32 ``(P, W)``: the pairs of particle ``i`` that its partner owns, each as the flat
         index ``s * P + j`` of its slot ``s`` in the owner ``j``'s row of ``idx`` (slot-major
         ``(W, P)`` arrays flattened), the sentinel ``W * P`` in empty slots; ``idx`` is then
-        ``(P, W)`` and lists the partners ``i`` owns only (:func:`owns`), ascending.
+        ``(P, W)`` and lists the partners ``i`` owns only (:func:`halve`), ascending.
       cell_capacity: static int, particles read per strip (0 for ``all_pairs``).
       grid: static tuple of ints, cells per axis (empty for ``all_pairs``).
     """
@@ -633,7 +633,7 @@ def neighbor_list(
         the last axis (module docstring); None: sized by ``allocate`` from the data as the
         largest strip occupancy + 2 + 25%.
       half: build *half* lists (each pair once, in the row of the particle that owns it,
-        :func:`owns`; ``NeighborList.rev`` says where a particle's other pairs are), of
+        :func:`halve`; ``NeighborList.rev`` says where a particle's other pairs are), of
         ``W = ceil(capacity / 2)`` slots: the search still takes ``2 W`` partners per row.
 
     Raises:

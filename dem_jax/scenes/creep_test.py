@@ -79,7 +79,7 @@ from dem_jax import quasistatic
 from dem_jax.capacity import CapacityError, Overflow
 from dem_jax.config import ConfigError, Field
 from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
-from dem_jax.neighbors import partner_sum
+from dem_jax.neighbors import slot_sum
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import (
     base_schema,
@@ -306,7 +306,7 @@ def interior_weights(pack: pk.Packing, h0: float, held=None) -> np.ndarray:
 def held_particles(system: System) -> np.ndarray:
     """(P,) bool: the particles with at least one contact (another particle or a wall)."""
     touch = system.contacts.delta > 0
-    n = np.asarray(jnp.sum(touch, axis=0) + partner_sum(touch.astype(jnp.int32), system.nbrs))
+    n = np.asarray(slot_sum(touch.astype(jnp.int32), system.nbrs))
     if system.wall_contacts is not None:
         n = n + np.sum(np.asarray(system.wall_contacts.delta) > 0, axis=0)
     return n > 0
