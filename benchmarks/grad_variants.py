@@ -16,11 +16,14 @@ from __future__ import annotations
 import argparse
 import re
 import time
-import tomllib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dem_jax import contacts as _contacts
+
+_TO_PLANE = _contacts._to_plane
 
 
 def counts(compiled) -> dict:
@@ -31,7 +34,7 @@ def counts(compiled) -> dict:
     return dict(ops, fusions=txt.count(" fusion("), bytes=ca.get("bytes accessed", 0.0))
 
 
-def _patch(variant: str):
+def _patch(variant: str):  # noqa: C901
     """A code probe (not the engine): the stored intermediates
     (:func:`dem_jax.fusion.materialize`) with an identity derivative (no scatter transposes)."""
     from dem_jax import contacts, fusion, geometry
@@ -45,6 +48,45 @@ def _patch(variant: str):
 
         store.defjvp(lambda p, t: (store(*p), t if len(t) > 1 else t[0]))
     contacts.materialize = geometry._store = store
+    plane = _TO_PLANE
+    if "plane unscaled" in variant:  # projection without the length rescale (a probe)
+
+        def plane(x, n):
+            return plane_project(x, n)
+
+    if "plane frozen" in variant:  # history not turned at all (a probe)
+
+        def plane(x, n):
+            return x
+
+    contacts._to_plane = plane
+
+
+def plane_project(x, n):
+    comps = (
+        [x[c] for c in range(n.shape[0])]
+        if x.ndim == n.ndim
+        else [x[:, c] for c in range(n.shape[0])]
+    )
+    along = sum(xc * nc for xc, nc in zip(comps, n, strict=True))
+    return jnp.stack(
+        [xc - along * nc for xc, nc in zip(comps, n, strict=True)],
+        axis=0 if x.ndim == n.ndim else 1,
+    )
+
+
+def _step_remat(sim, measure, steps):
+    """Each step checkpointed, no blocks: the scan stores every step's system (memory: one
+    system per step) and the backward recomputes one step at a time."""
+    from dem_jax.simulate import prepare
+
+    def rollout(material, system):
+        prep = prepare(sim.scene, material)
+        inner = jax.checkpoint(lambda s, _: (sim.step(prep, s), None))
+        s, _ = jax.lax.scan(inner, system, None, length=steps)
+        return s, jax.tree.map(lambda x: x[None], measure(material, s))
+
+    return rollout
 
 
 def _remat_steps(sim, measure, record_every, n_records, prevent_cse=True):
@@ -67,10 +109,10 @@ def _remat_steps(sim, measure, record_every, n_records, prevent_cse=True):
 
 def build(variant: str, n: int, steps: int):
     from dem_jax import scenes
-    from dem_jax.bench import BENCH_TOML
+    from dem_jax.config import shipped
     from dem_jax.rollout import make_rollout
 
-    raw = tomllib.loads(BENCH_TOML)
+    raw = shipped("lattice_bench")
     raw["lattice"]["n"] = n
     raw["time"]["steps"] = raw["time"]["record_every"] = steps
     if variant in ("no shear", "no shear/rotation"):
@@ -100,6 +142,8 @@ def build(variant: str, n: int, steps: int):
     if variant.startswith("remat each step"):  # remat each step of a block inside the block's
         cse = "prevent_cse=False" not in variant
         roll = _remat_steps(setup.sim, setup.measure, block, steps // block, cse)
+    if "step checkpoint only" in variant:
+        roll = _step_remat(setup.sim, setup.measure, steps)
     fwd = jax.jit(scalar(make_rollout(setup.sim, setup.measure, steps, 1)))
     grad = jax.jit(jax.value_and_grad(scalar(roll)))
     return theta, fwd.lower(theta).compile(), grad.lower(theta).compile()

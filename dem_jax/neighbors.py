@@ -253,9 +253,15 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
     if nl.rev is None:
         return jnp.zeros(x.shape[:-2] + x.shape[-1:], x.dtype)
     lead = x.shape[:-2]
-    flat = x.reshape(lead + (-1,))
-    flat = jnp.concatenate([flat, jnp.zeros(lead + (1,), x.dtype)], axis=-1)  # the sentinel
-    return jnp.sum(flat[..., nl.rev.T], axis=-2)
+    flat = x.reshape((-1, x.shape[-2] * x.shape[-1]))
+    rev = nl.rev.T
+    # One gather per component: gathering all components at once, XLA:CPU lays the result out
+    # component-minor and sums it over the slots in a slow reduction (engine_profile.md). The
+    # sentinel (W * P, one past the end) reads 0 by the gather's fill mode.
+    out = jnp.stack(
+        [jnp.sum(f.at[rev].get(mode="fill", fill_value=0), axis=0) for f in flat]
+    )
+    return out.reshape(lead + x.shape[-1:])
 
 
 def slot_sum(x: jax.Array, nl: NeighborList) -> jax.Array:

@@ -527,7 +527,7 @@ def make_simulation(scene: Scene) -> Simulation:
         """The list and contacts, rebuilt at ``pos`` where a particle moved more than
         ``trigger`` x skin since the last build (0.5: the list stays valid)."""
         d = disp(nbrs.ref_pos, pos)
-        moved = jnp.max(jnp.sum(d * d, axis=-1))
+        moved = jnp.max(ct.dot(d.T, d.T))  # not a sum over the minor axis: slow on XLA:CPU
         need = moved > (trigger * scene.skin) ** 2
         if scene.ensemble_axis is not None:  # one predicate for the batch: cond stays a branch
             need = jax.lax.pmax(need.astype(jnp.int32), scene.ensemble_axis) > 0
