@@ -258,9 +258,7 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
     # One gather per component: gathering all components at once, XLA:CPU lays the result out
     # component-minor and sums it over the slots in a slow reduction (engine_profile.md). The
     # sentinel (W * P, one past the end) reads 0 by the gather's fill mode.
-    out = jnp.stack(
-        [jnp.sum(f.at[rev].get(mode="fill", fill_value=0), axis=0) for f in flat]
-    )
+    out = jnp.stack([jnp.sum(f.at[rev].get(mode="fill", fill_value=0), axis=0) for f in flat])
     return out.reshape(lead + x.shape[-1:])
 
 
