@@ -254,12 +254,23 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
         return jnp.zeros(x.shape[:-2] + x.shape[-1:], x.dtype)
     lead = x.shape[:-2]
     flat = x.reshape((-1, x.shape[-2] * x.shape[-1]))
-    rev = nl.rev.T
-    # One gather per component: gathering all components at once, XLA:CPU lays the result out
-    # component-minor and sums it over the slots in a slow reduction (engine_profile.md). The
-    # sentinel (W * P, one past the end) reads 0 by the gather's fill mode.
-    out = jnp.stack([jnp.sum(f.at[rev].get(mode="fill", fill_value=0), axis=0) for f in flat])
-    return out.reshape(lead + x.shape[-1:])
+    rev = nl.rev.T  # (W, P)
+
+    # One gather per component and reverse slot, summed by hand: gathering all components at
+    # once, XLA:CPU lays the result out component-minor, and it runs the sum over the slots of
+    # the gathered values as a reduction that took up to 3 ms per component at 64 000
+    # particles (engine_profile.md). The sentinel (W * P, one past the end) reads 0 by the
+    # gather's fill mode.
+    def gathered(f, r):
+        return f.at[rev[r]].get(mode="fill", fill_value=0)
+
+    out = []
+    for f in flat:
+        total = gathered(f, 0)
+        for r in range(1, rev.shape[0]):
+            total = total + gathered(f, r)
+        out.append(total)
+    return jnp.stack(out).reshape(lead + x.shape[-1:])
 
 
 def slot_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
