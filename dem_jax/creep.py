@@ -322,11 +322,6 @@ def init_state(n_kelvin: int, dim: int | None = None, dtype=None) -> CreepState:
     return CreepState(jnp.zeros(shape, dtype), jnp.zeros((n_kelvin,) + shape, dtype))
 
 
-def _per_unit(c, u_k):
-    """Broadcast a per-unit coefficient (N,) against u_k (N,) or (N, d)."""
-    return c.reshape(c.shape + (1,) * (u_k.ndim - 1))
-
-
 def _sum_units(terms):
     """Sum of a short Python list of arrays, written out term by term.
 
@@ -355,16 +350,22 @@ def step(coeffs: Coeffs, state: CreepState, du) -> tuple[CreepState, jax.Array]:
     n = u_k.shape[0]
     if isinstance(coeffs, TrapezoidCoeffs):
         # eq. (16): f' = (du - sum_i (B_i/A_i - 1) u_Ki - D f) / C
-        rhs = _sum_units([du - coeffs.d * f] + [-coeffs.g[i] * u_k[i] for i in range(n)])
+        rhs = _sum_units([du - coeffs.d * f] + [-coeffs.g[..., i] * u_k[i] for i in range(n)])
         f_new = coeffs.inv_c * rhs
-        u_new = _per_unit(coeffs.a, u_k) * u_k + _per_unit(coeffs.h, u_k) * (f_new + f)  # eq. (5)
+        # eq. (5), unit by unit: a coefficient broadcast over the unit axis would transpose (in
+        # reverse mode) to a reduction over it, slow on XLA:CPU (gradient_bench_lattice.md)
+        f_sum = f_new + f
+        u_new = jnp.stack([coeffs.a[..., i] * u_k[i] + coeffs.h[..., i] * f_sum for i in range(n)])
     elif isinstance(coeffs, ExponentialCoeffs):
-        x = jnp.concatenate([f[None], u_k], axis=0)  # (N+1,) or (N+1, d)
+        x = [f] + [u_k[i] for i in range(n)]
         phi, psi = coeffs.phi, coeffs.psi
-        # x' = phi x + psi du, the matrix-vector product written out over the N+1 columns
-        cols = [_per_unit(phi[:, j], x) * x[j] for j in range(n + 1)]
-        x_new = _sum_units([_per_unit(psi, x) * du] + cols)
-        f_new, u_new = x_new[0], x_new[1:]
+        # x' = phi x + psi du, the matrix-vector product written out row by row and column by
+        # column (no broadcast over the unit axis: see the trapezoid's update)
+        rows = [
+            _sum_units([psi[..., r] * du] + [phi[..., r, j] * x[j] for j in range(n + 1)])
+            for r in range(n + 1)
+        ]
+        f_new, u_new = rows[0], jnp.stack(rows[1:])
     else:
         u_new = u_k + du
         f_new = coeffs.k * u_new[0] + coeffs.c_dt * du
