@@ -68,7 +68,7 @@ def program(args):
     def scalar(theta):
         ck = make_rollout(setup.sim, setup.measure, args.block, steps // args.block, True)
         _, rec = ck(mat._replace(normal=jax.tree.map(jnp.exp, theta)), setup.system)
-        return jnp.mean(rec[next(iter(rec))][-1])
+        return jnp.mean(rec[args.scalar][-1])
 
     theta = jax.tree.map(lambda x: jnp.log(jnp.asarray(x, dtype)), mat.normal)
     return jax.jit(jax.value_and_grad(scalar)).lower(theta).compile(), (theta,), steps
@@ -81,6 +81,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     ap.add_argument("--grad", action="store_true", help="value_and_grad of the rollout")
+    ap.add_argument(
+        "--scalar", default="mean_normal_force", help="--grad: the record differentiated"
+    )
     ap.add_argument("--block", type=int, default=10, help="--grad: checkpoint block, steps")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides KEY.PATH=VALUE")
     ap.add_argument("--top", type=int, default=30)

@@ -34,8 +34,8 @@ particle slots, or ``(W, P)``: walls); vectors carry their component axis first,
 products, norms and sums over units are written out component by component: on XLA:CPU a
 reduction over a small trailing axis compiles to a slow loop, while these stay fused
 elementwise arithmetic (the pieces of the step are timed in
-benchmarks/results/engine_profile.md). Sums over the slot axis stay ``jnp.sum``: written out by
-hand they were slower (same profile).
+benchmarks/results/engine_profile.md). Sums over the slot axis are
+:func:`dem_jax.neighbors.own_sum`.
 """
 
 from __future__ import annotations

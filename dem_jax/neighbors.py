@@ -273,11 +273,26 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
     return jnp.stack(out).reshape(lead + x.shape[-1:])
 
 
+def own_sum(x: jax.Array) -> jax.Array:
+    """Per particle, the sum of its own slots: (...,) + (W, P) -> (...,) + (P,).
+
+    ``x`` is stored once (:func:`dem_jax.fusion.materialize`) and its slots added by hand.
+    ``jnp.sum`` over the slot axis compiles on XLA:CPU to a reduction whose cost grows much
+    faster than its size once the array leaves the cache (15 ms per step for the force of
+    97 336 spheres); without the store, XLA fuses the whole contact law into the additions and
+    recomputes it (benchmarks/results/engine_profile.md)."""
+    x = materialize(x)
+    total = x[..., 0, :]
+    for s in range(1, x.shape[-2]):
+        total = total + x[..., s, :]
+    return total
+
+
 def slot_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
     """Per particle, the sum over all its pairs of a quantity the same from both sides
     (a count, a stiffness, ``n n``): its own slots plus, in a half list, the slots its partners
     hold (:func:`partner_sum`). ``x`` (...,) + (W, P) -> (...,) + (P,)."""
-    own = jnp.sum(x, axis=-2)
+    own = own_sum(x)
     return own if nl.rev is None else own + partner_sum(x, nl)
 
 

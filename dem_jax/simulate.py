@@ -38,6 +38,7 @@ import numpy as np
 
 from dem_jax import contacts as ct
 from dem_jax import creep
+from dem_jax import neighbors as nb
 from dem_jax import walls as wl
 from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
 from dem_jax.neighbors import NeighborList, match_slots, neighbor_list, partner_sum
@@ -600,10 +601,10 @@ def make_simulation(scene: Scene) -> Simulation:
             per_contact=scene.heterogeneous,
             fade=fade,
         )
-        force = jnp.sum(res.force, axis=1)  # (dim, P)
+        force = nb.own_sum(res.force)  # (dim, P)
         torque = None
         if scene.rotation:
-            torque = jnp.sum(ct.cross(arm_i, res.f_t), axis=-2)  # (3, P) or (P,)
+            torque = nb.own_sum(ct.cross(arm_i, res.f_t))  # (3, P) or (P,)
         if scene.half_list:  # the pairs partners hold: the reaction, and its torque
             force = force - partner_sum(res.force, nbrs)
             if scene.rotation:  # the partner's arm is (r_j - overlap / 2) n: torque arm_j x f_t
@@ -636,9 +637,9 @@ def make_simulation(scene: Scene) -> Simulation:
             prep.wall_mu,
             fade=fade,
         )
-        force = force + jnp.sum(rw.force, axis=1)
+        force = force + nb.own_sum(rw.force)
         if scene.rotation:
-            torque = torque + jnp.sum(ct.cross(arm_w, rw.f_t), axis=-2)
+            torque = torque + nb.own_sum(ct.cross(arm_w, rw.f_t))
         wf = -jnp.sum(rw.force, axis=-1).T
         wst = wl.record_torque(walls, wst, pf.pos_t, rad, ov, nw, rw.force)
         return force, torque, rw.state, wst, wf, rw, (ov, nw)
