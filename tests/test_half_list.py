@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from dem_jax import creep
-from dem_jax.neighbors import neighbor_list, partner_sum
+from dem_jax.neighbors import neighbor_list, own_sum, partner_sum, slot_sum
 from dem_jax.rollout import make_rollout, run
 from dem_jax.simulate import Material, Scene, energies, make_simulation
 
@@ -103,6 +103,33 @@ def test_partner_sum_is_zero_for_full_lists():
     full = neighbor_list(box, (True,) * 3, 40, 0.05, 0.3).allocate(pos, rad)
     x = jnp.ones((3,) + full.idx.T.shape)
     np.testing.assert_array_equal(partner_sum(x, full), np.zeros((3, 100)))
+
+
+@pytest.mark.parametrize("lead", [(), (3,), (2, 3)])
+def test_slot_sums_match_a_loop_over_the_pairs(lead):
+    """own_sum, partner_sum and slot_sum of random slot values ((lead) + (W, P)) against a
+    NumPy loop over the owned pairs: the owner i sums its slots, the partner j the slots that
+    hold it, in any layout of leading axes (the gathers run per component and reverse slot,
+    the sentinel reads 0)."""
+    box = np.array([6.0, 5.0, 7.0])
+    pos, rad = _random(3, box, 300)
+    half = neighbor_list(box, (True,) * 3, 40, 0.05, 0.3, half=True).allocate(pos, rad)
+    idx = np.asarray(half.idx)
+    n, width = idx.shape
+    x = np.random.default_rng(4).normal(size=lead + (width, n))
+    x = np.where(idx.T < n, x, 0.0)  # empty slots hold zeros, as the contact law leaves them
+    own, other = np.zeros(lead + (n,)), np.zeros(lead + (n,))
+    for i in range(n):
+        for s_ in range(width):
+            j = idx[i, s_]
+            if j < n:
+                own[..., i] += x[..., s_, i]
+                other[..., j] += x[..., s_, i]
+    xj = jnp.asarray(x)
+    np.testing.assert_allclose(own_sum(xj), own, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(partner_sum(xj, half), other, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(slot_sum(xj, half), own + other, rtol=1e-13, atol=1e-13)
+    assert np.count_nonzero(np.asarray(half.rev) < width * n) > 50  # pairs to gather
 
 
 def _gas(seed=0, n_side=5, spacing=2.02 * R, v=0.3, dim=3):
