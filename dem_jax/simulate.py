@@ -38,10 +38,9 @@ import numpy as np
 
 from dem_jax import contacts as ct
 from dem_jax import creep
-from dem_jax import neighbors as nb
 from dem_jax import walls as wl
 from dem_jax.geometry import pair_geometry, slot_partners, wall_geometry
-from dem_jax.neighbors import NeighborList, match_slots, neighbor_list, partner_sum
+from dem_jax.neighbors import NeighborList, match_slots, neighbor_list, own_sum, partner_sum
 from dem_jax.space import displacement_fn, two_sum, wrap_fn
 
 
@@ -601,10 +600,10 @@ def make_simulation(scene: Scene) -> Simulation:
             per_contact=scene.heterogeneous,
             fade=fade,
         )
-        force = nb.own_sum(res.force)  # (dim, P)
+        force = own_sum(res.force)  # (dim, P)
         torque = None
         if scene.rotation:
-            torque = nb.own_sum(ct.cross(arm_i, res.f_t))  # (3, P) or (P,)
+            torque = own_sum(ct.cross(arm_i, res.f_t))  # (3, P) or (P,)
         if scene.half_list:  # the pairs partners hold: the reaction, and its torque
             force = force - partner_sum(res.force, nbrs)
             if scene.rotation:  # the partner's arm is (r_j - overlap / 2) n: torque arm_j x f_t
@@ -637,9 +636,9 @@ def make_simulation(scene: Scene) -> Simulation:
             prep.wall_mu,
             fade=fade,
         )
-        force = force + nb.own_sum(rw.force)
+        force = force + own_sum(rw.force)
         if scene.rotation:
-            torque = torque + nb.own_sum(ct.cross(arm_w, rw.f_t))
+            torque = torque + own_sum(ct.cross(arm_w, rw.f_t))
         wf = -jnp.sum(rw.force, axis=-1).T
         wst = wl.record_torque(walls, wst, pf.pos_t, rad, ov, nw, rw.force)
         return force, torque, rw.state, wst, wf, rw, (ov, nw)
