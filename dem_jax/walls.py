@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dem_jax.fusion import materialize
 from dem_jax.load_history import load_factor, ramp_factor
 from dem_jax.space import two_sum
 
@@ -380,7 +381,9 @@ def axial_torque(walls: tuple, state: WallState, pos_t, radius, overlap, normal,
     lever = radius[None, :] - 0.5 * overlap
     rx = pos_t[0][None, :] + lever * normal[0] - state.origin[:, 0][:, None]
     ry = pos_t[1][None, :] + lever * normal[1] - state.origin[:, 1][:, None]
-    tq = jnp.sum(-(rx * force[1] - ry * force[0]), axis=-1)
+    # stored before the sum: fused into it, the lever arms ran inside a one-thread reduction
+    # (110 us of a 1.7 ms pin-machine step; engine_profile.md, 2026-12-24)
+    tq = jnp.sum(materialize(-(rx * force[1] - ry * force[0])), axis=-1)
     curved = jnp.asarray([not isinstance(w, PlaneWall) for w in walls])
     return jnp.where(curved, tq, 0.0)
 
