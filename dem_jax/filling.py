@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dem_jax.space import min_image
+from dem_jax.space import min_image, spatial_order
 from dem_jax.walls import Cylinder, Pin
 
 
@@ -334,4 +334,5 @@ def fill_annulus(
         )
     v = float(np.sum(_volume(r, dim)))
     info = {"shrink": s, "rsa_tries": tries, "sweeps": used, "n": len(r)}
-    return Filling(pos, r, v / v_free, v_free, worst, info)
+    order = spatial_order(pos, 2.0 * float(r.max()))  # numbered in cell order
+    return Filling(pos[order], r[order], v / v_free, v_free, worst, info)

@@ -81,7 +81,7 @@ from dem_jax.simulate import (
     make_simulation,
     stable_dt,
 )
-from dem_jax.space import min_image
+from dem_jax.space import min_image, spatial_order
 from dem_jax.walls import PlaneWall
 
 __all__ = ["Packing", "make_packing", "slab_fraction", "pair_overlaps"]
@@ -624,6 +624,8 @@ def make_packing(
     info["insert_height"] = h0 * radius
     # back to SI
     pos_si, rad_si, lateral_si, h_si = pos * radius, rad * radius, lateral * radius, top * radius
+    order = spatial_order(pos_si, 2.0 * float(rad_si.max()))  # numbered in cell order
+    pos_si, rad_si = pos_si[order], rad_si[order]
     frac = float(np.sum(_volume(rad_si, dim))) / (float(np.prod(lateral_si)) * h_si)
     d = 2.0 * radius
     bulk = frac if h_si < 4 * d else slab_fraction(pos_si, rad_si, lateral_si, d, h_si - d)

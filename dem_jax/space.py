@@ -21,7 +21,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["check_geometry", "displacement_fn", "min_image", "two_sum", "wrap_fn"]
+__all__ = [
+    "check_geometry",
+    "displacement_fn",
+    "min_image",
+    "spatial_order",
+    "two_sum",
+    "wrap_fn",
+]
 
 
 def check_geometry(box, periodic: Sequence[bool]) -> tuple[np.ndarray, tuple[bool, ...]]:
@@ -137,3 +144,19 @@ def two_sum(a, b):
     s = a + b
     bb = s - a
     return s, (a - (s - bb)) + (b - bb)
+
+
+def spatial_order(pos: np.ndarray, cell: float) -> np.ndarray:
+    """The permutation (P,) that numbers particles at ``pos`` (P, dim), m, in cell order: by the
+    cell of side ``cell`` (m) they lie in, the first axis slowest and the last fastest, then by
+    position along the last axis (host side, NumPy).
+
+    The particles a particle touches then sit at nearby indices, so the engine's gathers of
+    partner data stay in cache. A random numbering costs 1.2x at 4096 spheres and 1.6x at 97 336
+    (``benchmarks/bench_locality.py``). The generators number their particles this way;
+    the physics does not depend on the numbering.
+    """
+    pos = np.asarray(pos, float)
+    c = np.floor((pos - pos.min(axis=0)) / cell).astype(np.int64)
+    keys = [pos[:, -1]] + [c[:, a] for a in reversed(range(pos.shape[1]))]
+    return np.lexsort(keys)

@@ -11,10 +11,22 @@ or overlapping sample; below: not jammed), 2D in [0.80, 0.86] (0.86 is below any
 order). The whole cell, wall layers included, is ~2-4% lower.
 """
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dem_jax import creep
 from dem_jax import packing as pk
+from dem_jax.rollout import make_rollout
+from dem_jax.simulate import Material, Scene, make_simulation
+from dem_jax.space import spatial_order
+
+_MAT = Material(
+    normal=creep.CreepParams(k_maxwell=1e3, c_maxwell=1e1, k_kelvin=[2e3], c_kelvin=[5.0]),
+    shear=creep.CreepParams(k_maxwell=5e2, c_maxwell=5.0, k_kelvin=[1e3], c_kelvin=[2.5]),
+    mu=0.3,
+)
 
 
 def _check_no_overlap(p):
@@ -51,6 +63,66 @@ def test_dense_3d_packing_no_overlaps():
     assert 0.57 <= p.fraction <= p.bulk_fraction
     # the unloading left overlaps of order final_pressure only (1e-5): a tiny shrink
     assert p.info["max_relative_overlap"] < 5e-4
+
+
+def test_packings_are_numbered_in_cell_order():
+    """Particles that touch sit at nearby indices (the engine's gathers stay in cache:
+    space.spatial_order). The 200-sphere packing of the test above: the median index distance
+    of touching pairs against that of random numberings (~0.29 P); in so small a box a pair
+    across the slowest axis is still ~P / 4 apart, so the margin is modest."""
+    p = pk.make_packing(3, 200, 1e-3, 0.2, seed=1)
+    np.testing.assert_array_equal(
+        spatial_order(p.pos, 2.0 * p.radius.max()), np.arange(p.n)
+    )  # already in that order
+    gap = pk.pair_overlaps(p.pos, p.radius, p.box[:-1])  # pairs i < j, -distance + r_i + r_j
+    i, j = np.triu_indices(p.n, 1)
+    near = gap > -0.05 * 2e-3  # within 5 % of a diameter: the contact network
+    assert near.sum() > p.n  # a network, not a few pairs
+    shipped = np.median(j[near] - i[near])
+    rng = np.random.default_rng(0)
+    shuffled = [
+        np.median(np.abs(q[j[near]] - q[i[near]]))
+        for q in (rng.permutation(p.n) for _ in range(10))
+    ]
+    assert shipped < 0.7 * min(shuffled)  # measured 29 against ~58
+
+
+def test_the_physics_does_not_depend_on_the_numbering():
+    """The explicit engine (creep normal + shear, Coulomb, spin; half list) on a packing and
+    on a random renumbering of it (positions, velocities and radii permuted alike): the same
+    trajectory, un-permuted, to round-off. Only the order of each particle's slot sums
+    differs, and the collisions of 200 steps amplify that last-bit difference little
+    (tolerance 1e-11 R, as tests/test_half_list.py for the same kind of difference)."""
+    p = pk.make_packing(3, 200, 1e-3, 0.2, seed=1)
+    perm = np.random.default_rng(7).permutation(p.n)
+    vel = np.random.default_rng(8).normal(0.0, 0.05, p.pos.shape)  # m/s: collisions
+    lateral = np.asarray(p.box[:-1])
+    out = []
+    for order in (np.arange(p.n), perm):
+        r = p.radius[order]
+        m = 1000.0 * 4.0 / 3.0 * np.pi * r**3
+        scene = Scene(
+            dim=3,
+            box=tuple(lateral) + (p.top,),
+            periodic=(True, True, False),
+            radius=r,
+            mass=m,
+            inertia=0.4 * m * r**2,
+            dt=2e-6,
+            capacity=16,
+            skin=0.1e-3,
+            friction=True,
+            half_list=True,
+        )
+        sim = make_simulation(scene)
+        s0 = sim.init(jnp.asarray(p.pos[order]), jnp.asarray(vel[order]), _MAT)
+        s, _ = jax.jit(make_rollout(sim, lambda mat, s: {}, 200, 1))(_MAT, s0)
+        back = np.empty_like(np.asarray(s.pos))
+        back[order] = np.asarray(s.pos)
+        touching = int(jnp.sum(s.contacts.delta > 0))
+        out.append((back, touching))
+    assert out[0][1] == out[1][1] > p.n // 4  # contacts formed, the same in both
+    np.testing.assert_allclose(out[1][0], out[0][0], rtol=0, atol=1e-11 * 1e-3)
 
 
 def test_insertion_depends_on_the_seed_only():
