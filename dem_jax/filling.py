@@ -28,7 +28,8 @@ discs (2D). Everything is NumPy on the host, deterministic for a seed:
    spheres), a ValueError says so and names the largest overlap left.
 
 The walls are taken at t = 0 (pins at their initial angle): :func:`wall_overlaps` is the NumPy
-counterpart of :func:`dem_jax.walls.geometry` for cylinders and pins.
+counterpart of :func:`dem_jax.walls.geometry` for cylinders and pins. The filling is numbered in
+cell order at the end (:func:`dem_jax.space.spatial_order`).
 """
 
 from __future__ import annotations

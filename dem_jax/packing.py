@@ -54,7 +54,8 @@ memory per process by their arguments, and on disk where the persistent cache is
 make its packings again; :func:`make_packing` returns copies.
 
 Units: SI (lengths in m) for the results; the compression runs in the reduced units above and
-is scaled by the mean radius at the end.
+is scaled by the mean radius at the end. The finished packing is numbered in cell order
+(:func:`dem_jax.space.spatial_order`), so touching particles sit at nearby indices.
 """
 
 from __future__ import annotations
