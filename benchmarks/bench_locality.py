@@ -7,8 +7,10 @@ the particle's own. A random packing (:mod:`dem_jax.packing`, random sequential 
 such order. This script permutes the particles of the lattice with a seeded random permutation
 (the same scene, the same physics: the mean normal force after the run agrees to round-off)
 and times both orders with one compiled rollout, interleaved, the best of ``--repeats``.
-``ordered / shuffled`` is the speed-up a reorder along a space-filling curve could bring to a
-randomly ordered scene of that size.
+``shuffled / ordered`` is what a random numbering costs at that size. ``renumbered`` runs the
+shuffled particles with ``neighbors.reorder`` (``Scene.reorder``, :mod:`dem_jax.reorder`): the
+rollout puts them in cell order at the start of its block and hands the final state back in
+user order, both included in its time; ``renumbered / ordered`` is what is left of the cost.
 
 Usage:
     python benchmarks/bench_locality.py --sizes 10 16 30 46 --steps 200 30 --repeats 3
@@ -27,11 +29,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 def measure(n: int, steps: int, repeats: int, dtype: str) -> dict:
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from dem_jax import scenes
     from dem_jax.bench import bench_config
     from dem_jax.rollout import make_rollout
+    from dem_jax.simulate import make_simulation
 
     dt = np.float64 if dtype == "float64" else np.float32
     setup = scenes.build(bench_config(n=n, steps=steps), dtype=dt)
@@ -40,11 +44,17 @@ def measure(n: int, steps: int, repeats: int, dtype: str) -> dict:
     shuffled = setup.sim.init(np.asarray(s0.pos)[perm], np.asarray(s0.vel)[perm], setup.material)
     fn = jax.jit(make_rollout(setup.sim, setup.measure, steps, 1))
     compiled = fn.lower(setup.material, s0).compile()
+    sim_r = make_simulation(setup.sim.scene.replace(reorder=True))
+    renumbered = shuffled._replace(order=jnp.arange(setup.sim.scene.n, dtype=jnp.int32))
+    fn_r = jax.jit(make_rollout(sim_r, setup.measure, steps, 1))
+    compiled_r = fn_r.lower(setup.material, renumbered).compile()
+    runs = (("ordered", compiled, s0), ("shuffled", compiled, shuffled))
+    runs += (("renumbered", compiled_r, renumbered),)
     best, force = {}, {}
     for _ in range(repeats):  # interleaved: the machine's load drifts
-        for name, system in (("ordered", s0), ("shuffled", shuffled)):
+        for name, prog, system in runs:
             t0 = time.perf_counter()
-            _, rec = jax.block_until_ready(compiled(setup.material, system))
+            _, rec = jax.block_until_ready(prog(setup.material, system))
             best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
             force[name] = float(rec["mean_normal_force"][-1])
     p = setup.sim.scene.n
@@ -57,8 +67,13 @@ def measure(n: int, steps: int, repeats: int, dtype: str) -> dict:
         "shuffled_s": best["shuffled"],
         "ordered_particle_steps_per_s": p * steps / best["ordered"],
         "shuffled_particle_steps_per_s": p * steps / best["shuffled"],
+        "renumbered_s": best["renumbered"],
         "shuffled_over_ordered": best["shuffled"] / best["ordered"],
-        "force_rel_diff": abs(force["shuffled"] - force["ordered"]) / abs(force["ordered"]),
+        "renumbered_over_ordered": best["renumbered"] / best["ordered"],
+        "force_rel_diff": max(
+            abs(force[k] - force["ordered"]) / abs(force["ordered"])
+            for k in ("shuffled", "renumbered")
+        ),
     }
 
 
@@ -75,14 +90,15 @@ def main(argv=None):
         provenance,
         "",
         "| particles | steps | dtype | ordered p-steps/s | shuffled p-steps/s "
-        "| shuffled / ordered time | force rel. diff |",
-        "|---:|---:|---|---:|---:|---:|---:|",
+        "| shuffled / ordered time | renumbered / ordered time | force rel. diff |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['particles']} | {r['steps']} | {r['dtype']} | "
             f"{r['ordered_particle_steps_per_s']:.3g} | {r['shuffled_particle_steps_per_s']:.3g} "
-            f"| {r['shuffled_over_ordered']:.2f} | {r['force_rel_diff']:.1e} |"
+            f"| {r['shuffled_over_ordered']:.2f} | {r['renumbered_over_ordered']:.2f} "
+            f"| {r['force_rel_diff']:.1e} |"
         )
     with open(a.md, "a") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from dem_jax import quasistatic
+from dem_jax import quasistatic, reorder
 from dem_jax.capacity import (
     GROWTH,
     CapacityError,  # noqa: F401  (public here: rollout.CapacityError)
@@ -38,23 +38,36 @@ def make_rollout(
     at a time from the systems of the block, so only one step's residuals are live. One more
     forward step per step, but cheaper than re-reading a block's stored residuals, which fall out
     of cache (measured: benchmarks/results/gradient_bench_lattice.md).
+
+    A scene that ``reorder``s is renumbered in cell order at the start of every block
+    (:mod:`dem_jax.reorder`); ``measure`` reads, and the rollout returns, systems in user order
+    (:func:`dem_jax.reorder.in_user_order`), so records, final states and gradients carry the
+    particles' own ids.
     """
+    scene = sim.scene
+    view = reorder.in_user_order if scene.reorder else (lambda s: s)
 
     def rollout(material: Material, system: System):
-        prep = prepare(sim.scene, material)
+        prep = prepare(scene, material)
 
-        def inner(s, _):
-            return sim.step(prep, s), None
+        def steps(s, p):
+            def inner(c, _):
+                return sim.step(p, c), None
 
-        if checkpoint:
-            inner = jax.checkpoint(inner)
+            inner = jax.checkpoint(inner) if checkpoint else inner
+            return jax.lax.scan(inner, s, None, length=record_every)[0]
 
         def block(s, _):
-            s, _ = jax.lax.scan(inner, s, None, length=record_every)
-            return s, measure(material, s)
+            p = prep
+            if scene.reorder:
+                s = reorder.in_cell_order(scene, s)
+                p = reorder.prepared_in_storage_order(scene, prep, s.order)
+            s = steps(s, p)
+            return s, measure(material, view(s))
 
         body = jax.checkpoint(block) if checkpoint else block
-        return jax.lax.scan(body, system, None, length=n_records)
+        final, records = jax.lax.scan(body, system, None, length=n_records)
+        return view(final), records
 
     return rollout
 

@@ -106,6 +106,9 @@ class Scene:
     settings: dt_growth (factor per step) and dt_max (s) of a geometric time grid from ``dt``;
     tolerance (force residual relative to the applied load), max_newton and max_krylov;
     qs_inertia: the particles' inertia as backward Euler in each step (``time.inertia``).
+    reorder: the rollout renumbers the particles in cell order once per record
+    (:mod:`dem_jax.reorder`; ``System.order``); explicit integrator and cell search only. Users
+    never see the storage order: rollouts measure and return systems in user order.
     """
 
     dim: int
@@ -141,6 +144,7 @@ class Scene:
     max_newton: int = 20
     max_krylov: int = 1000
     qs_inertia: bool = False
+    reorder: bool = False
 
     @property
     def n(self) -> int:
@@ -178,7 +182,9 @@ class System(NamedTuple):
     pos_lo (P, dim): the low part of the positions (true position pos + pos_lo) when the scene
     is ``compensated``, else None (:func:`positions` gives the sum). solver: the quasi-static
     integrator's state (:class:`dem_jax.quasistatic.SolverState`), None for the explicit one.
-    particles: :class:`Particles` (radius, mass, inertia), what the step reads."""
+    particles: :class:`Particles` (radius, mass, inertia), what the step reads.
+    order: (P,) int32, the user id of the particle in each storage slot when the scene
+    ``reorder``s (:mod:`dem_jax.reorder`), else None."""
 
     pos: jax.Array
     vel: jax.Array
@@ -194,6 +200,7 @@ class System(NamedTuple):
     pos_lo: jax.Array | None = None
     solver: object = None
     particles: Particles | None = None
+    order: jax.Array | None = None
 
 
 def positions(sys: System) -> jax.Array:
@@ -457,6 +464,12 @@ def remap_contacts(old_idx, new_idx, cs, sentinel: int):
 def make_simulation(scene: Scene) -> Simulation:
     """Build the pure step of ``scene`` (a factory: everything static is closed over)."""
     dim, dt, p_count = scene.dim, scene.dt, scene.n
+    if scene.reorder and (scene.integrator != "explicit" or scene.neighbor_method != "cell"):
+        raise ValueError(
+            "neighbors.reorder = true needs time.integrator = 'explicit' and neighbors.method "
+            f"= 'cell' (got {scene.integrator!r}, {scene.neighbor_method!r}); set it to 'auto' "
+            "or false"
+        )
     comp = scene.compensated
     disp = displacement_fn(jnp.asarray(scene.box), scene.periodic)
     wrap = wrap_fn(jnp.asarray(scene.box), scene.periodic)
@@ -506,6 +519,7 @@ def make_simulation(scene: Scene) -> Simulation:
             from dem_jax import quasistatic
 
             solver = quasistatic.init_solver(scene, pos, dtype)
+        order = jnp.arange(p_count, dtype=jnp.int32) if scene.reorder else None
         return System(
             pos,
             vel,
@@ -521,6 +535,7 @@ def make_simulation(scene: Scene) -> Simulation:
             lo,
             solver,
             bodies,
+            order,
         )
 
     def maybe_rebuild(pos, nbrs, cs, radius, trigger=0.5):
@@ -703,6 +718,7 @@ def make_simulation(scene: Scene) -> Simulation:
             pos_lo,
             None,
             bodies,
+            sys.order,
         )
 
     parts = StepParts(maybe_rebuild, particle_forces, wall_forces, wrap, disp)

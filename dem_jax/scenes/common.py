@@ -106,6 +106,12 @@ def base_schema() -> dict:
                 choices=("auto", "full", "half"),
                 doc="half: each pair once, the reaction gathered; auto: half on explicit scenes",
             ),
+            "reorder": Field(
+                "auto_bool",
+                "auto",
+                doc="renumber particles in cell order at neighbour rebuilds (ids stay stable): "
+                'true, false or "auto" (on for flowing explicit scenes)',
+            ),
         },
         "output": {
             "chunk_records": Field(int, 100, positive=True),
@@ -310,6 +316,7 @@ def scene_from_cfg(
     dtype=None,
     history=None,
     half_list_ok=True,
+    flowing=False,
 ) -> Scene:
     """The static :class:`Scene` of a resolved config: features from the material (shear,
     friction), neighbour settings, time step, damping, gravity, the load ramp, and the
@@ -322,7 +329,10 @@ def scene_from_cfg(
     ``half_list_ok``: the scene's measures take a half list. ``neighbors.pairs = "auto"`` is
     then half on the explicit integrator; full on the quasi-static one, where the half list
     measured slower (the default DEM fit, warm: 53.0 s against 50.3 s, two runs each:
-    benchmarks/results/half_list.md)."""
+    benchmarks/results/half_list.md).
+
+    ``flowing``: the scene mixes its particles (the pin machine), so ``neighbors.reorder =
+    "auto"`` may renumber them (:func:`reorder_for`)."""
     nb = cfg["neighbors"]
     explicit = cfg["time"]["integrator"] == "explicit"
     half = nb["pairs"] == "half" or (nb["pairs"] == "auto" and half_list_ok and explicit)
@@ -348,12 +358,23 @@ def scene_from_cfg(
         neighbor_method=nb["method"],
         cell_capacity=nb["cell_capacity"] or None,
         half_list=half,
+        reorder=reorder_for(cfg, flowing),
         damping=cfg["time"]["damping"],
         gravity=gravity(cfg),
         heterogeneous=heterogeneous,
         compensated=compensated_for(cfg["numerics"]["compensated"], dtype),
         **integrator_from_cfg(cfg),
     )
+
+
+def reorder_for(cfg: dict, flowing: bool) -> bool:
+    """``neighbors.reorder`` resolved: true / false as given; ``"auto"``: on for a ``flowing``
+    scene on the explicit integrator with the cell search. A creep sample strains by ~1e-3 and
+    keeps the cell order its packing was generated in (:func:`dem_jax.space.spatial_order`)."""
+    nb = cfg["neighbors"]
+    if isinstance(nb["reorder"], bool):
+        return nb["reorder"]
+    return flowing and cfg["time"]["integrator"] == "explicit" and nb["method"] == "cell"
 
 
 def init_system(

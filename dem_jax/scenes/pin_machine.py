@@ -365,6 +365,7 @@ def build(cfg: dict, dtype=np.float64) -> Setup:
         hetero,
         dtype,
         half_list_ok=False,  # the stress and shear-rate fields read each particle's contacts
+        flowing=True,  # the pins mix the particles: neighbors.reorder = "auto" renumbers them
     )
     r_mean = float(np.mean(fill.radius))
     check_material(scene, material)
