@@ -65,13 +65,13 @@ def _new_ids(ids: jax.Array, new_id: jax.Array) -> jax.Array:
     return jnp.concatenate([new_id, jnp.full((1,), n, new_id.dtype)])[ids].astype(ids.dtype)
 
 
-def _new_rev(rev: jax.Array, new_id: jax.Array, width: int) -> jax.Array:
-    """Half-list reverse slots ``s * P + j`` with ``j`` through ``new_id``; sentinel ``W P``."""
-    n = new_id.shape[0]
+def _remap_rev(rev: jax.Array, width: int, slot_of, id_of) -> jax.Array:
+    """Half-list reverse slots ``s * P + j`` (sentinel ``W P``) as ``slot_of(s, j) * P +
+    id_of(j)``: the pair's new slot in its owner's row and the owner's new id."""
+    n = rev.shape[0]
     valid = rev < width * n
-    s, j = rev // n, rev % n
-    new = jnp.where(valid, s * n + new_id[jnp.where(valid, j, 0)], width * n)
-    return new.astype(rev.dtype)
+    s, j = jnp.where(valid, rev // n, 0), jnp.where(valid, rev % n, 0)
+    return jnp.where(valid, slot_of(s, j) * n + id_of(j), width * n).astype(rev.dtype)
 
 
 def _sorted_rows(nbrs, contacts):
@@ -88,17 +88,15 @@ def _sorted_rows(nbrs, contacts):
     rev = nbrs.rev
     if rev is not None:  # slot s of owner j now sits at where[j, s]
         where = jnp.zeros_like(src).at[jnp.arange(n)[:, None], src].set(slot)
-        valid = rev < width * n
-        s, j = rev // n, rev % n
-        s, j = jnp.where(valid, s, 0), jnp.where(valid, j, 0)
-        rev = jnp.sort(jnp.where(valid, where[j, s] * n + j, width * n), axis=1).astype(rev.dtype)
+        rev = jnp.sort(_remap_rev(rev, width, lambda s, j: where[j, s], lambda j: j), axis=1)
     return dataclasses.replace(nbrs, idx=idx, rev=rev), contacts
 
 
 def renumber(system, perm: jax.Array, sort_rows: bool = False):
     """``system`` (:class:`dem_jax.simulate.System`) with storage slot ``k`` holding what slot
-    ``perm[k]`` held, every partner id and ``order`` renumbered with it. ``sort_rows``: the
-    neighbour rows then sorted ascending (:func:`in_user_order`); a rebuild does not need it.
+    ``perm[k]`` held, every partner id and ``order`` renumbered with it (the neighbour list stays
+    valid). ``sort_rows``: the neighbour rows then sorted ascending, as a build leaves them, so
+    that each slot's gather over the particles reads memory in order.
     Fields that are None stay None; the quasi-static solver's state is not renumbered (the
     option is explicit-only)."""
     new_id = inverse(perm)
@@ -111,7 +109,9 @@ def renumber(system, perm: jax.Array, sort_rows: bool = False):
 
     nb = system.nbrs
     width = nb.idx.shape[1]
-    rev = None if nb.rev is None else _new_rev(nb.rev[perm], new_id, width)
+    rev = None
+    if nb.rev is not None:
+        rev = _remap_rev(nb.rev[perm], width, lambda s, j: s, lambda j: new_id[j])
     nb = dataclasses.replace(
         nb, idx=_new_ids(nb.idx[perm], new_id), rev=rev, ref_pos=nb.ref_pos[perm]
     )
@@ -151,7 +151,7 @@ def in_cell_order(scene, system):
     """``system`` renumbered in the cell order of its neighbour grid (:func:`cell_permutation`)
     at its positions, for ``scene`` (:class:`dem_jax.simulate.Scene`, cell search)."""
     perm = cell_permutation(system.pos, system.nbrs.grid, scene.box, scene.periodic)
-    return renumber(system, perm)
+    return renumber(system, perm, sort_rows=True)
 
 
 def prepared_in_storage_order(scene, prep, order: jax.Array):
