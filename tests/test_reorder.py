@@ -16,6 +16,7 @@ from dem_jax import reorder, scenes
 from dem_jax.config import ConfigError
 from dem_jax.driver import run_config
 from dem_jax.rollout import make_rollout
+from dem_jax.scenes.common import reorder_for
 from dem_jax.simulate import Scene, make_simulation
 
 R = 1e-3  # m, mean radius of the packing
@@ -55,12 +56,10 @@ def _records(mat, s):
     return {"pos": s.pos, "omega": s.omega, "idx": s.nbrs.idx, "ft": s.contacts.shear.f}
 
 
-@pytest.mark.parametrize("half", [False, True], ids=["full", "half"])
-def test_a_renumbering_run_looks_like_one_that_does_not(packing, half):
-    """An ensemble of two members (velocities v and -v, ``vmap``): records every 50 steps
-    and the final states, in user ids, the same to round-off (only the order of the slot sums
-    differs; 1e-11 R as tests/test_packing.py), and the neighbour lists (rows, half-list
-    reverse slots) identical, so every contact's history sits in the same slot."""
+def _runs(packing, half):
+    """An ensemble of two members (velocities v and -v, ``vmap``) of the shuffled packing,
+    200 steps, with and without renumbering: {reorder: (final states, records)}, and the
+    scene."""
     out = {}
     for on in (False, True):
         sim, s0 = _shuffled(packing, half, on)
@@ -69,14 +68,27 @@ def test_a_renumbering_run_looks_like_one_that_does_not(packing, half):
         roll = jax.vmap(make_rollout(sim, _records, 50, 4), in_axes=(None, 0))
         final, rec = jax.jit(roll)(_MAT, batch)
         out[on] = (final, jax.tree_util.tree_map(np.asarray, rec))
-    (a, ra), (b, rb) = out[False], out[True]
+    return out, sim.scene
+
+
+def test_a_renumbering_run_looks_like_one_that_does_not(packing):
+    """Records every 50 steps and the final states of both members, in user ids: the same
+    to round-off (only the order of the slot sums differs; 1e-11 R as tests/test_packing.py),
+    and the neighbour lists (rows, half-list reverse slots) identical, so every contact's
+    history sits in the same slot. Then a final state (with contact history) put in cell
+    order: touching particles at nearby storage indices, each particle's state and its
+    partners (in user ids) unchanged; back in user order it is the same state bit for bit.
+    A half list, the default of explicit scenes and the harder case (its reverse slots are
+    renumbered too); the pin machine's test below runs a full list."""
+    runs = _runs(packing, half=True)
+    (a, ra), (b, rb) = runs[0][False], runs[0][True]
     assert int(jnp.min(a.nbrs.n_builds)) > 5  # the particles moved: lists were rebuilt
     np.testing.assert_array_equal(
         np.asarray(b.order), np.broadcast_to(np.arange(packing.n), (2, packing.n))
     )
     np.testing.assert_array_equal(rb["idx"], ra["idx"])
     np.testing.assert_array_equal(np.asarray(b.nbrs.idx), np.asarray(a.nbrs.idx))
-    if half:
+    if runs[1].half_list:
         np.testing.assert_array_equal(np.asarray(b.nbrs.rev), np.asarray(a.nbrs.rev))
     assert not np.allclose(ra["pos"][0], ra["pos"][1])  # two different members
     np.testing.assert_allclose(rb["pos"], ra["pos"], rtol=0, atol=1e-11 * R)
@@ -88,15 +100,8 @@ def test_a_renumbering_run_looks_like_one_that_does_not(packing, half):
     for x, y in zip(leaves(b._replace(order=None)), leaves(a), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-9, atol=1e-12 * R)
 
-
-@pytest.mark.parametrize("half", [False, True], ids=["full", "half"])
-def test_renumbering_moves_state_only(packing, half):
-    """A built state put in cell order: touching particles at nearby storage indices, each
-    particle's state and its partners (in user ids) unchanged; back in user order it is the
-    same state bit for bit (rows ascending again, history in its slot)."""
-    sim, s0 = _shuffled(packing, half, True)
-    s1, _ = jax.jit(make_rollout(sim, lambda m, s: {}, 30, 1))(_MAT, s0)  # history in slots
-    s2 = reorder.in_cell_order(sim.scene, s1)
+    s1 = jax.tree_util.tree_map(lambda a: a[0], runs[0][True][0])
+    s2 = reorder.in_cell_order(runs[1], s1)
     order = np.asarray(s2.order)
     assert sorted(order) == list(range(packing.n)) and not np.all(order == np.arange(packing.n))
     np.testing.assert_array_equal(np.asarray(s2.pos), np.asarray(s1.pos)[order])
@@ -112,7 +117,7 @@ def test_renumbering_moves_state_only(packing, half):
     np.testing.assert_array_equal(
         np.sort(user_rows, axis=1), np.asarray(s1.nbrs.idx)[order]
     )  # the same partners, in user ids
-    back = jax.jit(reorder.in_user_order)(s2)
+    back = reorder.in_user_order(s2)
     for x, y in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(s1), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -155,16 +160,19 @@ def test_gradients_with_respect_to_per_particle_fields_are_in_user_ids(packing):
 
 def test_pin_machine_files_do_not_depend_on_renumbering(tmp_path):
     """The 2D pin machine (walls with dense contact state, frames, mixing tags, per-particle
-    fields): ``neighbors.reorder = "auto"`` renumbers it; its HDF5 file matches a run with
-    ``false`` in every frame and derived group (1e-9 relative, round-off of slot sums)."""
+    fields): ``neighbors.reorder = "auto"`` renumbers it; its HDF5 file matches a run of the
+    same build without renumbering in every dataset (1e-9 relative, round-off of slot sums)."""
     short = ["machine.spinup=0.005", "time.duration=0.0045", "time.record_every=50"]
-    files = {}
-    for on in ("auto", "false"):
-        cfg = scenes.load_config("configs/pin_machine_2d.toml", short + [f"neighbors.reorder={on}"])
-        res = run_config(cfg, str(tmp_path / f"{on}.h5"))
-        files[on] = res["sim"].scene.reorder
-    assert files == {"auto": True, "false": False}
-    with h5py.File(tmp_path / "auto.h5") as a, h5py.File(tmp_path / "false.h5") as b:
+    cfg = scenes.load_config("configs/pin_machine_2d.toml", short)
+    setup = scenes.build(cfg)
+    assert setup.sim.scene.reorder  # "auto" in a flowing scene
+    off = setup._replace(
+        sim=make_simulation(setup.sim.scene.replace(reorder=False)),
+        system=setup.system._replace(order=None),
+    )
+    run_config(cfg, str(tmp_path / "on.h5"), setup=setup)
+    run_config(cfg, str(tmp_path / "off.h5"), setup=off)
+    with h5py.File(tmp_path / "on.h5") as a, h5py.File(tmp_path / "off.h5") as b:
         names = []
         a.visititems(lambda k, v: names.append(k) if isinstance(v, h5py.Dataset) else None)
         assert "frames/positions" in names and any(k.startswith("machine/") for k in names)
@@ -185,3 +193,5 @@ def test_reorder_needs_the_explicit_cell_search():
             scenes.build(cfg)
     cfg = scenes.load_config("configs/lattice_creep.toml", base[1:])
     assert not scenes.build(cfg).sim.scene.reorder  # "auto": a creep sample keeps its order
+    pin = scenes.load_config("configs/pin_machine_2d.toml", ["neighbors.reorder=false"])
+    assert not reorder_for(pin, flowing=True)
