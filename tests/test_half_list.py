@@ -223,6 +223,7 @@ def test_pairs_key_is_checked_and_the_pin_machine_refuses_half():
         scenes.load_config(pin, ["neighbors.pairs=quarter"])
 
 
+@pytest.mark.slow  # a non-default pairing (the quasi-static "auto" is full): long tier
 def test_quasistatic_half_list_converges_to_the_full_list_solution():
     """The quasi-static step on a random 2D packing (contacts forming in the ramp) with both
     lists: the same compliance to the solver's tolerance and the same Krylov work, the Jacobi
