@@ -111,7 +111,7 @@ def test_a_renumbering_run_looks_like_one_that_does_not(packing):
         i = np.broadcast_to(np.arange(len(idx))[:, None], idx.shape)
         return np.median(np.abs(idx - i)[idx < len(idx)])
 
-    assert spread(s2) < 0.5 * spread(s1)  # measured ~15 against ~65 for a random numbering
+    assert spread(s2) < 0.5 * spread(s1)  # measured 14 against 60 for the random numbering
     user_rows = np.asarray(s2.order)[np.minimum(np.asarray(s2.nbrs.idx), packing.n - 1)]
     user_rows = np.where(np.asarray(s2.nbrs.idx) < packing.n, user_rows, packing.n)
     np.testing.assert_array_equal(
