@@ -87,6 +87,27 @@ def test_packings_are_numbered_in_cell_order():
     assert shipped < 0.7 * min(shuffled)  # measured 29 against ~58
 
 
+def packing_scene(p, order, **features) -> Scene:
+    """The explicit scene of a 3D packing ``p`` (1 mm spheres, periodic sideways) with its
+    particles numbered by ``order``: density 1000 kg/m^3, Coulomb friction, half list, dt 2 us,
+    a 0.1 mm skin (``features``: other Scene fields)."""
+    r = p.radius[order]
+    m = 1000.0 * 4.0 / 3.0 * np.pi * r**3
+    return Scene(
+        dim=3,
+        box=tuple(np.asarray(p.box[:-1])) + (p.top,),
+        periodic=(True, True, False),
+        radius=r,
+        mass=m,
+        inertia=0.4 * m * r**2,
+        dt=2e-6,
+        capacity=16,
+        skin=0.1e-3,
+        friction=True,
+        half_list=True,
+    ).replace(**features)
+
+
 def test_the_physics_does_not_depend_on_the_numbering():
     """The explicit engine (creep normal + shear, Coulomb, spin; half list) on a packing and
     on a random renumbering of it (positions, velocities and radii permuted alike): the same
@@ -96,25 +117,9 @@ def test_the_physics_does_not_depend_on_the_numbering():
     p = pk.make_packing(3, 200, 1e-3, 0.2, seed=1)
     perm = np.random.default_rng(7).permutation(p.n)
     vel = np.random.default_rng(8).normal(0.0, 0.05, p.pos.shape)  # m/s: collisions
-    lateral = np.asarray(p.box[:-1])
     out = []
     for order in (np.arange(p.n), perm):
-        r = p.radius[order]
-        m = 1000.0 * 4.0 / 3.0 * np.pi * r**3
-        scene = Scene(
-            dim=3,
-            box=tuple(lateral) + (p.top,),
-            periodic=(True, True, False),
-            radius=r,
-            mass=m,
-            inertia=0.4 * m * r**2,
-            dt=2e-6,
-            capacity=16,
-            skin=0.1e-3,
-            friction=True,
-            half_list=True,
-        )
-        sim = make_simulation(scene)
+        sim = make_simulation(packing_scene(p, order))
         s0 = sim.init(jnp.asarray(p.pos[order]), jnp.asarray(vel[order]), _MAT)
         s, _ = jax.jit(make_rollout(sim, lambda mat, s: {}, 200, 1))(_MAT, s0)
         back = np.empty_like(np.asarray(s.pos))

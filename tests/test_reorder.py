@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_packing import _MAT
+from test_packing import _MAT, packing_scene
 
 from dem_jax import packing as pk
 from dem_jax import reorder, scenes
@@ -17,7 +17,7 @@ from dem_jax.config import ConfigError
 from dem_jax.driver import run_config
 from dem_jax.rollout import make_rollout
 from dem_jax.scenes.common import reorder_for
-from dem_jax.simulate import Scene, make_simulation
+from dem_jax.simulate import make_simulation
 
 R = 1e-3  # m, mean radius of the packing
 
@@ -31,22 +31,7 @@ def _shuffled(p, half, reorder_on, material=_MAT, **features):
     """The packing in a random numbering, moving at ~0.5 m/s (the list is rebuilt ~10 times
     in 200 steps), as a scene that does or does not renumber (``features``: Scene fields)."""
     perm = np.random.default_rng(7).permutation(p.n)
-    r = p.radius[perm]
-    m = 1000.0 * 4.0 / 3.0 * np.pi * r**3
-    scene = Scene(
-        dim=3,
-        box=tuple(np.asarray(p.box[:-1])) + (p.top,),
-        periodic=(True, True, False),
-        radius=r,
-        mass=m,
-        inertia=0.4 * m * r**2,
-        dt=2e-6,
-        capacity=16,
-        skin=0.1 * R,
-        friction=True,
-        half_list=half,
-        reorder=reorder_on,
-    ).replace(**features)
+    scene = packing_scene(p, perm, half_list=half, reorder=reorder_on, **features)
     vel = np.random.default_rng(8).normal(0.0, 0.5, p.pos.shape)
     sim = make_simulation(scene)
     return sim, sim.init(jnp.asarray(p.pos[perm]), jnp.asarray(vel), material)
