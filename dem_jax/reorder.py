@@ -1,4 +1,4 @@
-"""Particles renumbered in cell order at neighbour rebuilds, with stable ids for users.
+"""Particles renumbered in cell order as a flowing scene mixes them, with stable ids for users.
 
 The step gathers partner data (``x[j]`` for the partner ``j`` of every slot); when touching
 particles sit at nearby indices those gathers stay in cache. Generated packings start in cell

@@ -109,7 +109,7 @@ def base_schema() -> dict:
             "reorder": Field(
                 "auto_bool",
                 "auto",
-                doc="renumber particles in cell order at neighbour rebuilds (ids stay stable): "
+                doc="renumber particles in cell order once per record (ids stay stable): "
                 'true, false or "auto" (on for flowing explicit scenes)',
             ),
         },
