@@ -34,8 +34,9 @@ particle slots, or ``(W, P)``: walls); vectors carry their component axis first,
 products, norms and sums over units are written out component by component: on XLA:CPU a
 reduction over a small trailing axis compiles to a slow loop, while these stay fused
 elementwise arithmetic (the pieces of the step are timed in
-benchmarks/results/engine_profile.md). Sums over the slot axis are
-:func:`dem_jax.neighbors.own_sum`.
+benchmarks/results/engine_profile.md). The components are taken apart once per array
+(:func:`components`), not sliced per use, which keeps reverse mode from building a full-size
+zero-filled array per slice. Sums over the slot axis are :func:`dem_jax.neighbors.own_sum`.
 """
 
 from __future__ import annotations
@@ -101,17 +102,32 @@ def scalar_step(coeffs, state: creep.CreepState, du, per_contact: bool, lead: in
     return fn(coeffs, state, du)
 
 
+def components(x, axis: int = 0) -> tuple:
+    """The components of ``x`` along ``axis``, as a tuple (a tuple or list is returned as is).
+
+    One ``unstack`` per array instead of one slice per use: in reverse mode the unstack
+    transposes to one ``stack`` of the cotangents, while each slice ``x[c]`` transposes to a
+    zero-filled copy of the whole array with one component set, added to the others
+    (benchmarks/results/gradient_bench_lattice.md)."""
+    if isinstance(x, (tuple, list)):
+        return tuple(x)
+    return jnp.unstack(x, axis=axis)
+
+
 def dot(a, b):
-    """Sum over the leading component axis, written out: (dim,) + X, (dim,) + X -> X."""
+    """Sum over the leading component axis, written out: (dim,) + X, (dim,) + X -> X.
+
+    ``a`` and ``b`` are stacked arrays or tuples of components (:func:`components`)."""
+    a, b = (components(a),) * 2 if b is a else (components(a), components(b))
     out = a[0] * b[0]
-    for c in range(1, a.shape[0]):
+    for c in range(1, len(a)):
         out = out + a[c] * b[c]
     return out
 
 
 def _to_plane(x, n):
-    """Project vectors x ((dim,) + B, or (N, dim) + B) onto the plane normal to n ((dim,) + B),
-    keeping their length (the history turns with the contact).
+    """Project vectors x ((dim,) + B, or (N, dim) + B) onto the plane normal to n ((dim,) + B,
+    or its components), keeping their length (the history turns with the contact).
 
     The rescale sqrt(|x|^2 / |x_proj|^2) = 1 / sqrt(1 - (x.n / |x|)^2) is applied only while x
     lies within 45 degrees of the plane (|x_proj|^2 > |x|^2 / 2); otherwise (x = 0, x along
@@ -123,17 +139,16 @@ def _to_plane(x, n):
     the gradient right there: a head-on contact (zero tangential velocity and history) passes
     d(history) on to the next step, so d(loss)/d(v_t) matches finite differences; scale 0
     dropped it every step."""
-    if x.ndim == n.ndim:
-        comps = [x[c] for c in range(n.shape[0])]
-    else:
-        comps = [x[:, c] for c in range(n.shape[0])]
+    n = components(n)
+    axis = 0 if x.ndim == n[0].ndim + 1 else 1
+    comps = components(x, axis)
     along = sum(xc * nc for xc, nc in zip(comps, n, strict=True))
     proj = [xc - along * nc for xc, nc in zip(comps, n, strict=True)]
     old2 = sum(xc * xc for xc in comps)
     new2 = sum(pc * pc for pc in proj)
     ok = (new2 > 0.5 * old2) & (old2 > 0)  # turned by < 45 degrees: see the docstring
     scale = jnp.where(ok, jnp.sqrt(jnp.where(ok, old2 / jnp.where(ok, new2, 1.0), 1.0)), 1.0)
-    return jnp.stack([pc * scale for pc in proj], axis=0 if x.ndim == n.ndim else 1)
+    return jnp.stack([pc * scale for pc in proj], axis=axis)
 
 
 class PairResult(NamedTuple):
@@ -180,11 +195,12 @@ def pair_law(
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
     # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
+    n_c = components(n)
     force = -f_applied * n
     shear, f_t = None, None
     if coeffs_t is not None:
-        v_t = materialize(v_rel - dot(v_rel, n) * n)
-        old = creep.CreepState(_to_plane(state.shear.f, n), _to_plane(state.shear.u_k, n))
+        v_t = materialize(v_rel - dot(v_rel, n_c) * n)
+        old = creep.CreepState(_to_plane(state.shear.f, n_c), _to_plane(state.shear.u_k, n_c))
         shear, f_t = scalar_step(coeffs_t, old, v_t * dt, per_contact, lead=1)
         f_t = materialize(f_t)
         shear = creep.CreepState(f_t, shear.u_k)
@@ -204,7 +220,8 @@ def pair_law(
 
 def cross(a, b):
     """a x b over the leading component axis: 3D (3,) + X -> (3,) + X; 2D (2,) + X -> X (z)."""
-    if a.shape[0] == 3:
+    a, b = components(a), components(b)
+    if len(a) == 3:
         return jnp.stack(
             [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
         )
@@ -213,6 +230,7 @@ def cross(a, b):
 
 def spin_cross(w, r):
     """w x r for an angular velocity w ((3,) + X in 3D; X about z in 2D) and r ((dim,) + X)."""
-    if r.shape[0] == 3:
+    r = components(r)
+    if len(r) == 3:
         return cross(w, r)
     return jnp.stack([-w * r[1], w * r[0]])

@@ -349,15 +349,20 @@ def step(coeffs: Coeffs, state: CreepState, du) -> tuple[CreepState, jax.Array]:
     f, u_k = state
     n = u_k.shape[0]
     if isinstance(coeffs, TrapezoidCoeffs):
+        # Units and their coefficients taken apart once (unstack), not sliced per use: in reverse
+        # mode each slice transposes to a zero-filled copy of the whole array, the unstack to one
+        # stack (contacts.components; gradient_bench_lattice.md)
+        u_k = jnp.unstack(u_k)
+        a, g, h = (jnp.unstack(x, axis=-1) for x in (coeffs.a, coeffs.g, coeffs.h))
         # eq. (16): f' = (du - sum_i (B_i/A_i - 1) u_Ki - D f) / C
-        rhs = _sum_units([du - coeffs.d * f] + [-coeffs.g[..., i] * u_k[i] for i in range(n)])
+        rhs = _sum_units([du - coeffs.d * f] + [-g[i] * u_k[i] for i in range(n)])
         f_new = coeffs.inv_c * rhs
         # eq. (5), unit by unit: a coefficient broadcast over the unit axis would transpose (in
         # reverse mode) to a reduction over it, slow on XLA:CPU (gradient_bench_lattice.md)
         f_sum = f_new + f
-        u_new = jnp.stack([coeffs.a[..., i] * u_k[i] + coeffs.h[..., i] * f_sum for i in range(n)])
+        u_new = jnp.stack([a[i] * u_k[i] + h[i] * f_sum for i in range(n)])
     elif isinstance(coeffs, ExponentialCoeffs):
-        x = [f] + [u_k[i] for i in range(n)]
+        x = [f, *jnp.unstack(u_k)]
         phi, psi = coeffs.phi, coeffs.psi
         # x' = phi x + psi du, the matrix-vector product written out row by row and column by
         # column (no broadcast over the unit axis: see the trapezoid's update)

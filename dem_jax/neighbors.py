@@ -265,7 +265,7 @@ def partner_sum(x: jax.Array, nl: NeighborList) -> jax.Array:
         return f.at[rev[r]].get(mode="fill", fill_value=0)
 
     out = []
-    for f in flat:
+    for f in jnp.unstack(flat):  # not flat[c]: contacts.components
         total = gathered(f, 0)
         for r in range(1, rev.shape[0]):
             total = total + gathered(f, r)
@@ -281,10 +281,10 @@ def own_sum(x: jax.Array) -> jax.Array:
     faster than its size once the array leaves the cache (15 ms per step for the force of
     97 336 spheres); without the store, XLA fuses the whole contact law into the additions and
     recomputes it (benchmarks/results/engine_profile.md)."""
-    x = materialize(x)
-    total = x[..., 0, :]
-    for s in range(1, x.shape[-2]):
-        total = total + x[..., s, :]
+    slots = jnp.unstack(materialize(x), axis=-2)  # not x[..., s, :]: contacts.components
+    total = slots[0]
+    for s in slots[1:]:
+        total = total + s
     return total
 
 
