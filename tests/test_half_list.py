@@ -17,7 +17,7 @@ import pytest
 
 from dem_jax import creep
 from dem_jax.neighbors import neighbor_list, own_sum, partner_sum, slot_sum
-from dem_jax.rollout import make_rollout, run
+from dem_jax.rollout import grow, make_rollout, run
 from dem_jax.simulate import Material, Scene, energies, make_simulation
 
 R, RHO = 1e-3, 1000.0
@@ -210,6 +210,25 @@ def test_half_list_grows_and_keeps_the_history():
     big = make_simulation(_scene(pos, side, 3, capacity=16, **common))
     _, ref, _ = run(big, mat, big.init(pos, vel, mat), 800, 100, measure)
     np.testing.assert_allclose(rec["f"], ref["f"], rtol=1e-12)
+
+    # That growth comes before any contact forms (the lists fill at 2.4 R, contacts at 2 R), and
+    # the driver repeats the chunk from its start: it moves no history. So grow mid-run too, on
+    # a periodic lattice whose every contact carries normal and shear creep history: the grown
+    # system continues as the original does: bit for bit here, 1e-12 allowing for another slot
+    # order. A grow that drops the history gives forces 30 % off (run against that mutation).
+    pos, vel, side = _gas(n_side=4, spacing=1.98 * R, v=0.01)
+    mat = Material(normal=P_N, shear=P_T, mu=0.3)
+    sim = make_simulation(_scene(pos, side, 3, capacity=8, friction=True, half_list=True))
+    roll = jax.jit(make_rollout(sim, lambda m, s: (), 100, 1))
+    mid, _ = roll(mat, sim.init(pos, vel, mat))
+    assert np.all(np.asarray(mid.contacts.delta > 0).sum(axis=0) == 3)  # 6 contacts each
+    assert float(jnp.min(jnp.abs(mid.contacts.normal.u_k[:, mid.contacts.delta > 0]))) > 0
+    wide, moved = grow(sim, mid, 16)
+    assert moved.nbrs.idx.shape[1] > mid.nbrs.idx.shape[1]
+    a, _ = roll(mat, mid)
+    b, _ = jax.jit(make_rollout(wide, lambda m, s: (), 100, 1))(mat, moved)
+    for x, y in ((a.pos, b.pos), (a.vel, b.vel), (a.force, b.force), (a.torque, b.torque)):
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(x))))
 
 
 def test_pairs_key_is_checked_and_the_pin_machine_refuses_half():
