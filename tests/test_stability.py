@@ -146,7 +146,11 @@ P_N = creep.CreepParams(k_maxwell=1e3, c_maxwell=1e3, k_kelvin=[2e3, 5e3], c_kel
 P_T = creep.CreepParams(k_maxwell=5e2, c_maxwell=5e2, k_kelvin=[1e3, 2.5e3], c_kelvin=[10.0, 250.0])
 FLOOR = wl.PlaneWall(normal=(0.0, 0.0, 1.0), origin=(0.0, 0.0, 0.0))
 STEPS = 400  # 8 ms: a whole collision at 5 cm/s (contact ~1.5 ms)
-SCHEMES = ["trapezoid", "exponential"]
+# The pair-gradient tests below (one compiled value_and_grad per scheme, ~25 s to compile) run
+# the exponential scheme in the long tier: the guards they test (zero overlap, the Coulomb cap,
+# the history's rescale) are in contacts.pair_law, the same for both schemes, and the
+# exponential step's own derivatives are checked against differences in test_creep.py.
+SCHEMES = ["trapezoid", pytest.param("exponential", marks=pytest.mark.slow)]
 
 
 def _material(mu=0.3):
