@@ -195,10 +195,10 @@ def pair_law(
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
     # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
-    n_c = components(n)
     force = -f_applied * n
     shear, f_t = None, None
     if coeffs_t is not None:
+        n_c = components(n)
         v_t = materialize(v_rel - dot(v_rel, n_c) * n)
         old = creep.CreepState(_to_plane(state.shear.f, n_c), _to_plane(state.shear.u_k, n_c))
         shear, f_t = scalar_step(coeffs_t, old, v_t * dt, per_contact, lead=1)

@@ -116,10 +116,10 @@ def pair_geometry(
     dim = len(periodic)
     box = np.asarray(box, float)
     inv = np.where(np.asarray(periodic), 1.0 / box, 0.0)
-    d = jnp.unstack(pos_t[:, j] - pos_t[:, None, :])  # see contacts.components
+    d = ct.components(pos_t[:, j] - pos_t[:, None, :])
     d = [min_image(d[c], box[c], inv[c]) if periodic[c] else d[c] for c in range(dim)]
     if lo_t is not None:  # the image of the high difference (nearly exact), plus the low one
-        d_lo = jnp.unstack(lo_t[:, j] - lo_t[:, None, :])  # one gather of all components
+        d_lo = ct.components(lo_t[:, j] - lo_t[:, None, :])  # one gather of all components
         d = [dc + d_lo[c] for c, dc in enumerate(d)]
     dist2 = sum(dc * dc for dc in d)
     ok = valid & (dist2 > 0)
