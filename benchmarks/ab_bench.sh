@@ -2,7 +2,8 @@
 # Interleaved A/B of `dem-jax bench lattice` between two source trees (e.g. a `git archive` of the
 # base commit and the working tree), fresh process per run, persistent cache off, rounds ABAB.
 # Prints per run: tree, seconds (the time loop, compile excluded), particle-steps/s, final mean
-# normal force (equal bitwise when the change keeps the results).
+# normal force (equal bitwise when the change keeps the results); with --grad also
+# forward_seconds, grad_seconds, grad_over_forward and d value / d log k_maxwell.
 #   git archive main | tar -x -C /tmp/base
 #   bash benchmarks/ab_bench.sh /tmp/base . 4 --n 16 --steps 500
 set -euo pipefail
@@ -19,7 +20,7 @@ try:
 except ImportError:  # a tree from before the command line moved to dem_jax_cli (issue 12)
     from dem_jax.cli import main
 sys.exit(main(['bench', 'lattice'] + sys.argv[1:]))" "$@") |
-      python -c "import json, sys; d = json.loads(sys.stdin.read()); print(d['seconds'], d['particle_steps_per_s'], d['mean_normal_force_final'])"
+      python -c "import json, sys; d = json.loads(sys.stdin.read()); print(d['seconds'], d['particle_steps_per_s'], d['mean_normal_force_final'], *(d[k] for k in ('forward_seconds', 'grad_seconds', 'grad_over_forward', 'dvalue_dlog_k_maxwell') if k in d))"
   done
 done
 uptime
