@@ -196,9 +196,7 @@ def pair_law(
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
     # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
-    # Products of a B-shaped factor with a vector are written per component (as below): the
-    # reverse mode of a broadcast over the component axis is a reduction over it, slow on
-    # XLA:CPU (benchmarks/results/gradient_bench_lattice.md).
+    # products of a B-shaped factor with a vector per component, as in :func:`scaled`
     n_c = components(n)
     force = [-f_applied * nc for nc in n_c]
     shear, f_t = None, None
@@ -214,18 +212,20 @@ def pair_law(
             cap = mu * f_applied
             mag2 = dot(f_t, f_t)
             slip = mag2 > cap * cap
-            f_t = _scaled(f_t, jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0))
+            f_t = scaled(f_t, jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0))
             shear = creep.CreepState(f_t, shear.u_k)
         if fade is not None:
-            f_t = _scaled(f_t, jnp.clip(overlap / fade, 0.0, 1.0))
+            f_t = scaled(f_t, jnp.clip(overlap / fade, 0.0, 1.0))
         f_t = jnp.where(active, f_t, 0.0)
         force = [fc + tc for fc, tc in zip(force, components(f_t), strict=True)]
     new = reset(ContactState(jnp.where(active, overlap, 0.0), normal, shear), active)
     return PairResult(jnp.stack(force), f_t, f_applied, new)
 
 
-def _scaled(x, s):
-    """x ((dim,) + B) times s (B), component by component (see :func:`pair_law`)."""
+def scaled(x, s):
+    """x ((dim,) + B, stacked or as components) times s (B), formed component by component and
+    stacked: (dim,) + B. Not ``s * x``: the reverse mode of that broadcast over the component
+    axis is a reduction over it, slow on XLA:CPU (benchmarks/results/gradient_bench_lattice.md)."""
     return jnp.stack([xc * s for xc in components(x)])
 
 

@@ -139,7 +139,7 @@ def pair_geometry(
         spin = spin.T if dim == 3 else spin  # (3, P) or (P,)
         w_j = spin[:, j] if dim == 3 else spin[j]
         w_i = spin[:, None, :] if dim == 3 else spin[None, :]
-        arm_i, arm_j = _arm(r_i - 0.5 * overlap, n), _arm(r_j - 0.5 * overlap, n)
+        arm_i, arm_j = ct.scaled(n, r_i - 0.5 * overlap), ct.scaled(n, r_j - 0.5 * overlap)
         if v_rel is not None:
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
     if store and v_rel is not None:
@@ -163,13 +163,6 @@ def wall_geometry(walls: tuple, state, pos_t, vel_t, radius, *, lo_t=None, spin=
     v_rel = vw - vel_t[:, None, :]
     arm = None
     if spin is not None:
-        arm = _arm(radius[None, :] - 0.5 * ov, nw)
+        arm = ct.scaled(nw, radius[None, :] - 0.5 * ov)
         v_rel = v_rel - ct.spin_cross(spin, arm)
     return WallGeometry(ov, nw, arm, v_rel)
-
-
-def _arm(lever, n):
-    """The lever arm lever * n, (dim,) + B, of a B-shaped lever and a (dim,) + B normal, formed
-    component by component: the reverse mode of a broadcast over the component axis is a
-    reduction over it, slow on XLA:CPU (benchmarks/results/gradient_bench_lattice.md)."""
-    return jnp.stack([lever * nc for nc in ct.components(n)])
