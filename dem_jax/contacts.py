@@ -140,16 +140,15 @@ def _to_plane(x, n):
     d(history) on to the next step, so d(loss)/d(v_t) matches finite differences; scale 0
     dropped it every step."""
     n = components(n)
-    if x.ndim == n[0].ndim + 2:  # (N, dim) + B: unit by unit, so n is never broadcast over N
-        return jnp.stack([_to_plane(u, n) for u in components(x)]) if len(x) else x
-    comps = components(x)
+    axis = 0 if x.ndim == n[0].ndim + 1 else 1
+    comps = components(x, axis)
     along = sum(xc * nc for xc, nc in zip(comps, n, strict=True))
     proj = [xc - along * nc for xc, nc in zip(comps, n, strict=True)]
     old2 = sum(xc * xc for xc in comps)
     new2 = sum(pc * pc for pc in proj)
     ok = (new2 > 0.5 * old2) & (old2 > 0)  # turned by < 45 degrees: see the docstring
     scale = jnp.where(ok, jnp.sqrt(jnp.where(ok, old2 / jnp.where(ok, new2, 1.0), 1.0)), 1.0)
-    return jnp.stack([pc * scale for pc in proj])
+    return jnp.stack([pc * scale for pc in proj], axis=axis)
 
 
 class PairResult(NamedTuple):
@@ -196,14 +195,11 @@ def pair_law(
     # shear force each feed several fusions, which XLA:CPU would otherwise each recompute them
     # in, re-reading the whole shear history (measured: benchmarks/results/engine_profile.md).
     f_applied = materialize(jnp.where(active, jnp.maximum(f_n, 0.0), 0.0))
-    # products of a B-shaped factor with a vector per component, as in :func:`scaled`
-    n_c = components(n)
-    force = [-f_applied * nc for nc in n_c]
+    force = -f_applied * n
     shear, f_t = None, None
     if coeffs_t is not None:
-        v_c = components(v_rel)
-        v_n = dot(v_c, n_c)
-        v_t = materialize(jnp.stack([vc - v_n * nc for vc, nc in zip(v_c, n_c, strict=True)]))
+        n_c = components(n)
+        v_t = materialize(v_rel - dot(v_rel, n_c) * n)
         old = creep.CreepState(_to_plane(state.shear.f, n_c), _to_plane(state.shear.u_k, n_c))
         shear, f_t = scalar_step(coeffs_t, old, v_t * dt, per_contact, lead=1)
         f_t = materialize(f_t)
@@ -212,21 +208,14 @@ def pair_law(
             cap = mu * f_applied
             mag2 = dot(f_t, f_t)
             slip = mag2 > cap * cap
-            f_t = scaled(f_t, jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0))
+            f_t = f_t * jnp.where(slip, cap / jnp.sqrt(jnp.where(slip, mag2, 1.0)), 1.0)
             shear = creep.CreepState(f_t, shear.u_k)
         if fade is not None:
-            f_t = scaled(f_t, jnp.clip(overlap / fade, 0.0, 1.0))
+            f_t = f_t * jnp.clip(overlap / fade, 0.0, 1.0)
         f_t = jnp.where(active, f_t, 0.0)
-        force = [fc + tc for fc, tc in zip(force, components(f_t), strict=True)]
+        force = force + f_t
     new = reset(ContactState(jnp.where(active, overlap, 0.0), normal, shear), active)
-    return PairResult(jnp.stack(force), f_t, f_applied, new)
-
-
-def scaled(x, s):
-    """x ((dim,) + B, stacked or as components) times s (B), formed component by component and
-    stacked: (dim,) + B. Not ``s * x``: the reverse mode of that broadcast over the component
-    axis is a reduction over it, slow on XLA:CPU (benchmarks/results/gradient_bench_lattice.md)."""
-    return jnp.stack([xc * s for xc in components(x)])
+    return PairResult(force, f_t, f_applied, new)
 
 
 def cross(a, b):

@@ -139,7 +139,8 @@ def pair_geometry(
         spin = spin.T if dim == 3 else spin  # (3, P) or (P,)
         w_j = spin[:, j] if dim == 3 else spin[j]
         w_i = spin[:, None, :] if dim == 3 else spin[None, :]
-        arm_i, arm_j = ct.scaled(n, r_i - 0.5 * overlap), ct.scaled(n, r_j - 0.5 * overlap)
+        arm_i = (r_i - 0.5 * overlap) * n
+        arm_j = (r_j - 0.5 * overlap) * n
         if v_rel is not None:
             v_rel = v_rel - ct.spin_cross(w_i, arm_i) - ct.spin_cross(w_j, arm_j)
     if store and v_rel is not None:
@@ -163,6 +164,6 @@ def wall_geometry(walls: tuple, state, pos_t, vel_t, radius, *, lo_t=None, spin=
     v_rel = vw - vel_t[:, None, :]
     arm = None
     if spin is not None:
-        arm = ct.scaled(nw, radius[None, :] - 0.5 * ov)
+        arm = (radius[None, :] - 0.5 * ov) * nw
         v_rel = v_rel - ct.spin_cross(spin, arm)
     return WallGeometry(ov, nw, arm, v_rel)
