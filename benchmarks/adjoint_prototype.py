@@ -5,7 +5,9 @@ neighbour list taken from the engine's build) on the benchmark lattice reduced t
 law (trapezoid creep, no shear, no rotation, no friction), in two versions that compute the
 same numbers:
 
-* ``autodiff``: the contact pass written as the engine writes it, differentiated by JAX;
+* ``autodiff``: the contact pass in the engine's formulation (the geometry stored once with
+  ``fusion.materialize``; the slot sums by ``jnp.sum``, not the engine's hand-written
+  ``neighbors.own_sum``), differentiated by JAX;
 * ``adjoint``: the same pass under ``jax.custom_vjp``, whose backward rule recomputes each
   contact's forward values from the pass's inputs and forms the adjoint in the same
   elementwise pass (its only residuals are the inputs). The transposes of the partner gathers
@@ -40,7 +42,7 @@ from machine import cpu_model, loadavg
 
 
 def build(n: int, steps: int):
-    """The engine's benchmark lattice, normal law only: (system, material, scene, prepare)."""
+    """The engine's benchmark lattice, normal law only, half list: a ``scenes.build`` setup."""
     from dem_jax import scenes
     from dem_jax.config import shipped
 
@@ -48,8 +50,7 @@ def build(n: int, steps: int):
     raw["lattice"]["n"], raw["time"]["steps"], raw["time"]["record_every"] = n, steps, steps
     del raw["contact"]["shear"]
     raw["contact"]["rotation"], raw["contact"]["friction"] = False, 0.0
-    neighbors = dict(raw["neighbors"], pairs="half")
-    raw["neighbors"] = neighbors
+    raw["neighbors"] = dict(raw["neighbors"], pairs="half")
     return scenes.build(scenes.resolve_config(raw), dtype=np.float64)
 
 
@@ -68,6 +69,10 @@ def make_pass(setup):
     r_sum = radius[None, :] + radius[j]
     box = np.asarray(scene.box, float)
     inv_box = 1.0 / box
+
+    def to_particles(xs):
+        """Per-slot vectors held for j (dim components (S, P)): +x on j, -x on i, (3, P)."""
+        return jnp.stack([partner_sum(x[None], nbrs)[0] - jnp.sum(x, axis=0) for x in xs])
 
     def geometry(pos_t):
         d = [min_image(pos_t[c][j] - pos_t[c][None, :], box[c], inv_box[c]) for c in range(3)]
@@ -98,7 +103,7 @@ def make_pass(setup):
         _, _, _, _, _, f_new, u_new = law(c, delta, f, u_k, overlap, active)
         big_f = jnp.where(active & (f_new > 0), f_new, 0.0)
         fn = [big_f * nc for nc in n]  # on j; -fn on i
-        force = jnp.stack([partner_sum(x[None], nbrs)[0] - jnp.sum(x, axis=0) for x in fn])
+        force = to_particles(fn)
         keep = [jnp.where(active, x, 0.0) for x in (overlap, f_new, *u_new)]
         return force, keep[0], keep[1], jnp.stack(keep[2:])
 
@@ -147,7 +152,7 @@ def make_pass(setup):
         along = ct_n[0] * n[0] + ct_n[1] * n[1] + ct_n[2] * n[2]
         ct_d = materialize(*[-ct_ov * n[k] + inv * (ct_n[k] - along * n[k]) for k in range(3)])
         # d = pos[j] - pos[i]: the partner's share through the reverse slots (a gather)
-        ct_pos = jnp.stack([partner_sum(x[None], nbrs)[0] - jnp.sum(x, axis=0) for x in ct_d])
+        ct_pos = to_particles(ct_d)
         return (
             ct_pos,
             jnp.where(active, ct_d0, 0.0),
