@@ -4,7 +4,7 @@ A pytest plugin and its report. The plugin wraps JAX's backend compile (a privat
 ``jax._src.compiler.backend_compile_and_load``: the script stops with a message if a JAX
 release renames it) in every worker process and records, per compile, the program's name
 (``jit_rollout``, ``jit_build``, ``jit_broadcast_in_dim``, ...), its seconds, the test that ran
-it and, for compiles over ``BIG`` seconds, a hash of the program text; for the smaller ones
+it and, for compiles of ``BIG`` seconds or more, a hash of the program text; for the smaller ones
 (eager operations and small helpers), the innermost ``dem_jax``/``fitting`` frame that asked for
 it. Persistent-cache hits skip the backend compile, so what is recorded is what was compiled.
 Compiles in the subprocesses some tests start are not seen.
@@ -14,7 +14,7 @@ Usage (from the repository root, venv active):
     python benchmarks/suite_compiles.py /tmp/sc
 
 The report: compile seconds summed over the workers against the run's CPU time (give it with
-``--cpu-s``, e.g. from ``/usr/bin/time``), split into programs over ``BIG`` s and the rest;
+``--cpu-s``, e.g. from ``/usr/bin/time``), split into programs of ``BIG`` s or more and the rest;
 the programs compiled more than once (the same text: a persistent-cache miss, in the same
 worker or in the other one); the test files and the call sites that compile the most.
 """
@@ -46,12 +46,15 @@ def _site() -> str:
 
 
 def _install():
+    import pytest
     from jax._src import compiler
 
     try:
         original = compiler.backend_compile_and_load
     except AttributeError:
-        sys.exit("suite_compiles: this jax has no compiler.backend_compile_and_load to wrap")
+        raise pytest.UsageError(
+            "suite_compiles: this jax has no compiler.backend_compile_and_load to wrap"
+        ) from None
 
     def timed(backend, module, *args, **kwargs):
         t0 = time.perf_counter()
